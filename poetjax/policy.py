@@ -1,0 +1,41 @@
+"""The controller: a 24-40-40-4 feed-forward network, identity activations, no biases (REFERENCE §4).
+
+Weights are one flat (2720,) float32 vector so a population is a (P, 2720) array.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+OBS_DIM = 24
+HIDDEN = (40, 40)
+ACT_DIM = 4
+LAYER_SIZES = (OBS_DIM, *HIDDEN, ACT_DIM)
+SHAPES = tuple(zip(LAYER_SIZES[:-1], LAYER_SIZES[1:]))  # ((24,40),(40,40),(40,4))
+NUM_WEIGHTS = sum(a * b for a, b in SHAPES)  # 2720
+WEIGHT_BOUND = 30.0  # weights are clipped to [-30, 30] after mutation
+INIT_BOUND = 1.0  # weights are initialised U(-1, 1)
+
+
+def init(key: jax.Array, n: int | None = None) -> jax.Array:
+    """Initial weights U(-1, 1): shape (2720,) or (n, 2720)."""
+    shape = (NUM_WEIGHTS,) if n is None else (n, NUM_WEIGHTS)
+    return jax.random.uniform(key, shape, jnp.float32, -INIT_BOUND, INIT_BOUND)
+
+
+def unflatten(weights: jax.Array) -> tuple[jax.Array, ...]:
+    """Split flat weights (2720,) into the three matrices (24,40), (40,40), (40,4)."""
+    mats, off = [], 0
+    for a, b in SHAPES:
+        mats.append(weights[off:off + a * b].reshape(a, b))
+        off += a * b
+    return tuple(mats)
+
+
+def apply(weights: jax.Array, obs: jax.Array) -> jax.Array:
+    """Action (4,) for observation (24,) with flat weights (2720,). Actions are not squashed."""
+    h = obs
+    for w in unflatten(weights):
+        h = h @ w
+    return h
