@@ -1,0 +1,390 @@
+"""Command-line runner shared by ``python -m experiments.{poet,rri,static}``.
+
+Usage::
+
+    python -m experiments.poet --preset quick --seed 1 --out runs/poet-quick-1
+    python -m experiments.poet --resume runs/poet-quick-1          # continue after a crash / kill
+
+Flags: ``--seed`` ``--budget`` (evaluations) ``--generations`` (stop after this many in total)
+``--out RUN_DIR`` ``--resume RUN_DIR`` ``--preset {paper,quick,smoke}`` ``--checkpoint-every N``
+``--keep K`` (checkpoints kept) ``--max-steps`` (episode horizon of the real evaluation).
+
+Presets (see ``build_config``):
+
+* ``paper``: the paper's values (P = 192, 4 rollouts, 1000-step episodes, 384 000 evaluations).
+* ``quick``: for a CPU: P = 32, 400-step episodes, fewer POET pairs/children, thresholds scaled by
+  the horizon (400/1000), a 40 000-evaluation budget (POET; 32 000 for Static/RRI).
+* ``smoke``: tiny (P = 8, 100-step episodes, <= 4 pairs, creation every 4 generations, thresholds
+  lowered so that environments get created and RRI hardens), ending after a few hundred to ~1 500
+  evaluations: a whole run in under ~3 minutes on 2 CPU cores including compilation.
+
+A run directory holds ``config.json`` (``poetjax.checkpoint``), ``metrics.jsonl`` (one JSON object
+per generation), ``checkpoints/`` (orbax, every ``--checkpoint-every`` generations, at generation 0
+and at the end), ``lineage.json`` (environment lineage, rewritten at every checkpoint) and
+``final_population.npz``. ``--resume RUN_DIR`` restores the latest checkpoint, truncates
+``metrics.jsonl`` back to that generation and continues; the result is bit-identical to an
+uninterrupted run. On resume only ``--generations``, ``--checkpoint-every`` and ``--keep`` may
+change; any other flag given must match the saved config (else the run is refused, naming the
+differing fields).
+
+Hidden flag ``--fake-eval`` (for tests): replaces the physics with ``fake_eval_fn``, a cheap,
+deterministic, trainable stand-in, so runner / resume tests take seconds. It is recorded in
+config.json (``run.fake_eval``), so a fake run can never be resumed as a real one.
+
+The real evaluation function comes from ``poetjax.evaluate.make_eval_fn(rollouts, max_steps)``,
+imported lazily so that the runner (and its tests with ``--fake-eval``) does not need the physics.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from poetjax import checkpoint, curricula, ga, morphology, poet, terrain
+
+PRESETS = ("paper", "quick", "smoke")
+METHODS = {"poet": poet, "static": curricula.Static, "rri": curricula.RRI}
+HORIZON = {"paper": 1000, "quick": 400, "smoke": 100}
+CHECKPOINT_EVERY = {"paper": 10, "quick": 5, "smoke": 2}
+LONG_RUN_S = 15 * 60
+
+
+# --------------------------------------------------------------------------------------------------
+# Fake evaluation (tests only)
+# --------------------------------------------------------------------------------------------------
+
+
+def fake_eval_fn(key, weights, legs, env_params):
+    """A cheap deterministic stand-in for the physics (``--fake-eval``): fitness (P,) float32.
+
+    ``200 tanh(mean of the first 16 weights) + 150 exp(-10 * mean squared relative leg error to an
+    environment-dependent target) - difficulty(env) + N(0, 3^2)``, so the GA can improve it, harder
+    environments score lower (the minimal criteria are meaningful), and it is pure and vmappable.
+    """
+    f = terrain.feature_vector(env_params)
+    difficulty = 10.0 * f[0] + 20.0 * f[2] + 30.0 * f[4] + 30.0 * f[6] + 5.0 * f[7]
+    low, high = jnp.asarray(morphology.LOW), jnp.asarray(morphology.HIGH)
+    target = low + (high - low) * (0.5 + 0.3 * jnp.tanh(difficulty / 50.0))
+    err = jnp.mean(((legs - target) / (high - low)) ** 2, axis=-1)
+    skill = 200.0 * jnp.tanh(jnp.mean(weights[:, :16], axis=-1))
+    noise = 3.0 * jax.random.normal(key, (weights.shape[0],))
+    return (skill + 150.0 * jnp.exp(-10.0 * err) - difficulty + noise).astype(jnp.float32)
+
+
+# --------------------------------------------------------------------------------------------------
+# Configs
+# --------------------------------------------------------------------------------------------------
+
+
+def build_config(method: str, preset: str, budget: int | None = None):
+    """The method's config dataclass for a preset (``budget`` overrides the preset's)."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}: one of {sorted(METHODS)}")
+    if preset not in PRESETS:
+        raise ValueError(f"--preset = {preset!r} is invalid: must be one of {PRESETS}")
+    scale = HORIZON[preset] / 1000.0
+    if preset == "paper":
+        gcfg = ga.GAConfig()
+    elif preset == "quick":
+        gcfg = ga.GAConfig(pop_size=32)
+    else:
+        gcfg = ga.GAConfig(pop_size=8)
+    extra = {} if budget is None else {"budget": int(budget)}
+    if method == "poet":
+        if preset == "paper":
+            kw = {}
+        elif preset == "quick":
+            kw = dict(max_pairs=8, num_children=8, create_every=20, repro_threshold=200.0 * scale,
+                      mc_low=50.0 * scale, mc_high=300.0 * scale, archive_capacity=256,
+                      budget=40_000)
+        else:
+            kw = dict(max_pairs=4, transfer_every=2, create_every=4, num_children=4,
+                      repro_threshold=-90.0, mc_low=-200.0, mc_high=400.0, archive_capacity=64,
+                      budget=1_500)
+        kw.update(extra)
+        return poet.POETConfig(ga=gcfg, **kw)
+    if preset == "paper":
+        kw = {}
+    elif preset == "quick":
+        kw = dict(budget=32_000)
+    else:
+        kw = dict(budget=16 * 15)
+    if method == "rri":
+        if preset == "quick":
+            kw["harden_threshold"] = 150.0 * scale
+        elif preset == "smoke":
+            kw["harden_threshold"] = -50.0
+        kw.update(extra)
+        return curricula.RRIConfig(ga=gcfg, **kw)
+    kw.update(extra)
+    return curricula.StaticConfig(ga=gcfg, **kw)
+
+
+def config_from_saved(method: str, saved: dict):
+    return checkpoint.config_from_dict(METHODS[method].Config, saved["config"])
+
+
+def _parser(method: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=f"python -m experiments.{method}",
+                                description=f"Run {method.upper()} (poetjax).")
+    p.add_argument("--seed", type=int, default=None, help="PRNG seed (default 0)")
+    p.add_argument("--budget", type=int, default=None,
+                   help="evaluation budget (default: the preset's; paper 384000)")
+    p.add_argument("--generations", type=int, default=None,
+                   help="stop after this many generations in total (default: budget only)")
+    p.add_argument("--out", type=str, default=None, help="run directory (default runs/<name>)")
+    p.add_argument("--resume", type=str, default=None, metavar="RUN_DIR",
+                   help="continue the run in RUN_DIR from its latest checkpoint")
+    p.add_argument("--preset", choices=PRESETS, default=None, help="default paper")
+    p.add_argument("--checkpoint-every", type=int, default=None,
+                   help="checkpoint every N generations (default: paper 10, quick 5, smoke 2)")
+    p.add_argument("--keep", type=int, default=None, help="checkpoints kept (default 3)")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="episode horizon in steps (default: paper 1000, quick 400, smoke 100)")
+    p.add_argument("--fake-eval", action="store_const", const=True, default=None,
+                   help=argparse.SUPPRESS)
+    return p
+
+
+def _run_config(method: str, args) -> dict:
+    preset = args.preset or "paper"
+    cfg = build_config(method, preset, args.budget)
+    run = {"seed": 0 if args.seed is None else int(args.seed), "preset": preset,
+           "max_steps": int(args.max_steps or HORIZON[preset]), "fake_eval": bool(args.fake_eval)}
+    options = {"generations": args.generations,
+               "checkpoint_every": int(args.checkpoint_every or CHECKPOINT_EVERY[preset]),
+               "keep": int(args.keep or 3)}
+    return checkpoint.make_run_config(method, run, cfg, options)
+
+
+def _check_options(options: dict) -> None:
+    if options["checkpoint_every"] < 1:
+        raise SystemExit(f"--checkpoint-every = {options['checkpoint_every']} must be >= 1")
+    if options["keep"] < 1:
+        raise SystemExit(f"--keep = {options['keep']} must be >= 1")
+    if options["generations"] is not None and options["generations"] < 0:
+        raise SystemExit(f"--generations = {options['generations']} must be >= 0")
+
+
+# --------------------------------------------------------------------------------------------------
+# Files
+# --------------------------------------------------------------------------------------------------
+
+
+def truncate_metrics(path: Path, generation: int) -> int:
+    """Keep the complete metrics.jsonl records with generation <= ``generation``; returns how many.
+
+    Stops at the first unparsable line (a record cut by a kill). Rewritten atomically.
+    """
+    if not path.exists():
+        return 0
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            break
+        if rec.get("generation", math.inf) <= generation:
+            kept.append(line)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".metrics.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write("".join(line + "\n" for line in kept))
+    os.replace(tmp, path)
+    return len(kept)
+
+
+def _save_npz_atomic(path: Path, arrays: dict) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.npz")
+    os.close(fd)
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _fmt_duration(s: float) -> str:
+    if not math.isfinite(s):
+        return "?"
+    s = int(round(s))
+    h, rem = divmod(s, 3600)
+    m, sec = divmod(rem, 60)
+    return f"{h}h{m:02d}m" if h else (f"{m}m{sec:02d}s" if m else f"{sec}s")
+
+
+def _fmt(x, spec=".2f") -> str:
+    x = float(x)
+    return format(x, spec) if math.isfinite(x) else str(x)
+
+
+# --------------------------------------------------------------------------------------------------
+# Main
+# --------------------------------------------------------------------------------------------------
+
+
+def main(method: str, argv=None) -> Path:
+    """Parse flags, run (or resume) one run of ``method``; returns the run directory."""
+    args = _parser(method).parse_args(argv)
+    mod = METHODS[method]
+    resume = args.resume is not None
+    if resume:
+        run_dir = Path(args.resume)
+        saved = checkpoint.read_config(run_dir)
+        if saved["method"] != method:
+            raise SystemExit(str(checkpoint.ConfigMismatchError(
+                run_dir, [("method", saved["method"], method)])))
+        identity_flags = any(v is not None for v in (args.seed, args.preset, args.budget,
+                                                     args.max_steps, args.fake_eval))
+        if identity_flags:
+            merged = argparse.Namespace(**vars(args))
+            for flag, key in (("seed", "seed"), ("preset", "preset"), ("max_steps", "max_steps"),
+                              ("fake_eval", "fake_eval")):
+                if getattr(merged, flag) is None:
+                    setattr(merged, flag, saved["run"][key])
+            if args.preset is None and args.budget is None:
+                merged.budget = saved["config"].get("budget")
+            try:
+                checkpoint.check_config(run_dir, _run_config(method, merged))
+            except checkpoint.ConfigMismatchError as e:
+                raise SystemExit(str(e)) from None
+        config = saved
+        options = dict(saved.get("options", {}))
+        for flag in ("generations", "checkpoint_every", "keep"):
+            if getattr(args, flag) is not None:
+                options[flag] = getattr(args, flag)
+        options.setdefault("checkpoint_every", CHECKPOINT_EVERY[config["run"]["preset"]])
+        options.setdefault("keep", 3)
+        options.setdefault("generations", None)
+        config = dict(config, options=options)
+    else:
+        config = _run_config(method, args)
+        options = config["options"]
+        run = config["run"]
+        run_dir = Path(args.out or Path("runs") / (
+            f"{method}-{run['preset']}-seed{run['seed']}-"
+            f"{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}"))
+        if (run_dir / checkpoint.CONFIG_FILE).exists():
+            raise SystemExit(f"{run_dir} already holds a run; use --resume {run_dir} to continue "
+                             f"it or choose another --out")
+    _check_options(options)
+    cfg = config_from_saved(method, config)
+    run = config["run"]
+    budget = int(cfg.budget)
+    generations = options["generations"]
+
+    if run["fake_eval"]:
+        eval_fn = fake_eval_fn
+    else:
+        from poetjax.evaluate import make_eval_fn  # lazy: needs the physics stack
+        eval_fn = make_eval_fn(rollouts=cfg.ga.rollouts, max_steps=int(run["max_steps"]))
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    metrics_path = run_dir / "metrics.jsonl"
+    state = mod.init(jax.random.PRNGKey(int(run["seed"])), cfg)
+    ck = checkpoint.Checkpointer(run_dir, checkpoint.fingerprint(config),
+                                 max_to_keep=int(options["keep"]))
+    if resume:
+        try:
+            state = ck.restore(state)
+        except checkpoint.CheckpointError as e:
+            raise SystemExit(f"cannot resume {run_dir}: {e}") from None
+        gen = int(state.generation)
+        n = truncate_metrics(metrics_path, gen)
+        checkpoint.write_config(run_dir, config)
+        print(f"[{method}] resumed {run_dir} at generation {gen} "
+              f"({int(mod.evaluations(state))} evaluations; {n} metrics records kept)", flush=True)
+    else:
+        checkpoint.write_config(run_dir, config)
+        metrics_path.write_text("")
+        ck.save(0, state)
+        print(f"[{method}] new run in {run_dir}: preset {run['preset']}, seed {run['seed']}, "
+              f"budget {budget} evaluations, P = {cfg.ga.pop_size}, horizon {run['max_steps']}"
+              f"{' (FAKE evaluation)' if run['fake_eval'] else ''}; backend "
+              f"{jax.default_backend()}", flush=True)
+        if method == "poet" and cfg.archive_capacity < cfg.archive_bound():
+            print(f"[{method}] warning: archive_capacity {cfg.archive_capacity} < "
+                  f"{cfg.archive_bound()} rows the budget could need; admissions stop when it is "
+                  f"full", flush=True)
+
+    gen = int(state.generation)
+    steps_here, t_first_done, evals_first_done = 0, None, None
+    estimated = False
+    reason = "budget"
+    try:
+        with open(metrics_path, "a") as mf:
+            while True:
+                evals = int(mod.evaluations(state))
+                if evals >= budget:
+                    reason = "budget"
+                    break
+                if generations is not None and gen >= generations:
+                    reason = "generations"
+                    break
+                t0 = time.perf_counter()
+                new_state, metrics = mod.step(state, cfg, eval_fn)
+                metrics = jax.device_get(metrics)
+                dt = time.perf_counter() - t0
+                state = new_state
+                gen = int(metrics["generation"])
+                rec = mod.to_json(state, metrics)
+                rec["step_seconds"] = round(dt, 4)
+                mf.write(json.dumps(rec, allow_nan=False) + "\n")
+                mf.flush()
+                steps_here += 1
+                now = time.perf_counter()
+                evals = int(metrics["evaluations"])
+                if steps_here == 1:
+                    t_first_done, evals_first_done = now, evals
+                    eta = math.nan
+                else:
+                    rate = (evals - evals_first_done) / max(now - t_first_done, 1e-9)
+                    left_e = max(budget - evals, 0) / max(rate, 1e-9)
+                    gen_rate = (steps_here - 1) / max(now - t_first_done, 1e-9)
+                    left_g = (math.inf if generations is None
+                              else max(generations - gen, 0) / max(gen_rate, 1e-9))
+                    eta = min(left_e, left_g)
+                    if not estimated:
+                        estimated = True
+                        print(f"[{method}] estimated duration: ~{_fmt_duration(eta)} more "
+                              f"({rate:.0f} evaluations/s after compilation, backend "
+                              f"{jax.default_backend()})", flush=True)
+                        if eta > LONG_RUN_S and jax.default_backend() == "cpu":
+                            print(f"[{method}] this is a long run on a CPU; for a quick look use "
+                                  f"--preset quick (or --preset smoke)", flush=True)
+                extra = mod.progress(metrics)
+                print(f"[{method}] gen {gen:5d} | evals {evals}/{budget} "
+                      f"({100.0 * evals / budget:5.1f}%) | pairs {int(metrics['active_pairs'])} "
+                      f"| best {_fmt(metrics['best_fitness'])} | ANNECS "
+                      f"{int(metrics.get('annecs', 0))}{' | ' + extra if extra else ''} "
+                      f"| {dt:.2f} s | ETA {_fmt_duration(eta)}", flush=True)
+                if gen % int(options["checkpoint_every"]) == 0:
+                    ck.save(gen, state)
+                    checkpoint.write_json_atomic(run_dir / "lineage.json", mod.lineage(state))
+                    print(f"[{method}] checkpoint saved: generation {gen}", flush=True)
+    except KeyboardInterrupt:
+        ck.save(int(state.generation), state)
+        print(f"\n[{method}] interrupted: checkpoint saved at generation {int(state.generation)}; "
+              f"resume with --resume {run_dir}", flush=True)
+        ck.close()
+        raise SystemExit(130)
+
+    ck.save(gen, state)
+    ck.close()
+    checkpoint.write_json_atomic(run_dir / "lineage.json", mod.lineage(state))
+    _save_npz_atomic(run_dir / "final_population.npz", mod.final_arrays(state))
+    print(f"[{method}] done ({reason}): generation {gen}, {int(mod.evaluations(state))} "
+          f"evaluations; results in {run_dir}", flush=True)
+    return run_dir
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main(sys.argv[1] if len(sys.argv) > 1 else "poet", sys.argv[2:])

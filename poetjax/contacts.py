@@ -1,0 +1,109 @@
+"""Geometry against the terrain polyline: sphere contacts, hull overlap and lidar rays.
+
+The terrain is the boundary of the solid below it, an x-sorted polyline ``(tx, ty)`` of N points
+(repeated x = vertical wall). Every query looks only at a fixed-size window of points found with
+``searchsorted``, so cost is independent of N and uniform under vmap. 2D points are (x, height).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+_EPS = 1e-9
+
+
+def _window(tx: jax.Array, x_lo: jax.Array, size: int, back: int = 1) -> jax.Array:
+    """Indices (size,) of a window of consecutive points starting just before ``x_lo``."""
+    n = tx.shape[0]
+    start = jnp.searchsorted(tx, x_lo, side="left") - back
+    start = jnp.clip(start, 0, n - size)
+    return start + jnp.arange(size)
+
+
+def surface_height(tx: jax.Array, ty: jax.Array, x: jax.Array) -> jax.Array:
+    """Height of the ground surface at x (scalar); on a vertical wall, the top of the wall."""
+    n = tx.shape[0]
+    i = jnp.clip(jnp.searchsorted(tx, x, side="right"), 1, n - 1)  # tx[i-1] <= x < tx[i]
+    x0, x1, y0, y1 = tx[i - 1], tx[i], ty[i - 1], ty[i]
+    u = jnp.clip((x - x0) / jnp.maximum(x1 - x0, _EPS), 0.0, 1.0)
+    h = y0 + u * (y1 - y0)
+    # a wall at exactly x: take the highest point with that x (the wall's top)
+    on_wall = jnp.abs(x - x0) < 1e-7
+    return jnp.where(on_wall, jnp.maximum(h, y0), h)
+
+
+def _closest_on_segments(p: jax.Array, a: jax.Array, b: jax.Array):
+    """Closest points on segments a->b (S, 2) to point p (2,): returns (points (S,2), dist² (S,))."""
+    ab = b - a
+    denom = jnp.maximum(jnp.sum(ab * ab, -1), _EPS)
+    u = jnp.clip(jnp.sum((p - a) * ab, -1) / denom, 0.0, 1.0)
+    c = a + u[:, None] * ab
+    d2 = jnp.sum((p - c) ** 2, -1)
+    return c, d2
+
+
+def sphere_contact(tx: jax.Array, ty: jax.Array, centre: jax.Array, radius: jax.Array,
+                   window: int = 12):
+    """Signed contact of a sphere (centre (2,), radius ()) with the ground.
+
+    Returns ``(dist, normal, point)``: dist < 0 means penetration depth -dist; normal (2,) points
+    from the ground towards the sphere; point (2,) is the deepest point of the sphere (the contact
+    position used for the Jacobian).
+    """
+    idx = _window(tx, centre[0] - radius, window, back=2)
+    a = jnp.stack([tx[idx[:-1]], ty[idx[:-1]]], -1)
+    b = jnp.stack([tx[idx[1:]], ty[idx[1:]]], -1)
+    c, d2 = _closest_on_segments(centre, a, b)
+    k = jnp.argmin(d2)
+    d = jnp.sqrt(d2[k] + 1e-12)
+    inside = centre[1] < surface_height(tx, ty, centre[0])
+    sign = jnp.where(inside, -1.0, 1.0)
+    seg = b[k] - a[k]
+    seg_n = jnp.array([-seg[1], seg[0]]) / jnp.maximum(jnp.linalg.norm(seg), _EPS)
+    seg_n = jnp.where(jnp.linalg.norm(seg) > 1e-6, seg_n, jnp.array([0.0, 1.0]))
+    n = jnp.where(d > 1e-6, sign * (centre - c[k]) / d, seg_n)
+    dist = sign * d - radius
+    return dist, n, centre - radius * n
+
+
+def point_inside_polygon(p: jax.Array, poly: jax.Array) -> jax.Array:
+    """Whether point p (2,) lies strictly inside the convex counter-clockwise polygon (V, 2)."""
+    e = jnp.roll(poly, -1, axis=0) - poly
+    r = p - poly
+    cross = e[:, 0] * r[:, 1] - e[:, 1] * r[:, 0]
+    return jnp.all(cross > 0.0)
+
+
+def polygon_hits_ground(tx: jax.Array, ty: jax.Array, poly: jax.Array, window: int = 24):
+    """Whether a convex CCW polygon (V, 2), e.g. the hull, overlaps the solid ground.
+
+    True when a polygon vertex is below the surface or a terrain vertex (in a window around the
+    polygon) lies inside the polygon; this catches flat ground, walls and stump corners.
+    """
+    below = jax.vmap(lambda v: v[1] < surface_height(tx, ty, v[0]))(poly)
+    idx = _window(tx, jnp.min(poly[:, 0]), window, back=1)
+    pts = jnp.stack([tx[idx], ty[idx]], -1)
+    inside = jax.vmap(point_inside_polygon, in_axes=(0, None))(pts, poly)
+    return jnp.any(below) | jnp.any(inside)
+
+
+def raycast(tx: jax.Array, ty: jax.Array, origin: jax.Array, directions: jax.Array,
+            max_range: float, window: int = 56) -> jax.Array:
+    """Fraction (R,) of ``max_range`` to the NEAREST ground hit along each unit direction (R, 2);
+    1 where a ray hits nothing. Rays point forward, so the window starts just behind the origin."""
+    idx = _window(tx, origin[0] - 0.05, window, back=1)
+    a = jnp.stack([tx[idx[:-1]], ty[idx[:-1]]], -1)  # (S, 2)
+    b = jnp.stack([tx[idx[1:]], ty[idx[1:]]], -1)
+    e = b - a
+
+    def one(d):
+        # origin + t d = a + u e  ->  solve 2x2 per segment
+        denom = d[0] * (-e[:, 1]) - d[1] * (-e[:, 0])
+        w = a - origin
+        t = (w[:, 0] * (-e[:, 1]) - w[:, 1] * (-e[:, 0])) / jnp.where(jnp.abs(denom) > _EPS, denom, 1.0)
+        u = (d[0] * w[:, 1] - d[1] * w[:, 0]) / jnp.where(jnp.abs(denom) > _EPS, denom, 1.0)
+        hit = (jnp.abs(denom) > _EPS) & (t >= 0.0) & (t <= max_range) & (u >= 0.0) & (u <= 1.0)
+        return jnp.min(jnp.where(hit, t, max_range)) / max_range
+
+    return jax.vmap(one)(directions)

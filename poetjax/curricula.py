@@ -1,0 +1,301 @@
+"""The hand-made curricula of the paper (§3.2, REFERENCE §6): Static and RRI.
+
+Both evolve ONE agent-population with the same GA as POET (``ga.generation``) and count evaluations
+the same way (2P per generation). They share POET's protocol so one runner drives all three methods::
+
+    Method.Config            frozen, hashable config dataclass (``ga`` and ``budget`` fields)
+    Method.init(key, cfg)    -> state pytree
+    Method.step(state, cfg, eval_fn) -> (state, metrics: dict of arrays)
+    Method.evaluations(state) -> () int32
+    Method.to_json / lineage / final_arrays / progress   host-side reporting for the runner
+
+``Static``: one flat environment, forever.
+
+``RRI`` (round-robin incremental): five environments in the order flat, pits, roughness, stumps,
+stairs, each with a single feature at its first-appearance value (pits [0.1, 0.8]; stumps
+[0.1, 0.4]; stairs [0.1, 0.4] with 2 steps; roughness has no first-appearance value in the paper,
+poetjax uses ``RRIConfig.roughness_first`` = 0.6, one maximal roughness mutation step above flat).
+The population trains ``block`` (5) generations in each, cycling: generation g (0-based) trains in
+environment ``(g // block) % 5``. After every generation in one of the four feature environments, if
+the best individual's fitness that generation (``GenStats.best_fitness``: the best survivor, which is
+also the best of every individual evaluated that generation, since crowding keeps the fitter of
+each competition) is ``>= harden_threshold`` (150), that environment is hardened by one upward
+mutation step of its feature (``env_mutation.harden``): pits +0.4 on both bounds, roughness
+``+U(0, 0.6)``, stumps +0.2 on both bounds, stairs either +0.2 on both height bounds or +1 step (1/2
+each), clipped to the bounds. So an environment can harden up to ``block`` times in one visit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from poetjax import env_mutation, ga, terrain
+from poetjax.ga import EvalFn, GAConfig
+from poetjax.terrain import EnvParams
+
+BUDGET_MAX = 2_000_000_000
+RRI_ENV_NAMES = ("flat", "pits", "roughness", "stumps", "stairs")
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+
+
+def _num(x):
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _check_common(name, cfg):
+    def bad(field, allowed):
+        raise ValueError(f"{name}.{field} = {getattr(cfg, field)!r} is invalid: must be {allowed}")
+
+    if not isinstance(cfg.ga, GAConfig):
+        bad("ga", "a poetjax.ga.GAConfig")
+    if not _is_int(cfg.budget) or not 1 <= cfg.budget <= BUDGET_MAX:
+        bad("budget", f"an int in [1, {BUDGET_MAX}]")
+    return bad
+
+
+def _evaluations(state) -> jax.Array:
+    return state.evals_train
+
+
+# --------------------------------------------------------------------------------------------------
+# Static
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class StaticConfig:
+    """Static curriculum: the GA on one flat environment for ``budget`` evaluations."""
+
+    budget: int = 384_000
+    ga: GAConfig = dataclasses.field(default_factory=GAConfig)
+
+    def __post_init__(self):
+        _check_common("StaticConfig", self)
+
+
+@flax.struct.dataclass
+class StaticState:
+    """env: the flat EnvParams (unbatched); pop: ga.Population (P individuals); generation,
+    evals_train () int32; key (2,) uint32."""
+
+    env: EnvParams
+    pop: ga.Population
+    generation: jax.Array
+    evals_train: jax.Array
+    key: jax.Array
+
+
+def _static_step(state: StaticState, cfg: StaticConfig, eval_fn: EvalFn):
+    key, sub = jax.random.split(state.key)
+    pop, stats = ga.generation(sub, state.pop, state.env, cfg.ga, eval_fn)
+    state = state.replace(pop=pop, generation=state.generation + 1,
+                          evals_train=state.evals_train + stats.evaluations, key=key)
+    metrics = {"generation": state.generation, "evaluations": state.evals_train,
+               "evals_train": state.evals_train, "active_pairs": jnp.int32(1),
+               "best_fitness": stats.best_fitness, "mean_fitness": stats.mean_fitness,
+               "median_fitness": stats.median_fitness, "diversity": stats.diversity,
+               "best_legs": stats.best_legs}
+    return state, metrics
+
+
+_static_step_jit = jax.jit(_static_step, static_argnames=("cfg", "eval_fn"))
+
+
+class Static:
+    """Namespace implementing the method protocol for the Static curriculum."""
+
+    name = "static"
+    Config = StaticConfig
+
+    @staticmethod
+    def init(key: jax.Array, cfg: StaticConfig) -> StaticState:
+        k_pop, k_state = jax.random.split(key)
+        return StaticState(env=terrain.flat(), pop=ga.init(k_pop, cfg.ga),
+                           generation=jnp.int32(0), evals_train=jnp.int32(0), key=k_state)
+
+    @staticmethod
+    def step(state: StaticState, cfg: StaticConfig, eval_fn: EvalFn):
+        """One GA generation on the flat environment; jittable (cfg, eval_fn static)."""
+        return _static_step_jit(state, cfg=cfg, eval_fn=eval_fn)
+
+    evaluations = staticmethod(_evaluations)
+
+    @staticmethod
+    def to_json(state: StaticState, metrics: dict) -> dict:
+        m = jax.tree.map(np.asarray, metrics)
+        return {"generation": int(m["generation"]), "evaluations": int(m["evaluations"]),
+                "evaluations_by_kind": {"training": int(m["evals_train"]), "transfer": 0, "mc": 0},
+                "active_pairs": 1, "best_fitness": _num(m["best_fitness"]),
+                "mean_fitness": _num(m["mean_fitness"]), "median_fitness": _num(m["median_fitness"]),
+                "diversity": _num(m["diversity"]), "annecs": 0,
+                "best_legs": [float(v) for v in m["best_legs"]],
+                "pairs": [{"env": terrain.describe(state.env), "train_best": _num(m["best_fitness"]),
+                           "diversity": _num(m["diversity"])}]}
+
+    @staticmethod
+    def lineage(state: StaticState) -> dict:
+        return {"method": "static", "generation": int(state.generation),
+                "environments": [{"name": "flat", "env": terrain.describe(state.env)}]}
+
+    @staticmethod
+    def final_arrays(state: StaticState) -> dict:
+        p = jax.tree.map(np.asarray, state.pop)
+        return {"weights": p.weights, "legs": p.legs, "fitness": p.fitness,
+                "env_features": np.asarray(terrain.feature_vector(state.env))}
+
+    @staticmethod
+    def progress(metrics: dict) -> str:
+        return f"best {float(metrics['best_fitness']):8.2f} | div {float(metrics['diversity']):6.2f}"
+
+
+# --------------------------------------------------------------------------------------------------
+# RRI
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class RRIConfig:
+    """Round-robin incremental curriculum (see the module docstring)."""
+
+    budget: int = 384_000
+    block: int = 5
+    harden_threshold: float = 150.0
+    roughness_first: float = 0.6
+    ga: GAConfig = dataclasses.field(default_factory=GAConfig)
+
+    def __post_init__(self):
+        bad = _check_common("RRIConfig", self)
+        if not _is_int(self.block) or self.block < 1:
+            bad("block", "an int >= 1")
+        if not (isinstance(self.harden_threshold, (int, float, np.integer, np.floating))
+                and math.isfinite(float(self.harden_threshold))):
+            bad("harden_threshold", "a finite number")
+        lo, hi = terrain.ROUGHNESS_BOUNDS
+        if not (isinstance(self.roughness_first, (int, float, np.integer, np.floating))
+                and lo < float(self.roughness_first) <= hi):
+            bad("roughness_first", f"a number in ({lo}, {hi}]")
+
+
+@flax.struct.dataclass
+class RRIState:
+    """envs [5] EnvParams (flat, pits, roughness, stumps, stairs); pop: ga.Population;
+    hardenings (5,) int32 (times each environment was hardened); generation, evals_train () int32;
+    key (2,) uint32."""
+
+    envs: EnvParams
+    pop: ga.Population
+    hardenings: jax.Array
+    generation: jax.Array
+    evals_train: jax.Array
+    key: jax.Array
+
+
+def rri_environments(cfg: RRIConfig) -> EnvParams:
+    """The five initial RRI environments, batched [5], in RRI order."""
+    return terrain.stack([
+        terrain.flat(),
+        terrain.make(pit_gap=terrain.PIT_FIRST),
+        terrain.make(roughness=cfg.roughness_first),
+        terrain.make(stump_height=terrain.STUMP_FIRST),
+        terrain.make(stair_height=terrain.STAIR_FIRST, stair_steps=terrain.STAIR_STEPS_FIRST),
+    ])
+
+
+def _rri_step(state: RRIState, cfg: RRIConfig, eval_fn: EvalFn):
+    key, k_gen, k_hard, k_pick = jax.random.split(state.key, 4)
+    idx = (state.generation // cfg.block) % 5
+    env = jax.tree.map(lambda x: x[idx], state.envs)
+    pop, stats = ga.generation(k_gen, state.pop, env, cfg.ga, eval_fn)
+    harden = (idx > 0) & (stats.best_fitness >= cfg.harden_threshold)
+    stair_feature = jnp.where(jax.random.bernoulli(k_pick), env_mutation.STAIR_HEIGHT,
+                              env_mutation.STAIR_STEPS)
+    feature = jnp.array([env_mutation.ROUGHNESS, env_mutation.PIT, env_mutation.ROUGHNESS,
+                         env_mutation.STUMP, 0], jnp.int32)[idx]
+    feature = jnp.where(idx == 4, stair_feature, feature)
+    hard_env = env_mutation.harden(k_hard, env, feature)
+    envs = jax.tree.map(lambda x, v: x.at[idx].set(jnp.where(harden, v, x[idx])), state.envs,
+                        hard_env)
+    state = state.replace(envs=envs, pop=pop, generation=state.generation + 1,
+                          hardenings=state.hardenings.at[idx].add(harden.astype(jnp.int32)),
+                          evals_train=state.evals_train + stats.evaluations, key=key)
+    metrics = {"generation": state.generation, "evaluations": state.evals_train,
+               "evals_train": state.evals_train, "active_pairs": jnp.int32(1),
+               "env_index": idx.astype(jnp.int32), "hardened": harden,
+               "hardenings": state.hardenings, "env_features": terrain.feature_vector(envs),
+               "best_fitness": stats.best_fitness, "mean_fitness": stats.mean_fitness,
+               "median_fitness": stats.median_fitness, "diversity": stats.diversity,
+               "best_legs": stats.best_legs}
+    return state, metrics
+
+
+_rri_step_jit = jax.jit(_rri_step, static_argnames=("cfg", "eval_fn"))
+
+
+class RRI:
+    """Namespace implementing the method protocol for the RRI curriculum."""
+
+    name = "rri"
+    Config = RRIConfig
+
+    @staticmethod
+    def init(key: jax.Array, cfg: RRIConfig) -> RRIState:
+        k_pop, k_state = jax.random.split(key)
+        return RRIState(envs=rri_environments(cfg), pop=ga.init(k_pop, cfg.ga),
+                        hardenings=jnp.zeros((5,), jnp.int32), generation=jnp.int32(0),
+                        evals_train=jnp.int32(0), key=k_state)
+
+    @staticmethod
+    def step(state: RRIState, cfg: RRIConfig, eval_fn: EvalFn):
+        """One GA generation in the current RRI environment, then hardening; jittable."""
+        return _rri_step_jit(state, cfg=cfg, eval_fn=eval_fn)
+
+    evaluations = staticmethod(_evaluations)
+
+    @staticmethod
+    def to_json(state: RRIState, metrics: dict) -> dict:
+        m = jax.tree.map(np.asarray, metrics)
+        envs = jax.tree.map(np.asarray, state.envs)
+        i = int(m["env_index"])
+        return {"generation": int(m["generation"]), "evaluations": int(m["evaluations"]),
+                "evaluations_by_kind": {"training": int(m["evals_train"]), "transfer": 0, "mc": 0},
+                "active_pairs": 1, "env_index": i, "env_name": RRI_ENV_NAMES[i],
+                "hardened": bool(m["hardened"]), "hardenings": [int(v) for v in m["hardenings"]],
+                "best_fitness": _num(m["best_fitness"]), "mean_fitness": _num(m["mean_fitness"]),
+                "median_fitness": _num(m["median_fitness"]), "diversity": _num(m["diversity"]),
+                "annecs": 0, "best_legs": [float(v) for v in m["best_legs"]],
+                "pairs": [{"env": terrain.describe(jax.tree.map(lambda x: x[i], envs)),
+                           "env_name": RRI_ENV_NAMES[i], "train_best": _num(m["best_fitness"]),
+                           "diversity": _num(m["diversity"])}],
+                "environments": [terrain.describe(jax.tree.map(lambda x: x[j], envs))
+                                 for j in range(5)]}
+
+    @staticmethod
+    def lineage(state: RRIState) -> dict:
+        envs = jax.tree.map(np.asarray, state.envs)
+        return {"method": "rri", "generation": int(state.generation),
+                "environments": [{"name": RRI_ENV_NAMES[j], "hardenings": int(state.hardenings[j]),
+                                  "env": terrain.describe(jax.tree.map(lambda x: x[j], envs))}
+                                 for j in range(5)]}
+
+    @staticmethod
+    def final_arrays(state: RRIState) -> dict:
+        p = jax.tree.map(np.asarray, state.pop)
+        return {"weights": p.weights, "legs": p.legs, "fitness": p.fitness,
+                "env_features": np.asarray(terrain.feature_vector(state.envs)),
+                "hardenings": np.asarray(state.hardenings)}
+
+    @staticmethod
+    def progress(metrics: dict) -> str:
+        i = int(metrics["env_index"])
+        return (f"env {RRI_ENV_NAMES[i]:9s} | best {float(metrics['best_fitness']):8.2f} "
+                f"| hardenings {int(np.sum(metrics['hardenings']))}")

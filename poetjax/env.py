@@ -1,0 +1,142 @@
+"""The bipedal-walker episode: reset / step / observation / reward / termination (REFERENCE §2).
+
+gymnax-style and pure: ``reset(key, legs, env_params)`` builds a fresh terrain and body and takes
+the zero-action first step (with the random push); ``step(state, action)`` advances one 20 ms env
+step (4 physics substeps). The level (terrain parameters + legs) is data, never structure.
+"""
+
+from __future__ import annotations
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from poetjax import contacts, terrain, walker
+from poetjax.walker import Physics
+
+MAX_STEPS = 1000
+LIDAR_RANGE = 160.0 / walker.SCALE
+LIDAR_DIRS = np.stack([np.sin(0.15 * np.arange(10)), -np.cos(0.15 * np.arange(10))], -1).astype(
+    np.float32)
+PUSH_FORCE = 5.0  # N: U(-5, 5) horizontal force on the hull during the first step
+FALL_REWARD = -100.0
+TORQUE_COST = 0.00035 * walker.MOTOR_TORQUE
+CONTACT_MARGIN = 0.005  # a lower leg counts as touching within 5 mm of the ground
+VIEW_W, VIEW_H = 600.0 / walker.SCALE, 400.0 / walker.SCALE
+
+
+@flax.struct.dataclass
+class WalkerState:
+    """One episode's state. Shapes: obs (24,), legs (8,), tx/ty (N,) terrain polyline; scalars:
+    reward/ret/shaping/max_pen float32, t int32, done/fell/finished/nonfinite bool."""
+
+    phys: Physics
+    tx: jax.Array
+    ty: jax.Array
+    legs: jax.Array
+    obs: jax.Array
+    reward: jax.Array
+    ret: jax.Array
+    shaping: jax.Array
+    done: jax.Array
+    fell: jax.Array
+    finished: jax.Array
+    nonfinite: jax.Array
+    t: jax.Array
+    max_pen: jax.Array  # deepest leg penetration (m) before any fall
+
+    @property
+    def hull_pos(self) -> jax.Array:
+        """Hull origin (x, z) in metres (2,)."""
+        return self.phys.q[:2]
+
+
+def _shaping(q):
+    return 130.0 * q[0] / walker.SCALE - 5.0 * jnp.abs(q[2])
+
+
+def _observe(st: WalkerState, touch: jax.Array) -> jax.Array:
+    q, qd = st.phys.q, st.phys.qd
+    # Box2D reports the hull's centre-of-mass velocity
+    c, s = jnp.cos(q[2]), jnp.sin(q[2])
+    r = jnp.array([[c, -s], [s, c]]) @ jnp.asarray(walker.HULL_COM, jnp.float32)
+    v = qd[:2] + qd[2] * jnp.array([-r[1], r[0]])
+    lidar = contacts.raycast(st.tx, st.ty, q[:2], jnp.asarray(LIDAR_DIRS), LIDAR_RANGE)
+    leg = lambda hip, knee, contact: jnp.stack([
+        q[hip], qd[hip] / walker.SPEED_HIP, q[knee] + 1.0, qd[knee] / walker.SPEED_KNEE,
+        contact.astype(jnp.float32)])
+    return jnp.concatenate([
+        jnp.stack([q[2], 2.0 * qd[2] / walker.FPS, 0.3 * v[0] * VIEW_W / walker.FPS,
+                   0.3 * v[1] * VIEW_H / walker.FPS]),
+        leg(3, 4, touch[0]), leg(5, 6, touch[1]), lidar])
+
+
+def _physics(st: WalkerState, target, cap, push):
+    """Run the substeps; returns new Physics, min sphere distance per sphere over the step (8,)."""
+    sys = walker.body_system(st.legs)
+
+    def body(ph, _):
+        return walker.substep(sys, st.legs, st.tx, st.ty, ph, target, cap, push)
+
+    ph, dists = jax.lax.scan(body, st.phys, None, length=walker.SUBSTEPS)
+    # distances after the final substep complete the picture of this step
+    final = walker.sphere_distances(sys, st.legs, st.tx, st.ty, ph.q)
+    return ph, jnp.minimum(dists.min(0), final)
+
+
+def _advance(st: WalkerState, action: jax.Array, push: jax.Array, max_steps: int,
+             first: bool) -> WalkerState:
+    a = jnp.asarray(action, jnp.float32)
+    mag = jnp.clip(jnp.abs(a), 0.0, 1.0)
+    target = jnp.asarray(walker.MOTOR_SPEED) * jnp.sign(a)
+    cap = walker.MOTOR_TORQUE * mag
+    ph, dmin = _physics(st, target, cap, push)
+    finite = jnp.all(jnp.isfinite(ph.q)) & jnp.all(jnp.isfinite(ph.qd)) & jnp.all(
+        jnp.isfinite(ph.lam))
+    ph = jax.tree.map(lambda new, old: jnp.where(finite, new, old), ph, st.phys)
+    # lower-leg spheres are 2, 3 (left shin) and 6, 7 (right shin)
+    touch = jnp.stack([jnp.min(dmin[2:4]), jnp.min(dmin[6:8])]) < CONTACT_MARGIN
+    nxt = st.replace(phys=ph, t=st.t + (0 if first else 1))
+    obs = _observe(nxt, touch)
+    q = ph.q
+    hull_hit = contacts.polygon_hits_ground(st.tx, st.ty, walker.hull_polygon(q))
+    fell = hull_hit | (q[0] < 0.0) | ~finite
+    finished = q[0] > terrain.FINISH_X
+    shaping = _shaping(q)
+    reward = shaping - st.shaping - TORQUE_COST * mag.sum()
+    reward = jnp.where(fell, FALL_REWARD, reward)
+    if first:
+        reward = jnp.zeros(())
+        fell = jnp.zeros((), bool) | ~finite
+        finished = jnp.zeros((), bool)
+    done = fell | finished | (nxt.t >= max_steps)
+    pen = jnp.where(fell, st.max_pen, jnp.maximum(st.max_pen, -jnp.min(dmin)))
+    return nxt.replace(obs=obs, reward=reward, ret=st.ret + reward, shaping=shaping, done=done,
+                       fell=fell, finished=finished, nonfinite=st.nonfinite | ~finite,
+                       max_pen=pen)
+
+
+def reset(key: jax.Array, legs: jax.Array, env_params: terrain.EnvParams) -> WalkerState:
+    """A fresh episode: new terrain from env_params, the body legs (8,) px, the random push, and
+    the first zero-action step (its observation is the first observation; reward 0)."""
+    k_terrain, k_push = jax.random.split(key)
+    tr = terrain.generate(k_terrain, env_params)
+    legs = jnp.asarray(legs, jnp.float32)
+    q0 = walker.initial_q(legs, jnp.float32(terrain.TERRAIN_HEIGHT), terrain.START_X)
+    phys = Physics(q=q0, qd=jnp.zeros(walker.NQ), lam=jnp.zeros(walker.NUM_ROWS))
+    f32 = lambda v: jnp.asarray(v, jnp.float32)
+    st = WalkerState(
+        phys=phys, tx=tr.x, ty=tr.y, legs=legs, obs=jnp.zeros(24), reward=f32(0.0),
+        ret=f32(0.0), shaping=_shaping(q0), done=jnp.zeros((), bool), fell=jnp.zeros((), bool),
+        finished=jnp.zeros((), bool), nonfinite=jnp.zeros((), bool), t=jnp.int32(0),
+        max_pen=f32(0.0))
+    push = jax.random.uniform(k_push, (), jnp.float32, -PUSH_FORCE, PUSH_FORCE)
+    st = _advance(st, jnp.zeros(4), push, MAX_STEPS, first=True)
+    return st.replace(shaping=_shaping(st.phys.q), ret=f32(0.0), reward=f32(0.0))
+
+
+def step(state: WalkerState, action: jax.Array, max_steps: int = MAX_STEPS) -> WalkerState:
+    """One env step with raw (unsquashed) action (4,); a done state is returned unchanged."""
+    nxt = _advance(state, action, jnp.float32(0.0), max_steps, first=False)
+    return jax.tree.map(lambda o, n: jnp.where(state.done, o, n), state, nxt)

@@ -1,0 +1,396 @@
+"""The genetic algorithm that evolves one agent-population (REFERENCE §4, paper §3.1).
+
+evosax-like: a frozen, hashable ``GAConfig`` (pass it as a static argument), a ``Population`` pytree
+with a leading population axis, and pure, jittable functions that take explicit ``jax.random`` keys
+(every key is split, never reused). One generation::
+
+    re-evaluate the population (fitness is noisy; the stored fitness is replaced)
+    -> P tournaments of size 5 (distinct members within a tournament, with replacement across them)
+    -> shuffle the winners into P/2 parent pairs -> uniform crossover (child 2 = the complement)
+    -> mutation (replacement, then modification, then clipping)
+    -> evaluate the P children with ONE ``eval_fn`` call
+    -> survivor selection by deterministic crowding (or restricted tournament replacement)
+
+A generation spends ``2 * P`` evaluations (one evaluation = one individual's multi-rollout fitness).
+``generation`` is jittable (``cfg`` and ``eval_fn`` static) and vmappable over a leading pair axis of
+``(key, pop, env_params)``, so POET trains all its pairs with one vmapped call.
+
+Fitness values that are NaN (e.g. a simulation that blew up) are stored as ``-inf``: they never win a
+tournament and never survive a comparison.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any, Callable
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from poetjax import morphology, policy
+
+EvalFn = Callable[[jax.Array, jax.Array, jax.Array, Any], jax.Array]
+"""``eval_fn(key, weights (P, 2720), legs (P, 8), env_params) -> fitness (P,) float32``.
+
+Costs P evaluations; must be pure and vmappable (POET vmaps it over pairs).
+"""
+
+CROWDING_METHODS = ("deterministic", "rtr")
+
+
+# --------------------------------------------------------------------------------------------------
+# Configuration and state
+# --------------------------------------------------------------------------------------------------
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+
+
+def _is_real(x) -> bool:
+    return (isinstance(x, (int, float, np.integer, np.floating))
+            and not isinstance(x, (bool, np.bool_)) and math.isfinite(float(x)))
+
+
+@dataclasses.dataclass(frozen=True)
+class GAConfig:
+    """GA hyper-parameters (paper defaults). Frozen and hashable: pass it as a static jit argument.
+
+    ``rtr_window`` is only used (and only checked against ``pop_size``) when ``crowding == "rtr"``,
+    so that small test populations need not shrink it.
+    """
+
+    pop_size: int = 192
+    rollouts: int = 4  # rollouts per evaluation (used by the eval_fn builder, recorded here)
+    tournament_size: int = 5
+    replace_rate: float = 0.0075
+    modify_rate: float = 0.075
+    weight_offset: float = 0.2  # modification offset U(-x, x) for weights
+    leg_offset_frac: float = 0.16  # modification offset for legs: this fraction of (HIGH - LOW)
+    crowding: str = "deterministic"  # or "rtr" (restricted tournament replacement)
+    rtr_window: int = 20
+
+    def __post_init__(self):
+        def bad(field, allowed):
+            raise ValueError(f"GAConfig.{field} = {getattr(self, field)!r} is invalid: must be {allowed}")
+
+        if not _is_int(self.pop_size) or self.pop_size < 2 or self.pop_size % 2:
+            bad("pop_size", "an even int >= 2")
+        if not _is_int(self.rollouts) or self.rollouts < 1:
+            bad("rollouts", "an int >= 1")
+        if not _is_int(self.tournament_size) or not 1 <= self.tournament_size <= self.pop_size:
+            bad("tournament_size", f"an int in [1, pop_size={self.pop_size}]")
+        for field in ("replace_rate", "modify_rate"):
+            v = getattr(self, field)
+            if not _is_real(v) or not 0.0 <= float(v) <= 1.0:
+                bad(field, "a float in [0, 1]")
+        if not _is_real(self.weight_offset) or float(self.weight_offset) < 0.0:
+            bad("weight_offset", "a finite float >= 0")
+        if not _is_real(self.leg_offset_frac) or not 0.0 <= float(self.leg_offset_frac) <= 1.0:
+            bad("leg_offset_frac", "a float in [0, 1]")
+        if self.crowding not in CROWDING_METHODS:
+            bad("crowding", f"one of {CROWDING_METHODS}")
+        if not _is_int(self.rtr_window) or self.rtr_window < 1:
+            bad("rtr_window", "an int >= 1")
+        if self.crowding == "rtr" and self.rtr_window > self.pop_size:
+            bad("rtr_window", f"an int in [1, pop_size={self.pop_size}] when crowding='rtr'")
+
+    @property
+    def num_pairs(self) -> int:
+        return self.pop_size // 2
+
+    @property
+    def leg_offset(self) -> np.ndarray:
+        """Per-gene leg modification offset (8,) in pixels."""
+        return (self.leg_offset_frac * (morphology.HIGH - morphology.LOW)).astype(np.float32)
+
+
+@flax.struct.dataclass
+class Population:
+    """An agent-population (or any batch of individuals); a leading axis stacks individuals."""
+
+    weights: jax.Array  # (P, 2720) float32
+    legs: jax.Array  # (P, 8) float32 pixels
+    fitness: jax.Array  # (P,) float32, the last evaluated fitness (-inf: not evaluated)
+
+    @property
+    def size(self) -> int:
+        return self.fitness.shape[-1]
+
+
+@flax.struct.dataclass
+class GenStats:
+    """Per-generation statistics, all of the survivors (the returned population)."""
+
+    best_fitness: jax.Array  # () float32
+    mean_fitness: jax.Array  # () float32
+    median_fitness: jax.Array  # () float32
+    diversity: jax.Array  # () float32, see ``diversity``
+    evaluations: jax.Array  # () int32, evaluations spent this generation (= 2 * P)
+    best_legs: jax.Array  # (8,) legs of the best survivor
+    best_weights: jax.Array  # (2720,) its weights
+
+
+def _clean(fitness: jax.Array) -> jax.Array:
+    """float32 fitness with NaN replaced by -inf."""
+    fitness = jnp.asarray(fitness, jnp.float32)
+    return jnp.where(jnp.isnan(fitness), -jnp.inf, fitness)
+
+
+def _concat(*pops: Population) -> Population:
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0), *pops)
+
+
+def _interleave(a: Population, b: Population) -> Population:
+    """[a0, b0, a1, b1, ...] along the leading axis."""
+    return jax.tree.map(lambda x, y: jnp.stack([x, y], axis=1).reshape((-1,) + x.shape[1:]), a, b)
+
+
+def _take(pop: Population, idx: jax.Array) -> Population:
+    return jax.tree.map(lambda x: x[idx], pop)
+
+
+# --------------------------------------------------------------------------------------------------
+# Operators
+# --------------------------------------------------------------------------------------------------
+
+
+def init(key: jax.Array, cfg: GAConfig) -> Population:
+    """A fresh population: weights U(-1, 1), legs uniform in bounds, fitness -inf (not evaluated)."""
+    k_w, k_l = jax.random.split(key)
+    return Population(
+        weights=policy.init(k_w, cfg.pop_size),
+        legs=morphology.sample(k_l, cfg.pop_size),
+        fitness=jnp.full((cfg.pop_size,), -jnp.inf, jnp.float32),
+    )
+
+
+def evaluate(key: jax.Array, pop: Population, env_params: Any, eval_fn: EvalFn) -> Population:
+    """``pop`` with its fitness replaced by one fresh ``eval_fn`` call (P evaluations)."""
+    return pop.replace(fitness=_clean(eval_fn(key, pop.weights, pop.legs, env_params)))
+
+
+def _sample_distinct(key: jax.Array, pop_size: int, n: int, size: int) -> jax.Array:
+    """(n, size) int32: n uniformly random subsets of ``size`` distinct indices in [0, pop_size).
+
+    The members of a subset are the positions of the ``size`` largest of ``pop_size`` random 32-bit
+    integers (ties, which are rare, only bias the choice very slightly; members stay distinct).
+    """
+    if not 1 <= size <= pop_size:
+        raise ValueError(f"subset size = {size} must be in [1, {pop_size}]")
+    bits = jax.random.bits(key, (n, pop_size), jnp.uint32)
+    return jax.lax.top_k(bits, size)[1].astype(jnp.int32)
+
+
+def tournament(key: jax.Array, fitness: jax.Array, n: int, size: int) -> jax.Array:
+    """Indices (n,) int32 of the winners of ``n`` independent tournaments.
+
+    Each tournament draws ``size`` *distinct* members uniformly (without replacement within a
+    tournament; tournaments are independent, so one individual can win several); the winner is the
+    member with the highest fitness (NaN counts as -inf; a tie goes to a uniformly random one of the
+    tied members, since members come in random order).
+    """
+    fitness = _clean(fitness)
+    members = _sample_distinct(key, fitness.shape[0], n, size)
+    best = jnp.argmax(fitness[members], axis=1)
+    return jnp.take_along_axis(members, best[:, None], axis=1)[:, 0]
+
+
+def crossover(key: jax.Array, parents_a: Population,
+              parents_b: Population) -> tuple[Population, Population]:
+    """Uniform crossover per gene (each weight and each leg value), pairwise over the leading axis.
+
+    Child 1 takes each gene from parent a or b with probability 1/2; child 2 gets exactly the other
+    parent's gene. Children are not evaluated (fitness -inf).
+    """
+    k_w, k_l = jax.random.split(key)
+    m_w = jax.random.bernoulli(k_w, 0.5, parents_a.weights.shape)
+    m_l = jax.random.bernoulli(k_l, 0.5, parents_a.legs.shape)
+    unevaluated = jnp.full_like(parents_a.fitness, -jnp.inf, dtype=jnp.float32)
+    c1 = Population(weights=jnp.where(m_w, parents_a.weights, parents_b.weights),
+                    legs=jnp.where(m_l, parents_a.legs, parents_b.legs), fitness=unevaluated)
+    c2 = Population(weights=jnp.where(m_w, parents_b.weights, parents_a.weights),
+                    legs=jnp.where(m_l, parents_b.legs, parents_a.legs), fitness=unevaluated)
+    return c1, c2
+
+
+def mutate(key: jax.Array, weights: jax.Array, legs: jax.Array,
+           cfg: GAConfig) -> tuple[jax.Array, jax.Array]:
+    """Replacement then modification mutation, then clipping; any leading shape.
+
+    Replacement: each gene independently with p = ``replace_rate`` is redrawn as at initialisation
+    (weights U(-1, 1), legs uniform in bounds). Modification: then each gene independently with
+    p = ``modify_rate`` gets an offset U(-x, x) added (x = ``weight_offset`` for weights,
+    ``leg_offset_frac * (HIGH - LOW)`` per leg gene). Weights are clipped to [-30, 30], legs to bounds.
+    """
+    ks = jax.random.split(key, 8)
+    low, high = jnp.asarray(morphology.LOW), jnp.asarray(morphology.HIGH)
+    weights = jnp.asarray(weights, jnp.float32)
+    legs = jnp.asarray(legs, jnp.float32)
+
+    # replacement: redraw as at initialisation
+    b = policy.INIT_BOUND
+    redraw_w = jax.random.uniform(ks[1], weights.shape, jnp.float32, -b, b)
+    weights = jnp.where(jax.random.bernoulli(ks[0], cfg.replace_rate, weights.shape), redraw_w, weights)
+    redraw_l = jax.random.uniform(ks[3], legs.shape, jnp.float32, low, high)
+    legs = jnp.where(jax.random.bernoulli(ks[2], cfg.replace_rate, legs.shape), redraw_l, legs)
+
+    # modification: add U(-x, x)
+    off_w = jax.random.uniform(ks[5], weights.shape, jnp.float32, -1.0, 1.0) * cfg.weight_offset
+    weights = jnp.where(jax.random.bernoulli(ks[4], cfg.modify_rate, weights.shape), weights + off_w,
+                        weights)
+    off_l = jax.random.uniform(ks[7], legs.shape, jnp.float32, -1.0, 1.0) * jnp.asarray(cfg.leg_offset)
+    legs = jnp.where(jax.random.bernoulli(ks[6], cfg.modify_rate, legs.shape), legs + off_l, legs)
+
+    return (jnp.clip(weights, -policy.WEIGHT_BOUND, policy.WEIGHT_BOUND),
+            jnp.clip(legs, low, high))
+
+
+def _l1(a: jax.Array, b: jax.Array) -> jax.Array:
+    return jnp.abs(a - b).sum(-1)
+
+
+def _compete(pop: Population, targets: jax.Array, children: Population) -> Population:
+    """Children (m,) compete for population slots ``targets`` (m,); returns the new population.
+
+    Equivalent to processing the children one after another in index order, each replacing the
+    CURRENT occupant of its slot if strictly fitter: a slot ends up with the first individual of
+    (occupant, its challengers in order) that has the highest fitness. So the population size never
+    changes, no slot's fitness ever decreases, and a tie keeps the occupant.
+    """
+    m = targets.shape[0]
+    occupant = _clean(pop.fitness)
+    cf = _clean(children.fitness)
+    best = jnp.full_like(occupant, -jnp.inf).at[targets].max(cf)
+    order = jnp.arange(m, dtype=jnp.int32)
+    first = jnp.full(occupant.shape, m, jnp.int32).at[targets].min(
+        jnp.where(cf == best[targets], order, m))
+    win = (best > occupant) & (first < m)
+    src = jnp.where(win, first, 0)
+    return jax.tree.map(
+        lambda old, new: jnp.where(win.reshape((-1,) + (1,) * (old.ndim - 1)), new[src], old),
+        pop.replace(fitness=occupant), children)
+
+
+def crowd(parents_a: Population, parents_b: Population, children1: Population,
+          children2: Population, cfg: GAConfig, key: jax.Array | None = None, *,
+          pop: Population | None = None, idx_a: jax.Array | None = None,
+          idx_b: jax.Array | None = None) -> Population:
+    """Survivor selection; returns the next population (same size as the current one).
+
+    The current population is ``pop`` with parent slots ``idx_a``/``idx_b`` (n,) (what
+    ``generation`` passes). Without them it is ``concat(parents_a, parents_b)`` with pair k's parents
+    in slots k and n + k (the classic setting where the pairs partition the population).
+    Children must carry their evaluated fitness.
+
+    ``cfg.crowding == "deterministic"`` (Mengshoel & Goldberg 2008), distance d = L1 between legs:
+    if d(a, c1) + d(b, c2) <= d(a, c2) + d(b, c1) then c1 competes with a and c2 with b, otherwise
+    c1 with b and c2 with a; the child replaces the parent's slot only if STRICTLY fitter.
+
+    ``cfg.crowding == "rtr"`` (restricted tournament replacement; needs ``key``): each child draws
+    ``rtr_window`` distinct random members of the current population and competes with the most
+    similar one (L1 legs; first on ties), replacing it only if strictly fitter. All windows are drawn
+    and all nearest members found in the population as it was before survivor selection.
+
+    Several children may compete for one slot (with tournament selection a parent can be in several
+    pairs, or twice in one pair; in RTR windows overlap). This is resolved as if the children were
+    processed sequentially in pair order (pair k's child 1, then its child 2), each against the slot's
+    CURRENT occupant: the slot keeps the fittest of its occupant and all its challengers (the
+    occupant on a tie, else the earliest challenger). The result does not depend on any scatter
+    order, every slot's fitness is non-decreasing, and the population size stays fixed.
+    """
+    n = parents_a.fitness.shape[0]
+    if pop is None:
+        pop = _concat(parents_a, parents_b)
+        idx_a = jnp.arange(n, dtype=jnp.int32)
+        idx_b = jnp.arange(n, 2 * n, dtype=jnp.int32)
+    children = _interleave(children1, children2)  # pair k's child 1 at 2k, child 2 at 2k + 1
+
+    if cfg.crowding == "deterministic":
+        if idx_a is None or idx_b is None:
+            raise ValueError("crowd: idx_a and idx_b are required together with pop")
+        # Distances to the parents' genes (the ones used by crossover).
+        a, b = parents_a.legs, parents_b.legs
+        c1, c2 = children1.legs, children2.legs
+        straight = _l1(a, c1) + _l1(b, c2) <= _l1(a, c2) + _l1(b, c1)
+        t1 = jnp.where(straight, idx_a, idx_b)
+        t2 = jnp.where(straight, idx_b, idx_a)
+        targets = jnp.stack([t1, t2], axis=1).reshape(-1)
+    elif cfg.crowding == "rtr":
+        if key is None:
+            raise ValueError("crowd: crowding='rtr' needs a key")
+        window = _sample_distinct(key, pop.fitness.shape[0], children.fitness.shape[0], cfg.rtr_window)
+        dist = _l1(pop.legs[window], children.legs[:, None, :])  # (m, window)
+        targets = jnp.take_along_axis(window, jnp.argmin(dist, axis=1)[:, None], axis=1)[:, 0]
+    else:  # pragma: no cover - GAConfig validates
+        raise ValueError(f"unknown crowding {cfg.crowding!r}")
+    return _compete(pop, targets.astype(jnp.int32), children)
+
+
+def diversity(legs: jax.Array) -> jax.Array:
+    """Morphological diversity () float32 of legs (P, 8) (paper §4.1).
+
+    An individual's diversity is its mean L1 distance to the P - 1 others; the population's is the
+    mean over individuals (0 for P < 2).
+    """
+    legs = jnp.asarray(legs, jnp.float32)
+    p = legs.shape[0]
+    if p < 2:
+        return jnp.float32(0.0)
+    d = _l1(legs[:, None, :], legs[None, :, :])
+    return (d.sum() / (p * (p - 1))).astype(jnp.float32)
+
+
+def stats(pop: Population, evaluations) -> GenStats:
+    """Statistics of a population (best, mean, median fitness, diversity, best individual)."""
+    f = _clean(pop.fitness)
+    i = jnp.argmax(f)
+    return GenStats(best_fitness=f[i], mean_fitness=f.mean(), median_fitness=jnp.median(f),
+                    diversity=diversity(pop.legs), evaluations=jnp.asarray(evaluations, jnp.int32),
+                    best_legs=pop.legs[i], best_weights=pop.weights[i])
+
+
+def generation(key: jax.Array, pop: Population, env_params: Any, cfg: GAConfig,
+               eval_fn: EvalFn) -> tuple[Population, GenStats]:
+    """One GA generation; returns (next population, its GenStats). Spends 2 * P evaluations.
+
+    1. Re-evaluate ``pop`` in ``env_params`` (the stored fitness is replaced: fitness is noisy).
+    2. P tournaments of ``tournament_size`` (``tournament``), winners shuffled into P/2 pairs.
+    3. Uniform crossover, then mutation of both children.
+    4. Evaluate all P children with one ``eval_fn`` call.
+    5. Survivor selection (``crowd``) into the population's own slots: for deterministic crowding
+       each child competes against its parent's CURRENT slot, replacement applied per pair in pair
+       order (see ``crowd``), so duplicate parents are well-defined and the size stays P.
+
+    Jit with ``jax.jit(generation, static_argnames=("cfg", "eval_fn"))`` or use ``make_generation``;
+    vmappable over a leading pair axis of ``(key, pop, env_params)``.
+    """
+    p = pop.fitness.shape[0]
+    if p != cfg.pop_size:
+        raise ValueError(f"population has {p} individuals but cfg.pop_size = {cfg.pop_size}")
+    k_eval, k_tour, k_shuf, k_cross, k_mut, k_child, k_crowd = jax.random.split(key, 7)
+
+    pop = evaluate(k_eval, pop, env_params, eval_fn)
+    winners = jax.random.permutation(k_shuf, tournament(k_tour, pop.fitness, p, cfg.tournament_size))
+    idx_a, idx_b = winners[: p // 2], winners[p // 2:]
+    parents_a, parents_b = _take(pop, idx_a), _take(pop, idx_b)
+
+    c1, c2 = crossover(k_cross, parents_a, parents_b)
+    children = _interleave(c1, c2)
+    w, l = mutate(k_mut, children.weights, children.legs, cfg)
+    children = evaluate(k_child, Population(weights=w, legs=l, fitness=children.fitness),
+                        env_params, eval_fn)
+    c1, c2 = _take(children, slice(0, None, 2)), _take(children, slice(1, None, 2))
+
+    new_pop = crowd(parents_a, parents_b, c1, c2, cfg, k_crowd, pop=pop, idx_a=idx_a, idx_b=idx_b)
+    return new_pop, stats(new_pop, 2 * p)
+
+
+def make_generation(cfg: GAConfig, eval_fn: EvalFn) -> Callable[[jax.Array, Population, Any],
+                                                                 tuple[Population, GenStats]]:
+    """A jitted ``(key, pop, env_params) -> (pop, stats)`` for this config and eval_fn."""
+    return jax.jit(functools.partial(generation, cfg=cfg, eval_fn=eval_fn))

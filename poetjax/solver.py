@@ -1,0 +1,74 @@
+"""Small dense linear algebra for the physics step, written as plain array arithmetic.
+
+Under vmap on CPU, LAPACK calls (``jax.scipy.linalg.solve``) dominate a substep for our 7x7
+mass matrix; an unrolled Cholesky gives the same inverse as elementwise ops (physics-notes).
+``pgs`` is a fixed-sweep projected Gauss-Seidel for the box-constrained LCP of the constraint
+forces: uniform cost under vmap, warm-startable, converges in a few sweeps on ~24 rows.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def spd_inverse(m: jax.Array) -> jax.Array:
+    """Inverse of a small symmetric positive-definite matrix (n, n) via an unrolled Cholesky."""
+    n = m.shape[-1]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        s = m[j, j]
+        for k in range(j):
+            s = s - L[j][k] * L[j][k]
+        d = jnp.sqrt(jnp.maximum(s, 1e-12))
+        L[j][j] = d
+        for i in range(j + 1, n):
+            s = m[i, j]
+            for k in range(j):
+                s = s - L[i][k] * L[j][k]
+            L[i][j] = s / d
+    # inverse of lower-triangular L by forward substitution: Linv[i][j] for j <= i
+    Li = [[None] * n for _ in range(n)]
+    for i in range(n):
+        Li[i][i] = 1.0 / L[i][i]
+        for j in range(i):
+            s = 0.0
+            for k in range(j, i):
+                s = s + L[i][k] * Li[k][j]
+            Li[i][j] = -s / L[i][i]
+    # M^-1 = L^-T L^-1
+    rows = []
+    for i in range(n):
+        row = []
+        for j in range(n):
+            s = 0.0
+            for k in range(max(i, j), n):
+                s = s + Li[k][i] * Li[k][j]
+            row.append(s)
+        rows.append(jnp.stack(row))
+    return jnp.stack(rows)
+
+
+def pgs(a: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array, x0: jax.Array,
+        active: jax.Array, sweeps: int, order=None) -> jax.Array:
+    """Projected Gauss-Seidel for: find lo <= x <= hi with w = a x + b complementary to the bounds.
+
+    a (R, R) symmetric PSD with positive diagonal on active rows, b/lo/hi/x0/active (R,).
+    Inactive rows are held at 0. ``sweeps`` full passes over the rows (static), visiting rows in
+    ``order`` (a static sequence; default 0..R-1): rows visited last are satisfied best.
+    """
+    r = b.shape[0]
+    order = range(r) if order is None else [int(i) for i in order]
+    diag = jnp.diagonal(a)
+    inv_diag = jnp.where(active, 1.0 / jnp.maximum(diag, 1e-12), 0.0)
+    x = jnp.where(active, jnp.clip(x0, lo, hi), 0.0)
+
+    def sweep(x, _):
+        for i in order:
+            w = a[i] @ x + b[i]
+            xi = jnp.clip(x[i] - w * inv_diag[i], lo[i], hi[i])
+            x = x.at[i].set(jnp.where(active[i], xi, 0.0))
+        return x, None
+
+    x, _ = jax.lax.scan(sweep, x, None, length=sweeps)
+    return x

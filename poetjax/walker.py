@@ -1,0 +1,339 @@
+"""The planar bipedal walker as a Brax generalized-backend ``System`` whose legs are data.
+
+One MJCF template is parsed once (``template()``); ``with_morphology(sys, legs)`` is a pure,
+vmappable function that replaces only the fields the leg sizes change. ``substep`` advances one
+5 ms physics step: brax.generalized kinematics, bias forces, mass matrix and semi-implicit Euler
+integration, with our own terrain contacts, joint limits and Box2D-like motors solved together by
+projected Gauss-Seidel (see docs/design.md for why each piece deviates from stock brax).
+
+Frames: world x forward, z up; the walker moves in the x-z plane. 2D terrain points are (x, z).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax import base as brax_base
+from brax import kinematics
+from brax import math as bmath
+from brax.generalized import base as gbase
+from brax.generalized import dynamics, integrator, mass
+from brax.generalized.constraint import _imp_aref, point_jacobian
+from brax.io import mjcf
+
+from poetjax import contacts, solver
+from poetjax.morphology import DEFAULT_LEGS, SCALE
+
+# ---- constants of the original walker (REFERENCE §1), SI units unless stated -----------------
+FPS = 50
+DT = 0.005  # physics time step
+SUBSTEPS = 4  # physics steps per env step: 4 x 5 ms = 20 ms
+SOLVER_SWEEPS = 8  # projected Gauss-Seidel sweeps per substep
+GRAVITY = 10.0
+HULL_POLY_PX = np.array([(-30, 9), (6, 9), (34, 1), (34, -8), (-30, -8)], np.float64)[::-1]
+HULL_POLY = (HULL_POLY_PX / SCALE).astype(np.float32)  # CCW in (x, z), metres
+HULL_DENSITY = 5.0
+LEG_DENSITY = 1.0
+HIP_ANCHOR_Z = -8.0 / SCALE
+HIP_LIMIT = (-0.8, 1.1)
+KNEE_LIMIT = (-1.6, -0.1)
+SPEED_HIP, SPEED_KNEE = 4.0, 6.0
+MOTOR_TORQUE = 80.0
+FRICTION = float(np.sqrt(2.5 * 0.2))  # Box2D mixes frictions by geometric mean: terrain 2.5, legs 0.2
+SOLREF = (2 * DT, 1.0)  # time constant >= 2 dt is the stable minimum of soft constraints
+SOLIMP = (0.99, 0.99, 0.001, 0.5, 2.0)  # near-hard contacts: light legs carry a 5.4 kg hull
+SPECULATIVE_MARGIN = 0.25  # m
+
+NQ = 7  # rootx, rootz, rooty, hip_l, knee_l, hip_r, knee_r
+HINGE_DOFS = np.array([3, 4, 5, 6])
+LIMIT_LO = np.array([HIP_LIMIT[0], KNEE_LIMIT[0], HIP_LIMIT[0], KNEE_LIMIT[0]], np.float32)
+LIMIT_HI = np.array([HIP_LIMIT[1], KNEE_LIMIT[1], HIP_LIMIT[1], KNEE_LIMIT[1]], np.float32)
+MOTOR_SPEED = np.array([SPEED_HIP, SPEED_KNEE, SPEED_HIP, SPEED_KNEE], np.float32)
+# contact spheres: two per leg segment (top, bottom); links 1..4 = thigh_l, shin_l, thigh_r, shin_r
+SPHERE_LINK = np.array([1, 1, 2, 2, 3, 3, 4, 4])
+NUM_SPHERES = 8
+NUM_ROWS = 2 * NUM_SPHERES + 4 + 4  # contact pyramid edges, joint limits, motors
+# Gauss-Seidel visiting order: motors, then limits, then contacts (the last visited hold best)
+ROW_ORDER = tuple(range(2 * NUM_SPHERES + 4, NUM_ROWS)) + tuple(range(2 * NUM_SPHERES, 2 * NUM_SPHERES + 4)) + tuple(range(2 * NUM_SPHERES))
+
+
+def _polygon_mass(poly: np.ndarray, density: float):
+    """Mass, centroid (2,) and moment of inertia about the centroid of a 2D polygon lamina."""
+    x, y = poly[:, 0], poly[:, 1]
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    cr = x * yn - xn * y
+    area = cr.sum() / 2
+    cx = ((x + xn) * cr).sum() / (6 * area)
+    cy = ((y + yn) * cr).sum() / (6 * area)
+    i_origin = density * (cr * (x * x + x * xn + xn * xn + y * y + y * yn + yn * yn)).sum() / 12
+    m = density * abs(area)
+    return m, np.array([cx, cy]), abs(i_origin) - m * (cx * cx + cy * cy)
+
+
+HULL_MASS, HULL_COM, HULL_INERTIA = _polygon_mass(HULL_POLY.astype(np.float64), HULL_DENSITY)
+
+
+def _segment(w_px, h_px):
+    w, h = w_px / SCALE, h_px / SCALE
+    m = LEG_DENSITY * w * h
+    return m, m * (w * w + h * h) / 12.0, w, h
+
+
+def _xml() -> str:
+    """MJCF of the default walker: a planar root (slide x, slide z, hinge y) and four hinges."""
+    legs = DEFAULT_LEGS
+    parts = []
+    for side, off in (("l", 0), ("r", 4)):
+        mu, iu, wu, hu = _segment(legs[off], legs[off + 1])
+        ml, il, wl, hl = _segment(legs[off + 2], legs[off + 3])
+        parts.append(f"""
+      <body name="thigh_{side}" pos="0 0 {HIP_ANCHOR_Z}">
+        <joint name="hip_{side}" type="hinge" axis="0 -1 0" range="{HIP_LIMIT[0]} {HIP_LIMIT[1]}"/>
+        <inertial pos="0 0 {-hu / 2}" mass="{mu}" diaginertia="{iu} {iu} {iu}"/>
+        <geom name="thigh_{side}" type="capsule" size="{wu / 2} {max(hu / 2 - wu / 2, 1e-3)}"
+              pos="0 0 {-hu / 2}" contype="0" conaffinity="0"/>
+        <body name="shin_{side}" pos="0 0 {-hu}">
+          <joint name="knee_{side}" type="hinge" axis="0 -1 0" range="{KNEE_LIMIT[0]} {KNEE_LIMIT[1]}"/>
+          <inertial pos="0 0 {-hl / 2}" mass="{ml}" diaginertia="{il} {il} {il}"/>
+          <geom name="shin_{side}" type="capsule" size="{wl / 2} {max(hl / 2 - wl / 2, 1e-3)}"
+                pos="0 0 {-hl / 2}" contype="0" conaffinity="0"/>
+        </body>
+      </body>""")
+    hx = (HULL_POLY[:, 0].max() - HULL_POLY[:, 0].min()) / 2
+    hz = (HULL_POLY[:, 1].max() - HULL_POLY[:, 1].min()) / 2
+    return f"""
+<mujoco model="poetjax_walker">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{DT}" gravity="0 0 {-GRAVITY}"/>
+  <default><joint armature="0" damping="0" limited="true"/></default>
+  <worldbody>
+    <body name="hull" pos="0 0 0">
+      <joint name="rootx" type="slide" axis="1 0 0" limited="false"/>
+      <joint name="rootz" type="slide" axis="0 0 1" limited="false"/>
+      <joint name="rooty" type="hinge" axis="0 -1 0" limited="false"/>
+      <inertial pos="{HULL_COM[0]} 0 {HULL_COM[1]}" mass="{HULL_MASS}"
+                diaginertia="{HULL_INERTIA} {HULL_INERTIA} {HULL_INERTIA}"/>
+      <geom name="hull" type="box" size="{hx} 0.1 {hz}" pos="{HULL_COM[0]} 0 {HULL_COM[1]}"
+            contype="0" conaffinity="0"/>{''.join(parts)}
+    </body>
+  </worldbody>
+  <actuator>
+    <motor joint="hip_l"/><motor joint="knee_l"/><motor joint="hip_r"/><motor joint="knee_r"/>
+  </actuator>
+</mujoco>"""
+
+
+@functools.lru_cache(maxsize=1)
+def template() -> brax_base.System:
+    """The default walker System (parsed once). ``matrix_inv_iterations=1`` makes brax's integrator
+    use the inverse mass matrix we supply instead of a LAPACK solve."""
+    with jax.ensure_compile_time_eval():  # safe to call first from inside a trace
+        sys = mjcf.loads(_xml())
+        sys = jax.tree.map(np.asarray, sys)  # host constants, never tracers
+    return sys.replace(matrix_inv_iterations=1, solver_iterations=SOLVER_SWEEPS)
+
+
+def _morph_fields(legs: jax.Array) -> dict:
+    """The System fields that depend on legs (8,) pixels, keyed by tree_replace paths."""
+    legs = jnp.asarray(legs, jnp.float32)
+    w = legs[0::2] / SCALE  # (4,) segment widths, metres: thigh_l, shin_l, thigh_r, shin_r
+    h = legs[1::2] / SCALE
+    m = LEG_DENSITY * w * h
+    inr = m * (w * w + h * h) / 12.0
+    z3 = jnp.zeros(4)
+    com = jnp.stack([z3, z3, -h / 2], -1)  # (4, 3) segment centre in its link frame
+    hip = jnp.array([0.0, 0.0, HIP_ANCHOR_Z])
+    # link frames: hull at origin; thighs at the hip anchor; shins at the bottom of their thigh
+    link_pos = jnp.stack([jnp.zeros(3), hip, jnp.array([0.0, 0.0, -1.0]) * h[0], hip,
+                          jnp.array([0.0, 0.0, -1.0]) * h[2]])
+    sys = template()
+    masses = jnp.concatenate([jnp.array([HULL_MASS], jnp.float32), m])
+    inertia = jnp.concatenate([sys.link.inertia.i[:1], inr[:, None, None] * jnp.eye(3)[None]])
+    ipos = jnp.concatenate([sys.link.inertia.transform.pos[:1], com])
+    half = jnp.maximum(h / 2 - w / 2, 1e-3)
+    geom_size = jnp.stack([w / 2, half, jnp.zeros(4)], -1)
+    g = jnp.asarray(sys.geom_size)
+    return {
+        "link.transform.pos": link_pos,
+        "link.inertia.mass": masses,
+        "link.inertia.i": inertia,
+        "link.inertia.transform.pos": ipos,
+        "body_pos": jnp.concatenate([jnp.zeros((1, 3)), link_pos]),
+        "body_mass": jnp.concatenate([jnp.zeros(1), masses]),
+        "body_ipos": jnp.concatenate([jnp.zeros((1, 3)), ipos]),
+        "body_inertia": jnp.concatenate([jnp.zeros((1, 3)), jnp.diagonal(inertia, 0, 1, 2)]),
+        "geom_size": jnp.concatenate([g[:1], geom_size]),
+        "geom_pos": jnp.concatenate([jnp.asarray(sys.geom_pos)[:1], com]),
+        "geom_rbound": jnp.concatenate([jnp.asarray(sys.geom_rbound)[:1], half + w / 2]),
+    }
+
+
+def _invweights(sys: brax_base.System):
+    """MuJoCo's invweight0 quantities at q = 0 (mj_setConst): dof = diag(M^-1); link = mean
+    translational diagonal of J M^-1 J^T at the link's centre of mass."""
+    q = jnp.zeros(NQ)
+    x, xd = kinematics.forward(sys, q, q)
+    st = dynamics.transform_com(sys, gbase.State.init(q, q, x, xd))
+    minv = solver.spd_inverse(mass.matrix(sys, st))
+    xi = x.vmap().do(sys.link.inertia.transform)
+    jac = jax.vmap(point_jacobian, in_axes=(None, None, None, 0, 0))(
+        sys, st.root_com, st.cdof, xi.pos, jnp.arange(sys.num_links()))
+    lin = jnp.einsum("lia,ij,lja->l", jac.vel, minv, jac.vel) / 3.0
+    return jnp.diagonal(minv), lin
+
+
+def with_morphology(sys: brax_base.System, legs: jax.Array) -> brax_base.System:
+    """A copy of the template ``sys`` with the body defined by legs (8,) pixels.
+
+    Replaces segment geometry, knee offsets, masses, inertias and the derived invweights; no MJCF
+    parse, so it jits and vmaps (``jax.vmap(with_morphology, (None, 0))`` batches bodies).
+    """
+    new = sys.tree_replace(_morph_fields(legs))
+    dof_iw, link_iw = _invweights(new)
+    return new.tree_replace({"dof.invweight": dof_iw, "link.invweight": link_iw})
+
+
+def body_system(legs: jax.Array) -> brax_base.System:
+    """The System for one body (legs (8,)) used inside the physics step: fields are replaced on
+    the template constant, so under vmap only these small arrays are batched."""
+    return template().tree_replace(_morph_fields(legs))
+
+
+def sphere_geometry(legs: jax.Array):
+    """Contact spheres of the legs: local positions (8, 3) in their link frames and radii (8,)."""
+    w = legs[0::2] / SCALE
+    h = legs[1::2] / SCALE
+    r = w / 2
+    top = jnp.minimum(r, h / 2)
+    bot = jnp.maximum(h - r, h / 2)
+    z = jnp.stack([top, bot], -1).reshape(-1)  # (8,) depth along -z
+    local = jnp.stack([jnp.zeros(8), jnp.zeros(8), -z], -1)
+    return local, jnp.repeat(r, 2)
+
+
+@flax.struct.dataclass
+class Physics:
+    """Physics state of one walker: q, qd (7,) and the previous constraint forces (NUM_ROWS,)."""
+
+    q: jax.Array
+    qd: jax.Array
+    lam: jax.Array
+
+
+def initial_q(legs: jax.Array, ground_z: jax.Array, x0: float, clearance: float = 0.01):
+    """Generalised position (7,) with legs straight down and the lowest foot ``clearance`` above
+    ``ground_z``: hull origin at x0, all joint angles 0."""
+    local, r = sphere_geometry(legs)
+    h = legs[1::2] / SCALE
+    depth_l = -HIP_ANCHOR_Z + h[0] + h[1]
+    depth_r = -HIP_ANCHOR_Z + h[2] + h[3]
+    z0 = ground_z + jnp.maximum(depth_l, depth_r) + clearance
+    return jnp.array([x0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).at[1].set(z0)
+
+
+def _to3(v2):
+    return jnp.array([v2[0], 0.0, v2[1]])
+
+
+def _kin(sys, q, qd):
+    x, xd = kinematics.forward(sys, q, qd)
+    st = dynamics.transform_com(sys, gbase.State.init(q, qd, x, xd))
+    return x, st
+
+
+def sphere_centres(x: brax_base.Transform, local: jax.Array) -> jax.Array:
+    """World (x, z) centres (8, 2) of the contact spheres given link transforms."""
+    pos = x.pos[SPHERE_LINK] + jax.vmap(bmath.rotate)(local, x.rot[SPHERE_LINK])
+    return pos[:, jnp.array([0, 2])]
+
+
+def hull_polygon(q: jax.Array) -> jax.Array:
+    """World (x, z) vertices (5, 2) of the hull for generalised position q (7,)."""
+    c, s = jnp.cos(q[2]), jnp.sin(q[2])
+    rot = jnp.array([[c, -s], [s, c]])
+    return q[:2] + jnp.asarray(HULL_POLY) @ rot.T
+
+
+def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
+            push: jax.Array):
+    """One 5 ms physics step. target/cap (4,): motor speed targets and torque caps; push (): hull
+    x force. Returns the new Physics and the signed sphere distances (8,) before the step."""
+    q, qd = phys.q, phys.qd
+    x, st = _kin(sys, q, qd)
+    mm = mass.matrix(sys, st)
+    minv = solver.spd_inverse(mm)
+    st = st.replace(mass_mx=mm, mass_mx_inv=minv)
+    tau = jnp.zeros(NQ).at[0].set(push)
+    qf = dynamics.forward(sys, st, tau)
+
+    # --- terrain contacts: two pyramid edges (n +- mu t) per touching sphere; a sphere within
+    # SPECULATIVE_MARGIN above the ground gets one frictionless speculative row that forbids
+    # closing the gap by more than dist in this step (stops fast impacts at the surface).
+    local, radius = sphere_geometry(legs)
+    centres = sphere_centres(x, local)
+    dist, normal, point = jax.vmap(contacts.sphere_contact, in_axes=(None, None, 0, 0))(
+        tx, ty, centres, radius)
+    jac = jax.vmap(point_jacobian, in_axes=(None, None, None, 0, 0))(
+        sys, st.root_com, st.cdof, jax.vmap(_to3)(point), jnp.asarray(SPHERE_LINK))
+    n3 = jax.vmap(_to3)(normal)
+    t3 = jax.vmap(_to3)(jnp.stack([normal[:, 1], -normal[:, 0]], -1))
+    row_n = jnp.einsum("sia,sa->si", jac.vel, n3)
+    row_t = jnp.einsum("sia,sa->si", jac.vel, t3)
+    touching = dist < 0.0
+    spec = (~touching) & (dist < SPECULATIVE_MARGIN)
+    row0 = jnp.where(spec[:, None], row_n, row_n + FRICTION * row_t)
+    row1 = row_n - FRICTION * row_t
+    rows_c = jnp.stack([row0, row1], 1).reshape(-1, NQ)
+    pos_c = jnp.repeat(dist, 2)
+    act_c = jnp.stack([touching | spec, touching], 1).reshape(-1)
+    spec_r = jnp.stack([spec, jnp.zeros_like(spec)], 1).reshape(-1)
+    aref_spec = (-jnp.maximum(pos_c, 0.0) / DT - rows_c @ qd) / DT
+
+    # --- joint limits on the four hinges ---------------------------------------------------
+    qh = q[HINGE_DOFS]
+    pmin, pmax = qh - LIMIT_LO, LIMIT_HI - qh
+    pos_l = jnp.minimum(pmin, pmax)
+    side = jnp.where(pmin < pmax, 1.0, -1.0)
+    rows_l = jnp.eye(NQ)[HINGE_DOFS] * side[:, None]
+    act_l = pos_l < 0.0
+
+    # --- soft-constraint reference accelerations (MuJoCo solref/solimp) --------------------
+    rows_s = jnp.concatenate([rows_c, rows_l])
+    pos_s = jnp.concatenate([pos_c, pos_l])
+    params = jnp.array(SOLREF + SOLIMP)
+    imp, aref_s = jax.vmap(_imp_aref, in_axes=(None, 0, 0))(params, pos_s, rows_s @ qd)
+    hard = jnp.concatenate([spec_r, jnp.zeros(4, bool)])
+    aref_s = jnp.where(hard, jnp.concatenate([aref_spec, jnp.zeros(4)]), aref_s)
+
+    # --- motors: velocity servo with a torque cap (Box2D's motor), solved with the rest -----
+    rows_m = jnp.eye(NQ)[HINGE_DOFS]
+    aref_m = (target - qd[HINGE_DOFS]) / DT
+
+    rows = jnp.concatenate([rows_s, rows_m])  # (NUM_ROWS, 7)
+    a = rows @ minv @ rows.T
+    reg = jnp.where(hard, 0.0, (1.0 - imp) / imp * jnp.diagonal(a)[: rows_s.shape[0]])
+    reg = jnp.concatenate([reg, jnp.zeros(4)])
+    a = a + jnp.diag(reg)
+    b = rows @ (minv @ qf) - jnp.concatenate([aref_s, aref_m])
+    active = jnp.concatenate([act_c, act_l, jnp.ones(4, bool)])
+    inf = jnp.full(rows_s.shape[0], jnp.inf)
+    lo = jnp.concatenate([jnp.zeros(rows_s.shape[0]), -cap])
+    hi = jnp.concatenate([inf, cap])
+    lam = solver.pgs(a, b, lo, hi, phys.lam, active, SOLVER_SWEEPS, ROW_ORDER)
+
+    st = st.replace(qf_smooth=qf, qf_constraint=rows.T @ lam)
+    st = integrator.integrate(sys, st)
+    return Physics(q=st.q, qd=st.qd, lam=lam), dist
+
+
+def sphere_distances(sys, legs, tx, ty, q):
+    """Signed ground distances (8,) of the leg contact spheres at position q (7,)."""
+    x, _ = kinematics.forward(sys, q, jnp.zeros(NQ))
+    local, radius = sphere_geometry(legs)
+    dist, _, _ = jax.vmap(contacts.sphere_contact, in_axes=(None, None, 0, 0))(
+        tx, ty, sphere_centres(x, local), radius)
+    return dist

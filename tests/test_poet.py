@@ -1,0 +1,287 @@
+"""POET: accounting, transfer, creation (criteria, duplicates, admission, removal), ANNECS.
+
+Fake evaluation functions only (no physics): ``counting_eval`` (the runner's trainable fake, plus a
+host callback that counts the rows of every real eval_fn call) and ``det_eval`` (noise-free:
+100 * weights[:, 0], minus 1000 in pit environments).
+"""
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments.runner import fake_eval_fn
+from poetjax import ga, poet, terrain
+
+GCFG = ga.GAConfig(pop_size=8)
+CFG = poet.POETConfig(max_pairs=3, transfer_every=2, create_every=4, num_children=4,
+                      max_admitted=2, repro_threshold=0.0, mc_low=-500.0, mc_high=1000.0,
+                      archive_capacity=32, budget=100_000, ga=GCFG)
+P = GCFG.pop_size
+
+COUNT = {"rows": 0}
+
+
+def _count(rows, real):
+    if bool(real):
+        COUNT["rows"] += rows
+
+
+def counting_eval(key, weights, legs, env):
+    """The runner's fake fitness; counts rows of calls on real (non-padding) pairs.
+
+    Padding slots hold an environment with every presence flag False and all-zero weights
+    (``poet.pad_env`` / ``pad_population``); every real POET environment has roughness present.
+    """
+    real = env.has_roughness & jnp.any(weights != 0)
+    jax.debug.callback(functools.partial(_count, weights.shape[0]), real)
+    return fake_eval_fn(key, weights, legs, env)
+
+
+def det_eval(key, weights, legs, env):
+    return 100.0 * weights[:, 0] - 1000.0 * env.has_pit.astype(jnp.float32)
+
+
+def _counted(fn):
+    jax.effects_barrier()
+    before = COUNT["rows"]
+    out = jax.block_until_ready(fn())
+    jax.effects_barrier()
+    return out, COUNT["rows"] - before
+
+
+def _pop(w0, fitness=None):
+    """A population whose individual i has weights[:, 0] = w0[i] (other weights 0.01)."""
+    w = jnp.full((P, 2720), 0.01, jnp.float32).at[:, 0].set(jnp.asarray(w0, jnp.float32))
+    legs = jnp.tile(jnp.linspace(5.0, 50.0, 8, dtype=jnp.float32), (P, 1))
+    f = jnp.zeros((P,), jnp.float32) if fitness is None else jnp.asarray(fitness, jnp.float32)
+    return ga.Population(weights=w, legs=legs, fitness=f)
+
+
+def _crafted(cfg, envs, pops, scores=None):
+    """A state whose first len(envs) slots are active pairs with ids 0.. in the archive."""
+    st = poet.init(jax.random.PRNGKey(0), cfg)
+    for i, (e, p) in enumerate(zip(envs, pops)):
+        st = st.replace(
+            env=poet._put(st.env, i, e), pop=poet._put(st.pop, i, p),
+            active=st.active.at[i].set(True), env_id=st.env_id.at[i].set(i),
+            parent_id=st.parent_id.at[i].set(-1 if i == 0 else 0),
+            archive=st.archive.at[i].set(terrain.feature_vector(e)),
+            archive_mask=st.archive_mask.at[i].set(True),
+            archive_env=poet._put(st.archive_env, i, e),
+            lineage_admitted=st.lineage_admitted.at[i].set(0),
+            lineage_parent=st.lineage_parent.at[i].set(-1 if i == 0 else 0))
+    st = st.replace(archive_count=jnp.int32(len(envs)))
+    if scores is not None:
+        st = st.replace(score=st.score.at[: len(scores)].set(jnp.asarray(scores, jnp.float32)))
+    return st
+
+
+ENVS = [terrain.flat(), terrain.make(roughness=1.0), terrain.make(roughness=0.0, pit_gap=(0.1, 0.8))]
+
+
+# --------------------------------------------------------------------------------------------------
+
+
+def test_config_validation_names_field():
+    with pytest.raises(ValueError, match=r"POETConfig\.mc_high"):
+        poet.POETConfig(mc_low=300.0, mc_high=50.0, ga=GCFG)
+    with pytest.raises(ValueError, match=r"POETConfig\.max_admitted = 5"):
+        poet.POETConfig(max_pairs=3, max_admitted=5, ga=GCFG)
+    with pytest.raises(ValueError, match=r"POETConfig\.score_top_k = 9 .*\[1, ga.pop_size = 8\]"):
+        poet.POETConfig(score_top_k=9, ga=GCFG)
+    with pytest.raises(ValueError, match=r"POETConfig\.archive_capacity"):
+        poet.POETConfig(archive_capacity=2, ga=GCFG)
+    hash(CFG)  # a static jit argument
+
+
+def test_init():
+    st = poet.init(jax.random.PRNGKey(0), CFG)
+    assert st.active.tolist() == [True, False, False]
+    assert int(st.archive_count) == 1 and bool(st.archive_mask[0])
+    np.testing.assert_array_equal(st.archive[0], terrain.feature_vector(terrain.flat()))
+    assert int(poet.evaluations(st)) == 0 and int(st.generation) == 0
+    assert st.env_id.tolist() == [0, -1, -1]
+
+
+def test_run_counters_add_up_to_eval_calls_and_order():
+    st = poet.init(jax.random.PRNGKey(1), CFG)
+    seen_t, seen_c, prev_total = [], [], 0
+    for _ in range(9):
+        g = int(st.generation)
+        (st, m), rows = _counted(lambda: poet.step(st, CFG, counting_eval))
+        assert int(m["evaluations"]) == int(poet.evaluations(st))
+        assert rows == int(m["evaluations"]) - prev_total
+        prev_total = int(m["evaluations"])
+        if bool(m["did_transfer"]):
+            seen_t.append(g)
+        if bool(m["did_create"]):
+            seen_c.append(g)
+        assert int(st.active.sum()) <= CFG.max_pairs
+    assert seen_t == [2, 4, 6, 8] and seen_c == [4, 8]
+    assert int(st.active.sum()) >= 2, "a creation should have admitted children"
+    assert int(st.generation) == 9
+    total = int(st.evals_train + st.evals_transfer + st.evals_mc)
+    assert total == int(poet.evaluations(st))
+
+    # per kind, with several active pairs: each counter grows by exactly what eval_fn saw
+    n = int(st.active.sum())
+    (s2, _), rows = _counted(lambda: poet.transfer(st, CFG, counting_eval))
+    assert rows == int(s2.evals_transfer - st.evals_transfer) == n * n * P
+    (s3, info), rows = _counted(lambda: poet.create_environments(s2, CFG, counting_eval))
+    assert rows == int(s3.evals_mc - s2.evals_mc) == int(info["children_valid"]) * n * P
+    n3 = int(s3.active.sum())
+    (s4, _), rows = _counted(lambda: poet.train_step(s3, CFG, counting_eval))
+    assert rows == int(s4.evals_train - s3.evals_train) == n3 * 2 * P
+    # inactive slots are unchanged by training
+    for i in np.flatnonzero(~np.asarray(s3.active)):
+        np.testing.assert_array_equal(s4.pop.weights[i], s3.pop.weights[i])
+
+
+def test_step_is_traceable():
+    st = poet.init(jax.random.PRNGKey(1), CFG)
+    out = jax.eval_shape(lambda s: poet.step(s, CFG, fake_eval_fn), st)
+    assert out[0].generation.shape == ()
+
+
+def test_transfer_copies_whole_only_if_strictly_better():
+    pops = [_pop([1.0] + [0.5] * 7), _pop([2.0] + [0.1] * 7, fitness=np.arange(8)),
+            _pop([1.0] * 8)]
+    st = _crafted(CFG, ENVS, pops)
+    new, info = poet.transfer(st, CFG, det_eval)
+    # scores: pop0 100, pop1 200, pop2 100 in envs 0, 1; pit env: each -1000 lower
+    assert new.score.tolist() == [200.0, 200.0, -800.0]
+    assert info["transfer_src"].tolist() == [1, -1, 1]
+    for slot in (0, 2):
+        for a, b in zip(jax.tree.leaves(poet._take(new.pop, slot)), jax.tree.leaves(pops[1])):
+            np.testing.assert_array_equal(a, b)
+    for a, b in zip(jax.tree.leaves(poet._take(new.pop, 1)), jax.tree.leaves(pops[1])):
+        np.testing.assert_array_equal(a, b)
+    # ties never replace the incumbent
+    tie = _crafted(CFG, ENVS, [_pop([1.0] * 8), _pop([1.0] * 8, fitness=np.ones(8)),
+                               _pop([1.0] * 8)])
+    new, info = poet.transfer(tie, CFG, det_eval)
+    assert int(info["transfers"]) == 0
+    for a, b in zip(jax.tree.leaves(new.pop), jax.tree.leaves(tie.pop)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_score_top_k_evaluates_only_the_best_stored():
+    cfg = dataclasses.replace(CFG, score_top_k=3)
+    # stored fitness ranks individuals 5, 6, 7 first; the best w0 (index 0) is not among them
+    pop = _pop([9.0, 1, 1, 1, 1, 2.0, 3.0, 1.5], fitness=np.arange(8))
+    (s, n), rows = _counted(lambda: poet.score(jax.random.PRNGKey(0), pop, terrain.flat(), cfg,
+                                               counting_eval))
+    assert rows == 3 and int(n) == 3
+    s_det, _ = poet.score(jax.random.PRNGKey(0), pop, terrain.flat(), cfg, det_eval)
+    assert float(s_det) == 300.0
+    s_all, n_all = poet.score(jax.random.PRNGKey(0), pop, terrain.flat(), CFG, det_eval)
+    assert float(s_all) == 900.0 and int(n_all) == P
+
+
+def test_annecs_counts_admitted_envs_solved_later_once():
+    st = _crafted(CFG, ENVS, [_pop([3.0] * 8)] * 3)
+    new, _ = poet.transfer(st.replace(generation=jnp.int32(5)), CFG, det_eval)
+    # env 1 solved (300 >= 0); env 2 (pits, -700) not; the root never counts
+    assert int(new.annecs) == 1
+    assert new.lineage_solved.tolist()[:3] == [-1, 5, -1]
+    again, _ = poet.transfer(new.replace(generation=jnp.int32(7)), CFG, det_eval)
+    assert int(again.annecs) == 1 and int(again.lineage_solved[1]) == 5
+
+
+def _fake_children(cfg, feats_list, n_eligible=1):
+    envs = terrain.stack([terrain.make(roughness=float(f)) for f in feats_list])
+    return poet._Children(env=envs, features=terrain.feature_vector(envs),
+                          parent_slot=jnp.zeros((len(feats_list),), jnp.int32),
+                          valid=jnp.ones((len(feats_list),), bool),
+                          n_eligible=jnp.int32(n_eligible))
+
+
+def _fake_cross(scores, pops):
+    n = len(scores)
+    return poet.CrossResult(
+        scores=jnp.zeros((n, CFG.max_pairs), jnp.float32),
+        best_score=jnp.asarray(scores, jnp.float32), best_src=jnp.zeros((n,), jnp.int32),
+        best_proposal=jnp.zeros((n,), bool), best_pop=jax.tree.map(lambda *x: jnp.stack(x), *pops),
+        incumbent_score=jnp.full((n,), -jnp.inf, jnp.float32), evaluations=jnp.int32(0))
+
+
+def test_difficulty_criterion_is_strict():
+    cfg = dataclasses.replace(CFG, mc_low=50.0, mc_high=300.0)
+    st = _crafted(cfg, ENVS[:1], [_pop([1.0] * 8)])
+    above = np.nextafter(np.float32(50.0), np.float32(np.inf))
+    below = np.nextafter(np.float32(300.0), np.float32(-np.inf))
+    children = _fake_children(cfg, [2.0, 4.0, 6.0, 8.0])
+    cross = _fake_cross([50.0, above, 300.0, below], [_pop([float(i)] * 8) for i in range(4)])
+    new, info = poet._admit(st, children, cross, cfg)
+    assert info["child_passed"].tolist() == [False, True, False, True]
+    assert int(info["admitted"]) == 2 and int(info["removed"]) == 0
+    assert sorted(new.env_id.tolist()) == [0, 1, 2]
+    assert set(new.lineage_score[1:3].tolist()) == {float(above), float(below)}
+
+
+def test_admission_most_novel_limit_and_oldest_removed():
+    st = _crafted(CFG, ENVS, [_pop([1.0] * 8)] * 3).replace(generation=jnp.int32(40))
+    # archive roughness values 0, 1, 0 (+ pits); children roughness: novelty grows with distance
+    children = _fake_children(CFG, [1.5, 9.0, 6.0, 4.0])
+    pops = [_pop([float(10 + i)] * 8) for i in range(4)]
+    new, info = poet._admit(st, children, _fake_cross([100.0] * 4, pops), CFG)
+    assert int(info["admitted"]) == 2 and int(info["removed"]) == 2
+    # the two most novel (children 1 and 2) replace the oldest pairs (ids 0 then 1)
+    assert new.env_id.tolist() == [3, 4, 2]
+    assert info["removed_ids"].tolist() == [0, 1]
+    np.testing.assert_allclose(new.env.roughness[:2], [9.0, 6.0])
+    for slot, c in ((0, 1), (1, 2)):
+        for a, b in zip(jax.tree.leaves(poet._take(new.pop, slot)), jax.tree.leaves(pops[c])):
+            np.testing.assert_array_equal(a, b)
+    assert new.lineage_removed.tolist()[:5] == [40, 40, -1, -1, -1]
+    assert new.lineage_admitted.tolist()[3:5] == [40, 40]
+    assert new.lineage_parent.tolist()[3:5] == [0, 0]
+    assert int(new.archive_count) == 5 and int(new.active.sum()) == 3
+    np.testing.assert_allclose(new.archive[3:5, 0], [9.0, 6.0])
+    nov = np.asarray(info["child_novelty"])
+    assert nov[1] > nov[2] > nov[3] > nov[0]
+
+
+def test_no_admission_when_archive_full():
+    cfg = dataclasses.replace(CFG, archive_capacity=3)
+    st = _crafted(cfg, ENVS, [_pop([1.0] * 8)] * 3)
+    children = _fake_children(cfg, [5.0, 6.0, 7.0, 8.0])
+    new, info = poet._admit(st, children, _fake_cross([100.0] * 4, [_pop([1.0] * 8)] * 4), cfg)
+    assert int(info["admitted"]) == 0 and new.env_id.tolist() == [0, 1, 2]
+
+
+def test_reproduction_criterion_strict_and_duplicates_dropped():
+    st = _crafted(CFG, ENVS[:1], [_pop([1.0] * 8)], scores=[0.0])  # == repro_threshold
+    _, ch, _ = poet._make_children_jit(st, cfg=CFG)
+    assert not bool(ch.valid.any()) and int(ch.n_eligible) == 0
+    up = st.replace(score=st.score.at[0].set(np.finfo(np.float32).tiny))  # smallest normal > 0
+    _, ch, _ = poet._make_children_jit(up, cfg=CFG)
+    assert bool(ch.valid.any()) and int(ch.n_eligible) == 1
+    f = np.asarray(ch.features)
+    for i in np.flatnonzero(np.asarray(ch.valid)):
+        assert not any(np.all(np.abs(f[i] - f[j]) <= 1e-4) for j in range(i))
+    # an archive holding every child's features makes all of them duplicates
+    arch = up.archive.at[1:1 + len(f)].set(jnp.asarray(f))
+    dup = up.replace(archive=arch, archive_mask=up.archive_mask.at[1:1 + len(f)].set(True),
+                     archive_count=jnp.int32(1 + len(f)))
+    _, ch2, _ = poet._make_children_jit(dup, cfg=CFG)
+    np.testing.assert_array_equal(ch2.features, ch.features)  # same key, same children
+    assert not bool(ch2.valid.any())
+
+
+def test_no_eligible_parent_costs_nothing():
+    st = _crafted(CFG, ENVS[:1], [_pop([1.0] * 8)], scores=[-5.0])
+    (new, info), rows = _counted(lambda: poet.create_environments(st, CFG, counting_eval))
+    assert rows == 0 and int(new.evals_mc) == 0 and int(info["admitted"]) == 0
+
+
+def test_proposal_transfer_accounting():
+    cfg = poet.POETConfig(max_pairs=2, num_children=2, max_admitted=1, archive_capacity=8,
+                          proposal_transfer=True, proposal_generations=1, score_top_k=4, ga=GCFG)
+    st = _crafted(cfg, ENVS[:2], [ga.init(jax.random.PRNGKey(i), GCFG) for i in range(2)])
+    (new, _), rows = _counted(lambda: poet.transfer(st, cfg, counting_eval))
+    assert rows == int(new.evals_transfer) == 2 * 2 * (2 * P * 1 + 4 + 4)
