@@ -27,9 +27,10 @@ uninterrupted run. On resume only ``--generations``, ``--checkpoint-every`` and 
 change; any other flag given must match the saved config (else the run is refused, naming the
 differing fields).
 
-Hidden flag ``--fake-eval`` (for tests): replaces the physics with ``fake_eval_fn``, a cheap,
-deterministic, trainable stand-in, so runner / resume tests take seconds. It is recorded in
+Hidden flags (for tests): ``--fake-eval`` replaces the physics with ``fake_eval_fn``, a cheap,
+deterministic, trainable stand-in, so runner / resume tests take seconds; it is recorded in
 config.json (``run.fake_eval``), so a fake run can never be resumed as a real one.
+``--step-delay SECONDS`` sleeps after every generation (so a test can kill a run mid-way).
 
 The real evaluation function comes from ``poetjax.evaluate.make_eval_fn(rollouts, max_steps)``,
 imported lazily so that the runner (and its tests with ``--fake-eval``) does not need the physics.
@@ -38,7 +39,6 @@ imported lazily so that the runner (and its tests with ``--fake-eval``) does not
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import datetime
 import json
 import math
@@ -155,6 +155,7 @@ def _parser(method: str) -> argparse.ArgumentParser:
                    help="episode horizon in steps (default: paper 1000, quick 400, smoke 100)")
     p.add_argument("--fake-eval", action="store_const", const=True, default=None,
                    help=argparse.SUPPRESS)
+    p.add_argument("--step-delay", type=float, default=0.0, help=argparse.SUPPRESS)
     return p
 
 
@@ -370,6 +371,8 @@ def main(method: str, argv=None) -> Path:
                     ck.save(gen, state)
                     checkpoint.write_json_atomic(run_dir / "lineage.json", mod.lineage(state))
                     print(f"[{method}] checkpoint saved: generation {gen}", flush=True)
+                if args.step_delay > 0:
+                    time.sleep(args.step_delay)
     except KeyboardInterrupt:
         ck.save(int(state.generation), state)
         print(f"\n[{method}] interrupted: checkpoint saved at generation {int(state.generation)}; "

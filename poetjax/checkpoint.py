@@ -206,7 +206,10 @@ class Checkpointer:
         self.fingerprint = fingerprint
         opts = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
                                             enable_async_checkpointing=False)
-        self._mngr = ocp.CheckpointManager(self.directory, options=opts)
+        self._mngr = ocp.CheckpointManager(
+            self.directory, options=opts,
+            item_handlers={"state": ocp.StandardCheckpointHandler(),
+                           "meta": ocp.JsonCheckpointHandler()})
 
     def all_steps(self) -> list:
         return list(self._mngr.all_steps())
@@ -257,7 +260,10 @@ class Checkpointer:
             raise CheckpointError(f"{where} was written by a different run config (fingerprint "
                                   f"{str(meta.get('fingerprint'))[:12]} != {self.fingerprint[:12]})")
         try:
-            saved = _leaf_specs(self._mngr.item_metadata(step)["state"])
+            saved_meta = self._mngr.item_metadata(step)["state"]
+            if saved_meta is None:
+                raise ValueError("no array metadata for item 'state'")
+            saved = _leaf_specs(saved_meta)
         except Exception as e:  # noqa: BLE001
             raise CheckpointError(f"{where} is corrupted or incomplete (array metadata unreadable: "
                                   f"{type(e).__name__}: {e}); {hint}") from e

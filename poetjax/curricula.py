@@ -155,7 +155,7 @@ class Static:
 
     @staticmethod
     def progress(metrics: dict) -> str:
-        return f"best {float(metrics['best_fitness']):8.2f} | div {float(metrics['diversity']):6.2f}"
+        return f"diversity {float(metrics['diversity']):.2f}"
 
 
 # --------------------------------------------------------------------------------------------------
@@ -297,5 +297,5 @@ class RRI:
     @staticmethod
     def progress(metrics: dict) -> str:
         i = int(metrics["env_index"])
-        return (f"env {RRI_ENV_NAMES[i]:9s} | best {float(metrics['best_fitness']):8.2f} "
-                f"| hardenings {int(np.sum(metrics['hardenings']))}")
+        return (f"env {RRI_ENV_NAMES[i]} | hardenings {int(np.sum(metrics['hardenings']))} "
+                f"| diversity {float(metrics['diversity']):.2f}")

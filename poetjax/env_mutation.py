@@ -31,9 +31,10 @@ Decisions (documented here, tested in ``tests/test_env_mutation.py``):
   terrain and the novelty (absent roughness and roughness 0 give the same terrain, so making
   roughness present at 0 is not a change). Retries are a ``lax.while_loop`` with at most
   ``MAX_TRIES`` attempts, each with a fresh key (jittable, vmappable; a batch runs until its slowest
-  member is done). Every attempt changes the parent with probability >= 0.1 (roughness alone can
-  always move), so running out of attempts has probability < 0.9**64 ~ 1e-3 in the very worst case
-  and ~ 1e-26 for the flat root; if it ever happens the last (unchanged) attempt is returned.
+  member is done; typically 1-3 attempts). Every attempt changes the parent with probability
+  >= 0.1 (roughness alone can always move), so running out of attempts has probability
+  < 0.9**256 ~ 2e-12 in the very worst case (~ 0.37**256 for the flat root); if it ever happens
+  the last (unchanged) attempt is returned.
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ PIT_STEP = 0.4
 STUMP_STEP = 0.2
 STAIR_STEP = 0.2
 STEPS_STEP = 1
-MAX_TRIES = 64
+MAX_TRIES = 256
 
 
 def _f32(x):

@@ -23,9 +23,10 @@ Score
     ``score`` of a population in an environment = the best fresh ``eval_fn`` fitness (mean of
     ``ga.rollouts`` rollouts) among its ``score_top_k`` individuals ranked by stored fitness (default:
     the whole population). A pair's ``score`` field is refreshed at every transfer step (the score of
-    the population the pair holds after the transfer) and set at admission (the child's score). The
-    GA's own best survivor fitness is kept separately as ``train_best`` (it is a max over more,
-    selected, noisy samples, so it is not used for the criteria).
+    the population the pair holds after the transfer; with a single pair the transfer step only
+    scores it, which is how the root pair qualifies for reproduction) and set at admission (the
+    child's score). The GA's own best survivor fitness is kept separately as ``train_best`` (it is
+    a max over more, selected, noisy samples, so it is not used for the criteria).
 
 One POET generation (``step``), with ``g`` = completed generations before the step:
     1. if ``g > 0`` and ``g % transfer_every == 0``: ``transfer``;
@@ -58,7 +59,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import flax.struct
 import jax
@@ -239,10 +240,16 @@ def pad_population(gcfg: GAConfig) -> ga.Population:
 
 
 def init(key: jax.Array, cfg: POETConfig) -> POETState:
-    """One flat root pair (id 0, in slot 0) with a fresh population; the archive holds the root."""
+    """One flat root pair (id 0, in slot 0) with a fresh population; the archive holds the root.
+
+    (Jitted internally: one small compilation instead of many eager ops.)
+    """
+    return _init_jit(key, terrain.flat(), cfg=cfg)
+
+
+def _init(key: jax.Array, root: EnvParams, cfg: POETConfig) -> POETState:
     k_pop, k_state = jax.random.split(key)
     m, c = cfg.max_pairs, cfg.archive_capacity
-    root = terrain.flat()
     env = _put(_broadcast(pad_env(), m), 0, root)
     pop = _put(_broadcast(pad_population(cfg.ga), m), 0, ga.init(k_pop, cfg.ga))
     neg1_m = jnp.full((m,), -1, jnp.int32)
@@ -263,6 +270,9 @@ def init(key: jax.Array, cfg: POETConfig) -> POETState:
         evals_train=jnp.int32(0), evals_transfer=jnp.int32(0), evals_mc=jnp.int32(0),
         key=k_state,
     )
+
+
+_init_jit = jax.jit(_init, static_argnames=("cfg",))
 
 
 def evaluations(state) -> jax.Array:

@@ -30,8 +30,8 @@ from poetjax.morphology import DEFAULT_LEGS, SCALE
 
 # ---- constants of the original walker (REFERENCE §1), SI units unless stated -----------------
 FPS = 50
-DT = 0.005  # physics time step
-SUBSTEPS = 4  # physics steps per env step: 4 x 5 ms = 20 ms
+DT = 0.01  # physics time step (Box2D original: one 20 ms step per frame)
+SUBSTEPS = 2  # physics steps per env step: 2 x 10 ms = 20 ms
 SOLVER_SWEEPS = 8  # projected Gauss-Seidel sweeps per substep
 GRAVITY = 10.0
 HULL_POLY_PX = np.array([(-30, 9), (6, 9), (34, 1), (34, -8), (-30, -8)], np.float64)[::-1]
@@ -47,6 +47,8 @@ FRICTION = float(np.sqrt(2.5 * 0.2))  # Box2D mixes frictions by geometric mean:
 SOLREF = (2 * DT, 1.0)  # time constant >= 2 dt is the stable minimum of soft constraints
 SOLIMP = (0.99, 0.99, 0.001, 0.5, 2.0)  # near-hard contacts: light legs carry a 5.4 kg hull
 SPECULATIVE_MARGIN = 0.25  # m
+LIMIT_MARGIN = 0.1  # rad
+LIMIT_BAUMGARTE = 0.2
 
 NQ = 7  # rootx, rootz, rooty, hip_l, knee_l, hip_r, knee_r
 HINGE_DOFS = np.array([3, 4, 5, 6])
@@ -293,21 +295,26 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     spec_r = jnp.stack([spec, jnp.zeros_like(spec)], 1).reshape(-1)
     aref_spec = (-jnp.maximum(pos_c, 0.0) / DT - rows_c @ qd) / DT
 
-    # --- joint limits on the four hinges ---------------------------------------------------
+    # --- joint limits on the four hinges: hard, speculative rows (Box2D-like) -------------
+    # a limit within LIMIT_MARGIN may not be crossed in this step; a violated one is pushed back
+    # with Baumgarte factor LIMIT_BAUMGARTE. Soft limits cannot hold an 80 N m motor on a light leg.
     qh = q[HINGE_DOFS]
     pmin, pmax = qh - LIMIT_LO, LIMIT_HI - qh
     pos_l = jnp.minimum(pmin, pmax)
     side = jnp.where(pmin < pmax, 1.0, -1.0)
     rows_l = jnp.eye(NQ)[HINGE_DOFS] * side[:, None]
-    act_l = pos_l < 0.0
+    act_l = pos_l < LIMIT_MARGIN
+    target_l = -jnp.where(pos_l >= 0.0, pos_l, LIMIT_BAUMGARTE * pos_l) / DT
+    aref_l = (target_l - rows_l @ qd) / DT
 
-    # --- soft-constraint reference accelerations (MuJoCo solref/solimp) --------------------
-    rows_s = jnp.concatenate([rows_c, rows_l])
-    pos_s = jnp.concatenate([pos_c, pos_l])
+    # --- soft contact reference accelerations (MuJoCo solref/solimp) -----------------------
     params = jnp.array(SOLREF + SOLIMP)
-    imp, aref_s = jax.vmap(_imp_aref, in_axes=(None, 0, 0))(params, pos_s, rows_s @ qd)
-    hard = jnp.concatenate([spec_r, jnp.zeros(4, bool)])
-    aref_s = jnp.where(hard, jnp.concatenate([aref_spec, jnp.zeros(4)]), aref_s)
+    imp, aref_c = jax.vmap(_imp_aref, in_axes=(None, 0, 0))(params, pos_c, rows_c @ qd)
+    aref_c = jnp.where(spec_r, aref_spec, aref_c)
+    reg_c = jnp.where(spec_r, 0.0, (1.0 - imp) / imp)  # times diag(A) below
+    rows_s = jnp.concatenate([rows_c, rows_l])
+    aref_s = jnp.concatenate([aref_c, aref_l])
+    reg_s = jnp.concatenate([reg_c, jnp.zeros(4)])
 
     # --- motors: velocity servo with a torque cap (Box2D's motor), solved with the rest -----
     rows_m = jnp.eye(NQ)[HINGE_DOFS]
@@ -315,8 +322,7 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
 
     rows = jnp.concatenate([rows_s, rows_m])  # (NUM_ROWS, 7)
     a = rows @ minv @ rows.T
-    reg = jnp.where(hard, 0.0, (1.0 - imp) / imp * jnp.diagonal(a)[: rows_s.shape[0]])
-    reg = jnp.concatenate([reg, jnp.zeros(4)])
+    reg = jnp.concatenate([reg_s * jnp.diagonal(a)[: rows_s.shape[0]], jnp.zeros(4)])
     a = a + jnp.diag(reg)
     b = rows @ (minv @ qf) - jnp.concatenate([aref_s, aref_m])
     active = jnp.concatenate([act_c, act_l, jnp.ones(4, bool)])

@@ -1,8 +1,9 @@
 """POET: accounting, transfer, creation (criteria, duplicates, admission, removal), ANNECS.
 
-Fake evaluation functions only (no physics): ``counting_eval`` (the runner's trainable fake, plus a
-host callback that counts the rows of every real eval_fn call) and ``det_eval`` (noise-free:
-100 * weights[:, 0], minus 1000 in pit environments).
+Fake evaluation functions only (no physics): ``counting_eval`` (the runner's trainable fake plus a
+host callback that counts the rows of every eval_fn call on real, non-padding pairs) and
+``det_eval`` (noise-free: 100 * weights[:, 0], minus 1000 in pit environments). The config is the
+runner's smoke preset.
 """
 
 import dataclasses
@@ -13,15 +14,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from experiments import runner
 from experiments.runner import fake_eval_fn
 from poetjax import ga, poet, terrain
 
-GCFG = ga.GAConfig(pop_size=8)
-CFG = poet.POETConfig(max_pairs=3, transfer_every=2, create_every=4, num_children=4,
-                      max_admitted=2, repro_threshold=0.0, mc_low=-500.0, mc_high=1000.0,
-                      archive_capacity=32, budget=100_000, ga=GCFG)
+CFG = runner.build_config("poet", "smoke")
+GCFG = CFG.ga
 P = GCFG.pop_size
-
+M = CFG.max_pairs
 COUNT = {"rows": 0}
 
 
@@ -39,6 +39,12 @@ def counting_eval(key, weights, legs, env):
     real = env.has_roughness & jnp.any(weights != 0)
     jax.debug.callback(functools.partial(_count, weights.shape[0]), real)
     return fake_eval_fn(key, weights, legs, env)
+
+
+def test_smoke_config_is_what_these_tests_assume():
+    assert (M, CFG.num_children, CFG.max_admitted, P) == (4, 4, 2, 8)
+    assert (CFG.transfer_every, CFG.create_every) == (2, 4)
+    assert CFG.repro_threshold == -90.0 and CFG.mc_low < -100.0 and 300.0 < CFG.mc_high < 1000.0
 
 
 def det_eval(key, weights, legs, env):
@@ -64,7 +70,8 @@ def _pop(w0, fitness=None):
 def _crafted(cfg, envs, pops, scores=None):
     """A state whose first len(envs) slots are active pairs with ids 0.. in the archive."""
     st = poet.init(jax.random.PRNGKey(0), cfg)
-    for i, (e, p) in enumerate(zip(envs, pops)):
+    n = min(len(envs), len(pops))
+    for i, (e, p) in enumerate(zip(envs[:n], pops[:n])):
         st = st.replace(
             env=poet._put(st.env, i, e), pop=poet._put(st.pop, i, p),
             active=st.active.at[i].set(True), env_id=st.env_id.at[i].set(i),
@@ -74,13 +81,14 @@ def _crafted(cfg, envs, pops, scores=None):
             archive_env=poet._put(st.archive_env, i, e),
             lineage_admitted=st.lineage_admitted.at[i].set(0),
             lineage_parent=st.lineage_parent.at[i].set(-1 if i == 0 else 0))
-    st = st.replace(archive_count=jnp.int32(len(envs)))
+    st = st.replace(archive_count=jnp.int32(n))
     if scores is not None:
         st = st.replace(score=st.score.at[: len(scores)].set(jnp.asarray(scores, jnp.float32)))
     return st
 
 
-ENVS = [terrain.flat(), terrain.make(roughness=1.0), terrain.make(roughness=0.0, pit_gap=(0.1, 0.8))]
+ENVS = [terrain.flat(), terrain.make(roughness=1.0), terrain.make(roughness=0.0, pit_gap=(0.1, 0.8)),
+        terrain.make(roughness=2.0)]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -100,11 +108,11 @@ def test_config_validation_names_field():
 
 def test_init():
     st = poet.init(jax.random.PRNGKey(0), CFG)
-    assert st.active.tolist() == [True, False, False]
+    assert st.active.tolist() == [True, False, False, False]
     assert int(st.archive_count) == 1 and bool(st.archive_mask[0])
     np.testing.assert_array_equal(st.archive[0], terrain.feature_vector(terrain.flat()))
     assert int(poet.evaluations(st)) == 0 and int(st.generation) == 0
-    assert st.env_id.tolist() == [0, -1, -1]
+    assert st.env_id.tolist() == [0, -1, -1, -1]
 
 
 def test_run_counters_add_up_to_eval_calls_and_order():
@@ -134,7 +142,7 @@ def test_run_counters_add_up_to_eval_calls_and_order():
     (s3, info), rows = _counted(lambda: poet.create_environments(s2, CFG, counting_eval))
     assert rows == int(s3.evals_mc - s2.evals_mc) == int(info["children_valid"]) * n * P
     n3 = int(s3.active.sum())
-    (s4, _), rows = _counted(lambda: poet.train_step(s3, CFG, counting_eval))
+    (s4, _), rows = _counted(lambda: poet._train_step_jit(s3, cfg=CFG, eval_fn=counting_eval))
     assert rows == int(s4.evals_train - s3.evals_train) == n3 * 2 * P
     # inactive slots are unchanged by training
     for i in np.flatnonzero(~np.asarray(s3.active)):
@@ -152,9 +160,10 @@ def test_transfer_copies_whole_only_if_strictly_better():
             _pop([1.0] * 8)]
     st = _crafted(CFG, ENVS, pops)
     new, info = poet.transfer(st, CFG, det_eval)
-    # scores: pop0 100, pop1 200, pop2 100 in envs 0, 1; pit env: each -1000 lower
-    assert new.score.tolist() == [200.0, 200.0, -800.0]
-    assert info["transfer_src"].tolist() == [1, -1, 1]
+    # 3 pairs in 4 slots; scores: pop0 100, pop1 200, pop2 100 in envs 0, 1; pits: 1000 lower
+    assert new.score.tolist() == [200.0, 200.0, -800.0, -np.inf]
+    assert info["transfer_src"].tolist() == [1, -1, 1, -1]
+    assert int(new.evals_transfer) == 3 * 3 * P
     for slot in (0, 2):
         for a, b in zip(jax.tree.leaves(poet._take(new.pop, slot)), jax.tree.leaves(pops[1])):
             np.testing.assert_array_equal(a, b)
@@ -185,7 +194,7 @@ def test_score_top_k_evaluates_only_the_best_stored():
 def test_annecs_counts_admitted_envs_solved_later_once():
     st = _crafted(CFG, ENVS, [_pop([3.0] * 8)] * 3)
     new, _ = poet.transfer(st.replace(generation=jnp.int32(5)), CFG, det_eval)
-    # env 1 solved (300 >= 0); env 2 (pits, -700) not; the root never counts
+    # env 1 solved (300 >= -90); env 2 (pits, -700) not; the root never counts
     assert int(new.annecs) == 1
     assert new.lineage_solved.tolist()[:3] == [-1, 5, -1]
     again, _ = poet.transfer(new.replace(generation=jnp.int32(7)), CFG, det_eval)
@@ -216,49 +225,50 @@ def test_difficulty_criterion_is_strict():
     below = np.nextafter(np.float32(300.0), np.float32(-np.inf))
     children = _fake_children(cfg, [2.0, 4.0, 6.0, 8.0])
     cross = _fake_cross([50.0, above, 300.0, below], [_pop([float(i)] * 8) for i in range(4)])
-    new, info = poet._admit(st, children, cross, cfg)
+    new, info = poet._admit_jit(st, children, cross, cfg=cfg)
     assert info["child_passed"].tolist() == [False, True, False, True]
     assert int(info["admitted"]) == 2 and int(info["removed"]) == 0
-    assert sorted(new.env_id.tolist()) == [0, 1, 2]
+    assert new.env_id.tolist() == [0, 1, 2, -1]  # free slots are used first
     assert set(new.lineage_score[1:3].tolist()) == {float(above), float(below)}
 
 
 def test_admission_most_novel_limit_and_oldest_removed():
-    st = _crafted(CFG, ENVS, [_pop([1.0] * 8)] * 3).replace(generation=jnp.int32(40))
-    # archive roughness values 0, 1, 0 (+ pits); children roughness: novelty grows with distance
+    st = _crafted(CFG, ENVS, [_pop([1.0] * 8)] * 4).replace(generation=jnp.int32(40))
+    # all 4 slots full; archive roughness 0, 1, 0 (+ pits), 2; child novelty grows with roughness
     children = _fake_children(CFG, [1.5, 9.0, 6.0, 4.0])
     pops = [_pop([float(10 + i)] * 8) for i in range(4)]
-    new, info = poet._admit(st, children, _fake_cross([100.0] * 4, pops), CFG)
+    new, info = poet._admit_jit(st, children, _fake_cross([100.0] * 4, pops), cfg=CFG)
     assert int(info["admitted"]) == 2 and int(info["removed"]) == 2
     # the two most novel (children 1 and 2) replace the oldest pairs (ids 0 then 1)
-    assert new.env_id.tolist() == [3, 4, 2]
+    assert new.env_id.tolist() == [4, 5, 2, 3]
     assert info["removed_ids"].tolist() == [0, 1]
     np.testing.assert_allclose(new.env.roughness[:2], [9.0, 6.0])
     for slot, c in ((0, 1), (1, 2)):
         for a, b in zip(jax.tree.leaves(poet._take(new.pop, slot)), jax.tree.leaves(pops[c])):
             np.testing.assert_array_equal(a, b)
-    assert new.lineage_removed.tolist()[:5] == [40, 40, -1, -1, -1]
-    assert new.lineage_admitted.tolist()[3:5] == [40, 40]
-    assert new.lineage_parent.tolist()[3:5] == [0, 0]
-    assert int(new.archive_count) == 5 and int(new.active.sum()) == 3
-    np.testing.assert_allclose(new.archive[3:5, 0], [9.0, 6.0])
+    assert new.lineage_removed.tolist()[:6] == [40, 40, -1, -1, -1, -1]
+    assert new.lineage_admitted.tolist()[4:6] == [40, 40]
+    assert new.lineage_parent.tolist()[4:6] == [0, 0]
+    assert int(new.archive_count) == 6 and int(new.active.sum()) == 4
+    np.testing.assert_allclose(new.archive[4:6, 0], [9.0, 6.0])
     nov = np.asarray(info["child_novelty"])
     assert nov[1] > nov[2] > nov[3] > nov[0]
 
 
 def test_no_admission_when_archive_full():
     cfg = dataclasses.replace(CFG, archive_capacity=3)
-    st = _crafted(cfg, ENVS, [_pop([1.0] * 8)] * 3)
+    st = _crafted(cfg, ENVS, [_pop([1.0] * 8)] * 3)  # a free slot, but the archive is full
     children = _fake_children(cfg, [5.0, 6.0, 7.0, 8.0])
-    new, info = poet._admit(st, children, _fake_cross([100.0] * 4, [_pop([1.0] * 8)] * 4), cfg)
-    assert int(info["admitted"]) == 0 and new.env_id.tolist() == [0, 1, 2]
+    cross = _fake_cross([100.0] * 4, [_pop([1.0] * 8)] * 4)
+    new, info = poet._admit_jit(st, children, cross, cfg=cfg)
+    assert int(info["admitted"]) == 0 and new.env_id.tolist() == [0, 1, 2, -1]
 
 
 def test_reproduction_criterion_strict_and_duplicates_dropped():
-    st = _crafted(CFG, ENVS[:1], [_pop([1.0] * 8)], scores=[0.0])  # == repro_threshold
+    st = _crafted(CFG, ENVS[:1], [_pop([1.0] * 8)], scores=[-90.0])  # == repro_threshold
     _, ch, _ = poet._make_children_jit(st, cfg=CFG)
     assert not bool(ch.valid.any()) and int(ch.n_eligible) == 0
-    up = st.replace(score=st.score.at[0].set(np.finfo(np.float32).tiny))  # smallest normal > 0
+    up = st.replace(score=st.score.at[0].set(np.nextafter(np.float32(-90), np.float32(0))))
     _, ch, _ = poet._make_children_jit(up, cfg=CFG)
     assert bool(ch.valid.any()) and int(ch.n_eligible) == 1
     f = np.asarray(ch.features)
@@ -274,11 +284,12 @@ def test_reproduction_criterion_strict_and_duplicates_dropped():
 
 
 def test_no_eligible_parent_costs_nothing():
-    st = _crafted(CFG, ENVS[:1], [_pop([1.0] * 8)], scores=[-5.0])
+    st = _crafted(CFG, ENVS[:1], [_pop([1.0] * 8)], scores=[-100.0])
     (new, info), rows = _counted(lambda: poet.create_environments(st, CFG, counting_eval))
     assert rows == 0 and int(new.evals_mc) == 0 and int(info["admitted"]) == 0
 
 
+@pytest.mark.slow  # compiles GA generations inside the transfer (~10 s on 2 CPU cores)
 def test_proposal_transfer_accounting():
     cfg = poet.POETConfig(max_pairs=2, num_children=2, max_admitted=1, archive_capacity=8,
                           proposal_transfer=True, proposal_generations=1, score_top_k=4, ga=GCFG)

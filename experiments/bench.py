@@ -1,0 +1,510 @@
+"""`python -m experiments.bench`: throughput, penetration and GA cost of poetjax vs gymnasium's Box2D.
+
+Usage::
+
+    JAX_COMPILATION_CACHE_DIR=.jax_cache python -m experiments.bench --json /tmp/bench.json
+    python -m experiments.bench --quick --batches 1,4 --steps 10 --json /tmp/q.json   # seconds
+
+Sections (each in one process, one after the other):
+
+1. **Lockstep env-steps/s** at each batch (default 1, 64, 768, plus 15360 off-CPU): a jitted
+   ``lax.scan`` of ``--steps`` env steps over a vmapped ``env.step`` (full terrain polyline, lidar,
+   reward) with random controllers (``policy.init`` weights x 0.3) on a mix of terrains (rough, pits,
+   stairs, stumps, everything together) and bodies (``morphology.LOW``, ``HIGH``, the default and
+   random ones). ``done`` is forced to False before every step, so every walker is stepped: this is
+   the cost of lockstep vmap, counted as batch x steps. Compile time (``lower().compile()``), the
+   first call and the timed second call are reported separately, with the peak memory (process RSS
+   high-water mark on CPU; the device's ``peak_bytes_in_use`` elsewhere: both are process-wide,
+   monotone high-water marks) and XLA's own temp-buffer size of the compiled function.
+2. **Penetration** from proper episodes (``evaluate.episodes``, 1 rollout, early exit, frozen done
+   states) of random controllers, >= 256 walkers over the same terrain mix and bodies: p95 and worst
+   of the per-episode deepest leg penetration before any fall (``max_pen``), fraction past 5 / 20 cm.
+3. **gymnasium** ``BipedalWalkerHardcore-v3`` in this same process: the same 24-40-40-4 no-bias
+   policy in numpy (weights from ``policy.init`` x 0.3), reset on termination or truncation
+   (reset time included). ``ratio_vs_gymnasium_machine`` = poetjax env-steps/s at batch 768 (or
+   ``ratio_batch``: the largest batch run when 768 is not among them) / (gym env-steps/s x
+   ``os.cpu_count()``), i.e. against gymnasium run as one process per core on this machine.
+4. **GA**: seconds per ``ga.make_generation`` call of the paper's 192 x 4 rollouts x 1000 steps
+   on flat ground (POET's root environment), timing the second call; ``--quick`` uses a reduced
+   generation (pop 16, 4 rollouts, 100 steps), labelled ``"quick (reduced)"``. Episodes end early
+   (the evaluation loop stops when all of the batch are done), so this is the real cost of a
+   generation of random controllers, not batch x steps.
+
+``--quick`` shrinks everything (steps 50, penetration horizon 100, gym 500 steps, reduced GA); the
+``--pen-*``/``--gym-steps``/``--ga-*`` flags override single settings. A persistent compilation
+cache (``JAX_COMPILATION_CACHE_DIR``) makes compile times cache-load times; the JSON records it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import resource
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from poetjax import env, evaluate, ga, morphology, policy, terrain, walker
+
+WEIGHT_SCALE = 0.3  # random controllers: policy.init x 0.3, so not every episode dies at once
+DEFAULT_BATCHES = (1, 64, 768)
+ACCEL_BATCH = 15360  # added to the default batches when the backend is not the CPU
+RATIO_BATCH = 768
+PAST_5CM, PAST_20CM = 0.05, 0.20
+
+
+def terrain_mix() -> list[tuple[str, terrain.EnvParams]]:
+    """The benchmark's terrains (REFERENCE §3 units: TS), hardest-first is not implied."""
+    return [
+        ("rough", terrain.make(roughness=6.0)),
+        ("pits", terrain.make(roughness=1.0, pit_gap=(1.5, 4.0))),
+        ("stairs", terrain.make(stair_height=(0.5, 1.5), stair_steps=5)),
+        ("stumps", terrain.make(stump_height=(0.5, 2.0))),
+        ("all", terrain.make(roughness=3.0, pit_gap=(1.0, 3.0), stump_height=(0.5, 1.5),
+                             stair_height=(0.4, 1.0), stair_steps=4)),
+    ]
+
+
+BODY_KINDS = ("low", "high", "default", "random")
+
+
+def bodies(key: jax.Array, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Legs (n, 8) cycling smallest (LOW), largest (HIGH), default, random; and the kind index (n,)."""
+    legs = np.array(morphology.sample(key, n), np.float32)
+    kind = np.arange(n) % len(BODY_KINDS)
+    legs[kind == 0] = morphology.LOW
+    legs[kind == 1] = morphology.HIGH
+    legs[kind == 2] = morphology.DEFAULT_LEGS
+    return legs, kind
+
+
+def level_batch(key: jax.Array, n: int):
+    """n walkers: terrain i % 5 (5 is coprime to the 4 body kinds, so every pair occurs for n >= 20),
+    body i % 4. Returns (legs (n, 8), batched EnvParams (n,), terrain index (n,), body kind (n,))."""
+    mix = terrain_mix()
+    t_idx = np.arange(n) % len(mix)
+    params = terrain.stack([mix[i][1] for i in t_idx])
+    legs, kind = bodies(key, n)
+    return jnp.asarray(legs), params, t_idx, kind
+
+
+def random_weights(key: jax.Array, n: int) -> jax.Array:
+    return policy.init(key, n) * WEIGHT_SCALE
+
+
+# --------------------------------------------------------------------------------------------------
+# Measurement helpers
+# --------------------------------------------------------------------------------------------------
+
+
+def _block(tree):
+    return jax.tree.map(lambda x: x.block_until_ready() if hasattr(x, "block_until_ready") else x,
+                        tree)
+
+
+def peak_mem_mb() -> float:
+    """Process-wide high-water mark in MiB: device peak_bytes_in_use off-CPU when available, else
+    the process RSS peak (ru_maxrss, KiB on Linux)."""
+    if jax.default_backend() != "cpu":
+        try:
+            stats = jax.local_devices()[0].memory_stats() or {}
+            if "peak_bytes_in_use" in stats:
+                return stats["peak_bytes_in_use"] / 2**20
+        except Exception:  # noqa: BLE001 - not every backend implements memory_stats
+            pass
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return rss / 1024.0 if sys.platform != "darwin" else rss / 2**20
+
+
+def _temp_mb(compiled) -> float | None:
+    try:
+        ma = compiled.memory_analysis()
+        return None if ma is None else float(ma.temp_size_in_bytes) / 2**20
+    except Exception:  # noqa: BLE001
+        return None
+
+
+def _aot(fn, *args):
+    """(compiled, seconds to trace + lower, seconds to compile) of a jitted fn at these args."""
+    fn = fn if hasattr(fn, "lower") else jax.jit(fn)
+    t0 = time.perf_counter()
+    lowered = fn.lower(*args)
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    return compiled, t1 - t0, time.perf_counter() - t1
+
+
+def _timed(fn, *args):
+    t0 = time.perf_counter()
+    out = _block(fn(*args))
+    return out, time.perf_counter() - t0
+
+
+# --------------------------------------------------------------------------------------------------
+# 1. Lockstep throughput
+# --------------------------------------------------------------------------------------------------
+
+
+def _lockstep(states: env.WalkerState, weights: jax.Array, steps: int):
+    """``steps`` env steps of every walker, done forced False; returns (final states, ever-fell (B,),
+    ever-nonfinite (B,))."""
+    act = jax.vmap(policy.apply)
+    stp = jax.vmap(env.step)
+
+    def body(carry, _):
+        s, fell = carry
+        s = s.replace(done=jnp.zeros_like(s.done))
+        s = stp(s, act(weights, s.obs))
+        return (s, fell | s.fell), None
+
+    (s, fell), _ = jax.lax.scan(body, (states, jnp.zeros_like(states.fell)), None, length=steps)
+    return s, fell, s.nonfinite
+
+
+def bench_throughput(key: jax.Array, batch: int, steps: int) -> dict:
+    k_lvl, k_w, k_reset = jax.random.split(key, 3)
+    legs, params, _, _ = level_batch(k_lvl, batch)
+    weights = random_weights(k_w, batch)
+    reset = jax.jit(jax.vmap(env.reset))
+    states = _block(reset(jax.random.split(k_reset, batch), legs, params))
+    run = lambda s, w: _lockstep(s, w, steps)
+    compiled, trace_s, xla_s = _aot(run, states, weights)
+    _, first_s = _timed(compiled, states, weights)
+    (final, fell, nonfinite), run_s = _timed(compiled, states, weights)
+    n = batch * steps
+    return {
+        "batch": batch, "steps": steps, "env_steps": n, "compile_s": trace_s + xla_s,
+        "trace_s": trace_s, "xla_compile_s": xla_s,
+        "first_call_s": first_s, "run_s": run_s, "env_steps_per_s": n / run_s,
+        "peak_mem_mb": peak_mem_mb(), "xla_temp_mb": _temp_mb(compiled),
+        "frac_fell": float(np.mean(np.asarray(fell))),
+        "frac_nonfinite": float(np.mean(np.asarray(nonfinite))),
+        "all_obs_finite": bool(np.all(np.isfinite(np.asarray(final.obs)))),
+    }
+
+
+# --------------------------------------------------------------------------------------------------
+# 2. Penetration from proper episodes
+# --------------------------------------------------------------------------------------------------
+
+
+def bench_penetration(key: jax.Array, min_batch: int, horizon: int) -> dict:
+    """Random-controller episodes (1 rollout each) on every terrain of the mix, >= min_batch in all."""
+    mix = terrain_mix()
+    g = len(mix)
+    per = max(len(BODY_KINDS), math.ceil(min_batch / g))
+    k_lvl, k_w, k_ep = jax.random.split(key, 3)
+    legs, kind = bodies(k_lvl, per)  # the same bodies on every terrain
+    legs = jnp.broadcast_to(jnp.asarray(legs), (g, per, 8))
+    weights = random_weights(k_w, g * per).reshape(g, per, -1)
+    params = terrain.stack([p for _, p in mix])
+    keys = jax.random.split(k_ep, g)
+
+    def run(keys, weights, legs, params):
+        ep = lambda k, w, l, p: evaluate.episodes(k, w, l, p, 1, horizon)
+        return jax.vmap(ep)(keys, weights, legs, params)
+
+    compiled, trace_s, xla_s = _aot(run, keys, weights, legs, params)
+    stats, run_s = _timed(compiled, keys, weights, legs, params)
+    pen = np.asarray(stats.max_pen)[..., 0]  # (g, per)
+    length = np.asarray(stats.length)[..., 0]
+    flat_pen = pen.reshape(-1)
+    return {
+        "episodes": int(flat_pen.size), "horizon": horizon, "rollouts": 1,
+        "terrains": [name for name, _ in mix], "body_kinds": list(BODY_KINDS),
+        "compile_s": trace_s + xla_s, "trace_s": trace_s, "xla_compile_s": xla_s, "run_s": run_s,
+        "env_steps": int(length.sum()), "env_steps_per_s": float(length.sum()) / run_s,
+        "mean_length": float(length.mean()),
+        "frac_fell": float(np.asarray(stats.fell).mean()),
+        "frac_nonfinite": float(np.asarray(stats.nonfinite).mean()),
+        "p95_penetration_m": float(np.percentile(flat_pen, 95)),
+        "worst_penetration_m": float(flat_pen.max()),
+        "median_penetration_m": float(np.median(flat_pen)),
+        "frac_past_5cm": float(np.mean(flat_pen > PAST_5CM)),
+        "frac_past_20cm": float(np.mean(flat_pen > PAST_20CM)),
+        "worst_by_terrain_m": {name: float(pen[i].max()) for i, (name, _) in enumerate(mix)},
+        "worst_by_body_m": {b: float(pen[:, kind == j].max()) for j, b in enumerate(BODY_KINDS)},
+        "frac_past_5cm_by_body": {b: float(np.mean(pen[:, kind == j] > PAST_5CM))
+                                  for j, b in enumerate(BODY_KINDS)},
+    }
+
+
+# --------------------------------------------------------------------------------------------------
+# 3. gymnasium Box2D
+# --------------------------------------------------------------------------------------------------
+
+
+def make_gym_env():
+    import gymnasium
+
+    try:
+        return gymnasium.make("BipedalWalkerHardcore-v3", disable_env_checker=True), \
+            "BipedalWalkerHardcore-v3"
+    except gymnasium.error.Error:
+        return gymnasium.make("BipedalWalker-v3", hardcore=True, disable_env_checker=True), \
+            "BipedalWalker-v3(hardcore=True)"
+
+
+def numpy_policy(weights: jax.Array):
+    """The 24-40-40-4 no-bias policy as numpy float32 matrices."""
+    return [np.asarray(m, np.float32) for m in policy.unflatten(weights)]
+
+
+def bench_gym(key: jax.Array, steps: int, seed: int = 0) -> dict:
+    import gymnasium
+
+    gym_env, env_id = make_gym_env()
+    controllers = [numpy_policy(w) for w in random_weights(key, 8)]
+    obs, _ = gym_env.reset(seed=seed)
+    episodes, reset_s, ctrl = 0, 0.0, 0
+    w1, w2, w3 = controllers[ctrl]
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        a = ((np.asarray(obs, np.float32) @ w1) @ w2) @ w3
+        obs, _, terminated, truncated, _ = gym_env.step(a)
+        if terminated or truncated:
+            episodes += 1
+            ctrl = (ctrl + 1) % len(controllers)
+            w1, w2, w3 = controllers[ctrl]
+            r0 = time.perf_counter()
+            obs, _ = gym_env.reset()
+            reset_s += time.perf_counter() - r0
+    wall = time.perf_counter() - t0
+    gym_env.close()
+    return {
+        "env_id": env_id, "gymnasium_version": gymnasium.__version__, "steps": steps,
+        "seconds": wall, "env_steps_per_s": steps / wall, "episodes_ended": episodes,
+        "mean_reset_ms": 1000.0 * reset_s / episodes if episodes else None,
+        "resets_included": True,
+    }
+
+
+# --------------------------------------------------------------------------------------------------
+# 4. GA generation
+# --------------------------------------------------------------------------------------------------
+
+
+def bench_ga(key: jax.Array, pop_size: int, rollouts: int, max_steps: int, label: str) -> dict:
+    cfg = ga.GAConfig(pop_size=pop_size, rollouts=rollouts)
+    gen = ga.make_generation(cfg, evaluate.make_eval_fn(rollouts, max_steps))
+    k_init, k1, k2 = jax.random.split(key, 3)
+    pop = ga.init(k_init, cfg)
+    params = terrain.flat()
+    compiled, trace_s, xla_s = _aot(gen, k1, pop, params)
+    (pop1, _), first_s = _timed(compiled, k1, pop, params)
+    (_, st), run_s = _timed(compiled, k2, pop1, params)
+    return {
+        "label": label, "pop_size": pop_size, "rollouts": rollouts, "max_steps": max_steps,
+        "terrain": "flat", "evaluations_per_generation": int(st.evaluations),
+        "max_env_steps_per_generation": 2 * pop_size * rollouts * max_steps,
+        "compile_s": trace_s + xla_s, "trace_s": trace_s, "xla_compile_s": xla_s,
+        "first_call_s": first_s, "seconds_per_generation": run_s,
+        "best_fitness": float(st.best_fitness),
+    }
+
+
+# --------------------------------------------------------------------------------------------------
+# Driver
+# --------------------------------------------------------------------------------------------------
+
+
+def _device_info() -> dict:
+    d = jax.devices()[0]
+    cpu_model = None
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu_model = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")),
+                             None)
+    except OSError:
+        pass
+    return {"platform": d.platform, "device_kind": d.device_kind, "backend": jax.default_backend(),
+            "num_devices": jax.device_count(), "jax_version": jax.__version__,
+            "python": platform.python_version(), "cpu_model": cpu_model}
+
+
+def _parse_batches(text: str) -> list[int]:
+    try:
+        out = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--batches: expected comma-separated ints, got {text!r}")
+    if not out or any(b < 1 for b in out):
+        raise argparse.ArgumentTypeError(f"--batches: batch sizes must be >= 1, got {text!r}")
+    return out
+
+
+def _positive(text: str) -> int:
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an int >= 1, got {text!r}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__.split("\n")[0])
+    p.add_argument("--json", metavar="PATH", help="write the results as JSON here")
+    p.add_argument("--quick", action="store_true", help="small settings (and a reduced GA)")
+    p.add_argument("--batches", type=_parse_batches, default=None,
+                   help="comma-separated lockstep batch sizes (default 1,64,768 [+15360 off-CPU])")
+    p.add_argument("--steps", type=_positive, default=None,
+                   help="env steps per lockstep run (default 200; --quick 50)")
+    p.add_argument("--skip-gym", action="store_true", help="skip the gymnasium comparison")
+    p.add_argument("--skip-ga", action="store_true", help="skip the GA generation")
+    p.add_argument("--pen-batch", type=_positive, default=256,
+                   help="minimum number of penetration episodes (default 256)")
+    p.add_argument("--pen-steps", type=_positive, default=None,
+                   help="penetration episode horizon (default 300; --quick 100)")
+    p.add_argument("--gym-steps", type=_positive, default=None,
+                   help="gymnasium env steps (default 3000; --quick 500)")
+    p.add_argument("--ga-pop", type=_positive, default=None, help="GA pop size (even; 192 / quick 16)")
+    p.add_argument("--ga-rollouts", type=_positive, default=None, help="GA rollouts (default 4)")
+    p.add_argument("--ga-steps", type=_positive, default=None, help="GA horizon (1000 / quick 100)")
+    p.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def run(args: argparse.Namespace) -> dict:
+    backend = jax.default_backend()
+    batches = args.batches
+    if batches is None:
+        batches = list(DEFAULT_BATCHES) + ([ACCEL_BATCH] if backend != "cpu" else [])
+    steps = args.steps or (50 if args.quick else 200)
+    pen_steps = args.pen_steps or (100 if args.quick else 300)
+    gym_steps = args.gym_steps or (500 if args.quick else 3000)
+    ga_pop = args.ga_pop or (16 if args.quick else 192)
+    ga_rollouts = args.ga_rollouts or 4
+    ga_steps = args.ga_steps or (100 if args.quick else 1000)
+    full_ga = (ga_pop, ga_rollouts, ga_steps) == (192, 4, 1000)
+    key = jax.random.PRNGKey(args.seed)
+    k_tp, k_pen, k_gym, k_ga = jax.random.split(key, 4)
+
+    res: dict = {
+        "device": _device_info(), "cores": os.cpu_count(), "quick": bool(args.quick),
+        "loadavg_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "compilation_cache_dir": jax.config.jax_compilation_cache_dir or None,
+        "dt": walker.DT, "substeps": walker.SUBSTEPS, "sweeps": walker.SOLVER_SWEEPS,
+        "weight_scale": WEIGHT_SCALE, "terrains": [name for name, _ in terrain_mix()],
+        "body_kinds": list(BODY_KINDS), "steps": steps, "batches": batches,
+    }
+    res["throughput"] = {}
+    for i, b in enumerate(batches):
+        r = bench_throughput(jax.random.fold_in(k_tp, i), b, steps)
+        res["throughput"][str(b)] = r
+        print(f"[bench] batch {b:>6}: {r['env_steps_per_s']:10.0f} env-steps/s "
+              f"(compile {r['compile_s']:.1f} s)", flush=True)
+    tp = res["throughput"]
+    res["env_steps_per_s"] = {k: v["env_steps_per_s"] for k, v in tp.items()}
+    res["compile_s"] = {k: v["compile_s"] for k, v in tp.items()}
+    res["peak_mem_mb"] = {k: v["peak_mem_mb"] for k, v in tp.items()}
+
+    pen = bench_penetration(k_pen, args.pen_batch, pen_steps)
+    res["penetration"] = pen
+    for k in ("p95_penetration_m", "worst_penetration_m", "frac_past_5cm", "frac_past_20cm"):
+        res[k] = pen[k]
+    print(f"[bench] penetration: p95 {pen['p95_penetration_m']:.3f} m, worst "
+          f"{pen['worst_penetration_m']:.3f} m over {pen['episodes']} episodes", flush=True)
+
+    ratio_batch = RATIO_BATCH if str(RATIO_BATCH) in tp else max(batches)
+    res["ratio_batch"] = ratio_batch
+    if args.skip_gym:
+        res["gym"] = None
+        res["gym_env_steps_per_s"] = None
+        res["ratio_vs_gymnasium_machine"] = None
+    else:
+        g = bench_gym(k_gym, gym_steps, args.seed)
+        res["gym"] = g
+        res["gym_env_steps_per_s"] = g["env_steps_per_s"]
+        res["ratio_vs_gymnasium_machine"] = (res["env_steps_per_s"][str(ratio_batch)]
+                                             / (g["env_steps_per_s"] * res["cores"]))
+        print(f"[bench] gymnasium: {g['env_steps_per_s']:.0f} env-steps/s (one process)", flush=True)
+
+    if args.skip_ga:
+        res["ga"] = None
+        res["ga_seconds_per_generation"] = None
+        res["ga_settings"] = None
+    else:
+        label = "full" if full_ga else "quick (reduced)" if args.quick else "custom (reduced)"
+        gr = bench_ga(k_ga, ga_pop, ga_rollouts, ga_steps, label)
+        res["ga"] = gr
+        res["ga_seconds_per_generation"] = gr["seconds_per_generation"]
+        res["ga_settings"] = {k: gr[k] for k in ("label", "pop_size", "rollouts", "max_steps",
+                                                 "terrain")}
+        print(f"[bench] GA ({label}): {gr['seconds_per_generation']:.2f} s/generation", flush=True)
+    res["final_peak_mem_mb"] = peak_mem_mb()
+    res["loadavg_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    return res
+
+
+def _ms(v):
+    return "-" if v is None else f"{v:.1f}"
+
+
+def table(res: dict) -> str:
+    d = res["device"]
+    lines = [
+        f"device {d['platform']} ({d['device_kind']}), {res['cores']} cores, jax {d['jax_version']}; "
+        f"dt {res['dt']} s x {res['substeps']} substeps, {res['sweeps']} PGS sweeps"
+        + ("  [QUICK]" if res["quick"] else ""),
+        "",
+        f"| batch | steps | env-steps/s | compile s | 1st call s | timed s | peak MiB | fell |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for b, r in res["throughput"].items():
+        lines.append(f"| {b} | {r['steps']} | {r['env_steps_per_s']:.0f} | {r['compile_s']:.1f} | "
+                     f"{r['first_call_s']:.2f} | {r['run_s']:.2f} | {r['peak_mem_mb']:.0f} | "
+                     f"{r['frac_fell']:.2f} |")
+    p = res["penetration"]
+    lines += ["",
+              f"penetration ({p['episodes']} random-controller episodes, horizon {p['horizon']}, "
+              f"mean length {p['mean_length']:.0f}): p95 {p['p95_penetration_m']:.3f} m, worst "
+              f"{p['worst_penetration_m']:.3f} m, past 5 cm {100 * p['frac_past_5cm']:.1f}%, past 20 cm "
+              f"{100 * p['frac_past_20cm']:.1f}%"]
+    g = res["gym"]
+    if g is not None:
+        lines.append(f"gymnasium {g['env_id']}: {g['env_steps_per_s']:.0f} env-steps/s one process "
+                     f"({g['steps']} steps, {g['episodes_ended']} resets incl.,"
+                     f" {_ms(g['mean_reset_ms'])} ms each); ratio poetjax@"
+                     f"{res['ratio_batch']} / (gym x {res['cores']} cores) = "
+                     f"{res['ratio_vs_gymnasium_machine']:.2f}")
+    ga_r = res["ga"]
+    if ga_r is not None:
+        lines.append(f"GA generation [{ga_r['label']}] P={ga_r['pop_size']} x {ga_r['rollouts']} x "
+                     f"{ga_r['max_steps']} steps, flat: {ga_r['seconds_per_generation']:.2f} s "
+                     f"(compile {ga_r['compile_s']:.1f} s, 1st call {ga_r['first_call_s']:.2f} s)")
+    la, lb = res["loadavg_at_start"], res["loadavg_at_end"]
+    if la and lb:
+        lines.append(f"(1-min load average {la[0]:.1f} at start, {lb[0]:.1f} at end)")
+    if res["compilation_cache_dir"]:
+        lines.append(f"(compile times with the persistent cache {res['compilation_cache_dir']})")
+    return "\n".join(lines)
+
+
+def _jsonable(v):
+    """Non-finite floats become None (strict JSON)."""
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = build_parser().parse_args(argv)
+    res = run(args)
+    print(table(res), flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(_jsonable(res), f, indent=2, allow_nan=False)
+            f.write("\n")
+    return res
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,116 @@
+"""experiments.bench: one tiny end-to-end run (all four sections) whose JSON must be complete and sane.
+
+The run compiles four functions; with a warm persistent compilation cache (the repository's
+``.jax_cache`` unless ``JAX_COMPILATION_CACHE_DIR`` is set) it takes well under a minute, the first
+run on a cold cache a few minutes.
+"""
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments import bench
+from poetjax import morphology, walker
+
+ROOT = Path(__file__).resolve().parents[1]
+BATCHES = (1, 4)
+ARGS = ["--quick", "--batches", ",".join(map(str, BATCHES)), "--steps", "10", "--pen-batch", "8",
+        "--pen-steps", "40", "--gym-steps", "100", "--ga-pop", "8", "--ga-steps", "20"]
+
+
+def _finite_pos(x):
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench") / "bench.json"
+    env = dict(os.environ)
+    env.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".jax_cache"))
+    env.setdefault("JAX_PLATFORMS", "cpu")
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.run([sys.executable, "-m", "experiments.bench", *ARGS, "--json", str(out)],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return json.loads(out.read_text()), proc.stdout
+
+
+def test_throughput_fields(result):
+    res, stdout = result
+    assert res["cores"] == os.cpu_count() and res["cores"] >= 1
+    assert res["device"]["platform"] and res["device"]["device_kind"]
+    assert (res["dt"], res["substeps"], res["sweeps"]) == (walker.DT, walker.SUBSTEPS,
+                                                           walker.SOLVER_SWEEPS)
+    assert res["batches"] == list(BATCHES) and res["steps"] == 10
+    for b in BATCHES:
+        r = res["throughput"][str(b)]
+        assert r["env_steps"] == b * 10
+        assert r["env_steps_per_s"] == pytest.approx(b * 10 / r["run_s"], rel=1e-12)
+        for k in ("env_steps_per_s", "compile_s", "first_call_s", "run_s", "peak_mem_mb"):
+            assert _finite_pos(r[k]), (b, k, r[k])
+        assert res["env_steps_per_s"][str(b)] == r["env_steps_per_s"]
+        assert res["compile_s"][str(b)] == r["compile_s"]
+        assert res["peak_mem_mb"][str(b)] == r["peak_mem_mb"]
+        assert 0.0 <= r["frac_fell"] <= 1.0 and r["frac_nonfinite"] == 0.0 and r["all_obs_finite"]
+    assert "env-steps/s" in stdout and "penetration" in stdout
+
+
+def test_gym_and_ratio(result):
+    res, _ = result
+    g = res["gym"]
+    assert "BipedalWalker" in g["env_id"] and g["steps"] == 100
+    assert _finite_pos(res["gym_env_steps_per_s"]) and res["gym_env_steps_per_s"] == g["env_steps_per_s"]
+    assert res["ratio_batch"] == max(BATCHES)  # 768 was not run
+    expect = res["env_steps_per_s"][str(res["ratio_batch"])] / (res["gym_env_steps_per_s"] * res["cores"])
+    assert res["ratio_vs_gymnasium_machine"] == expect
+    assert _finite_pos(expect)
+
+
+def test_penetration(result):
+    res, _ = result
+    p = res["penetration"]
+    assert p["episodes"] >= 8 and p["horizon"] == 40
+    assert set(p["terrains"]) >= {"rough", "pits", "stairs", "stumps"}
+    assert {"low", "high"} <= set(p["body_kinds"])
+    assert 0.0 <= res["p95_penetration_m"] <= res["worst_penetration_m"]
+    assert math.isfinite(res["worst_penetration_m"])
+    assert 0.0 <= res["frac_past_5cm"] <= 1.0 and 0.0 <= res["frac_past_20cm"] <= res["frac_past_5cm"]
+    assert res["worst_penetration_m"] == max(p["worst_by_terrain_m"].values())
+    assert 0 < p["env_steps"] <= p["episodes"] * p["horizon"]
+
+
+def test_ga(result):
+    res, _ = result
+    g = res["ga"]
+    assert g["label"] == "quick (reduced)"
+    assert (g["pop_size"], g["rollouts"], g["max_steps"]) == (8, 4, 20)
+    assert g["evaluations_per_generation"] == 2 * 8
+    assert _finite_pos(res["ga_seconds_per_generation"])
+    assert res["ga_seconds_per_generation"] == g["seconds_per_generation"]
+
+
+def test_level_mix_has_extreme_bodies_and_all_terrains():
+    import jax
+
+    legs, params, t_idx, kind = bench.level_batch(jax.random.PRNGKey(0), 20)
+    legs = np.asarray(legs)
+    assert legs.shape == (20, 8) and params.roughness.shape == (20,)
+    assert any(np.array_equal(row, morphology.LOW) for row in legs)
+    assert any(np.array_equal(row, morphology.HIGH) for row in legs)
+    pairs = set(zip(t_idx.tolist(), kind.tolist()))
+    assert len(pairs) == len(bench.terrain_mix()) * len(bench.BODY_KINDS)
+    assert np.all(np.asarray(params.has_pit)[t_idx == 1])
+
+
+def test_cli_rejects_bad_batches():
+    with pytest.raises(SystemExit):
+        bench.build_parser().parse_args(["--batches", "1,0"])
+    with pytest.raises(SystemExit):
+        bench.build_parser().parse_args(["--batches", "a"])
+    assert bench.build_parser().parse_args(["--batches", "1,64"]).batches == [1, 64]

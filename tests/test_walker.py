@@ -1,0 +1,140 @@
+"""Body as data, contact geometry and the small solvers: exact checks, no long rollouts."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from poetjax import contacts, morphology, solver, walker
+from poetjax.morphology import DEFAULT_LEGS, SCALE
+
+
+def test_default_body_has_reference_masses():
+    sys = walker.template()
+    m = np.asarray(sys.link.inertia.mass)
+    np.testing.assert_allclose(m[0], 976 / 900 * 5, rtol=1e-5)  # hull polygon area x density 5
+    np.testing.assert_allclose(m[0], 5.42, atol=0.005)
+    np.testing.assert_allclose(m[[1, 3]], 8 * 34 / 900, rtol=1e-5)  # upper legs 0.302 kg
+    np.testing.assert_allclose(m[[2, 4]], 6.4 * 34 / 900, rtol=1e-5)  # lower legs 0.242 kg
+    assert sys.link_types == "31111" and sys.qd_size() == walker.NQ
+
+
+def test_with_morphology_sets_geometry_masses_offsets():
+    legs = morphology.sample(jax.random.PRNGKey(0), 6)
+    batched = jax.jit(jax.vmap(walker.with_morphology, (None, 0)))(walker.template(), legs)
+    legs = np.asarray(legs)
+    w, h = legs[:, 0::2] / SCALE, legs[:, 1::2] / SCALE
+    np.testing.assert_allclose(batched.link.inertia.mass[:, 1:], w * h, rtol=1e-5)
+    np.testing.assert_allclose(batched.link.inertia.i[:, 1:, 1, 1], w * h * (w**2 + h**2) / 12,
+                               rtol=1e-5)
+    np.testing.assert_allclose(batched.link.inertia.transform.pos[:, 1:, 2], -h / 2, rtol=1e-6)
+    # knees sit at the bottom of their thigh; hips at the fixed anchor below the hull
+    np.testing.assert_allclose(batched.link.transform.pos[:, 2, 2], -h[:, 0], rtol=1e-6)
+    np.testing.assert_allclose(batched.link.transform.pos[:, 4, 2], -h[:, 2], rtol=1e-6)
+    np.testing.assert_allclose(batched.link.transform.pos[:, [1, 3], 2], -8 / 30, rtol=1e-6)
+    np.testing.assert_allclose(batched.geom_size[:, 1:, 0], w / 2, rtol=1e-6)
+    # the hull is untouched
+    np.testing.assert_allclose(batched.link.inertia.mass[:, 0], walker.HULL_MASS, rtol=1e-6)
+    assert np.all(np.isfinite(batched.dof.invweight)) and np.all(batched.dof.invweight > 0)
+
+
+def test_with_morphology_of_default_legs_reproduces_mujoco_invweights():
+    """MuJoCo's mj_setConst computed invweight0 for the parsed template; ours must agree."""
+    sys = walker.template()
+    new = jax.jit(walker.with_morphology)(sys, jnp.asarray(DEFAULT_LEGS))
+    np.testing.assert_allclose(new.dof.invweight, sys.dof.invweight, rtol=1e-4)
+    np.testing.assert_allclose(new.link.invweight, sys.link.invweight, rtol=1e-4)
+    np.testing.assert_allclose(new.link.inertia.i, sys.link.inertia.i, rtol=1e-5, atol=1e-9)
+
+
+def test_spd_inverse_matches_numpy():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(7, 7))
+    m = a @ a.T + 0.1 * np.eye(7)
+    np.testing.assert_allclose(solver.spd_inverse(jnp.asarray(m, jnp.float32)), np.linalg.inv(m),
+                               rtol=2e-3, atol=2e-3)
+
+
+def test_pgs_solves_box_lcp():
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(6, 6))
+    A = a @ a.T + 6 * np.eye(6)
+    b = rng.normal(size=6) * 3
+    lo = np.array([0, 0, 0, -1.0, -0.5, 0])
+    hi = np.array([np.inf, np.inf, np.inf, 1.0, 0.5, np.inf])
+    active = np.array([1, 1, 1, 1, 1, 0], bool)
+    x = np.asarray(solver.pgs(jnp.asarray(A, jnp.float32), jnp.asarray(b, jnp.float32),
+                              jnp.asarray(lo), jnp.asarray(hi), jnp.zeros(6), jnp.asarray(active),
+                              sweeps=200))
+    w = A @ x + b
+    assert x[5] == 0.0
+    for i in range(5):
+        assert lo[i] - 1e-6 <= x[i] <= hi[i] + 1e-6
+        if lo[i] + 1e-4 < x[i] < hi[i] - 1e-4:
+            assert abs(w[i]) < 1e-3  # interior: residual zero
+        elif x[i] <= lo[i] + 1e-4:
+            assert w[i] > -1e-3  # at the lower bound: pushing outward only
+        else:
+            assert w[i] < 1e-3
+
+
+def _flat(n=40, z=1.0):
+    tx = jnp.linspace(0.0, 10.0, n, dtype=jnp.float32)
+    return tx, jnp.full(n, z, jnp.float32)
+
+
+def test_sphere_contact_flat_and_wall():
+    tx, ty = _flat()
+    d, n, p = contacts.sphere_contact(tx, ty, jnp.array([3.0, 1.05]), jnp.float32(0.1))
+    np.testing.assert_allclose(d, -0.05, atol=1e-5)
+    np.testing.assert_allclose(n, [0.0, 1.0], atol=1e-5)
+    np.testing.assert_allclose(p, [3.0, 0.95], atol=1e-5)
+    # a pit: ground at 1 until x=5, wall down to 0, bottom, wall up at x=6
+    tx = jnp.array([0, 5, 5, 6, 6, 10], jnp.float32)
+    ty = jnp.array([1, 1, 0, 0, 1, 1], jnp.float32)
+    tx = jnp.concatenate([tx, jnp.full(10, 10.0)])
+    ty = jnp.concatenate([ty, jnp.ones(10)])
+    d, n, _ = contacts.sphere_contact(tx, ty, jnp.array([5.95, 0.5]), jnp.float32(0.1))
+    np.testing.assert_allclose(d, -0.05, atol=1e-5)  # 5 cm into the far wall
+    np.testing.assert_allclose(n, [-1.0, 0.0], atol=1e-5)
+    d, n, _ = contacts.sphere_contact(tx, ty, jnp.array([5.5, 0.5]), jnp.float32(0.1))
+    np.testing.assert_allclose(d, 0.4, atol=1e-5)  # free inside the pit
+    d, _, _ = contacts.sphere_contact(tx, ty, jnp.array([3.0, 0.5]), jnp.float32(0.1))
+    assert d < -0.5  # deep inside the solid: signed distance is negative
+
+
+def test_raycast_and_hull_overlap_analytic():
+    tx, ty = _flat(200, 0.0)
+    origin = jnp.array([2.0, 1.0])
+    dirs = jnp.asarray(np.stack([np.sin(0.15 * np.arange(10)), -np.cos(0.15 * np.arange(10))], -1),
+                       jnp.float32)
+    frac = contacts.raycast(tx, ty, origin, dirs, 2.0)
+    expect = np.minimum(1.0 / np.cos(0.15 * np.arange(10)) / 2.0, 1.0)
+    np.testing.assert_allclose(frac, expect, atol=1e-5)
+    hull = jnp.asarray(walker.HULL_POLY)
+    assert not contacts.polygon_hits_ground(tx, ty, hull + jnp.array([2.0, 0.3]))
+    assert contacts.polygon_hits_ground(tx, ty, hull + jnp.array([2.0, 0.2]))
+    # a stump corner poking into the hull from below, with every hull vertex above ground
+    sx = jnp.array([0, 2, 2, 2.5, 2.5, 10] + [10] * 10, jnp.float32)
+    sy = jnp.array([0, 0, 0.5, 0.5, 0, 0] + [0] * 10, jnp.float32)
+    assert contacts.polygon_hits_ground(sx, sy, hull + jnp.array([2.2, 0.6]))
+    assert not contacts.polygon_hits_ground(sx, sy, hull + jnp.array([2.2, 0.8]))
+
+
+def test_initial_pose_puts_the_lowest_foot_just_above_ground():
+    legs = jnp.asarray(morphology.HIGH).at[3].set(20.0)  # left lower leg shorter
+    q = walker.initial_q(legs, jnp.float32(3.0), 4.0, clearance=0.01)
+    tx, ty = _flat(200, 3.0)
+    d = walker.sphere_distances(walker.body_system(legs), legs, tx, ty, q)
+    np.testing.assert_allclose(jnp.min(d), 0.01, atol=1e-5)
+    assert np.all(np.asarray(d) > 0)
+
+
+@pytest.mark.parametrize("legs", [morphology.DEFAULT_LEGS, morphology.LOW])
+def test_sphere_geometry_spans_each_segment(legs):
+    local, r = walker.sphere_geometry(jnp.asarray(legs))
+    h = np.asarray(legs)[1::2] / SCALE
+    bottom = -np.asarray(local)[1::2, 2] + np.asarray(r)[1::2]
+    assert np.all(bottom >= h - 1e-6)  # the bottom sphere reaches the segment's end
