@@ -93,6 +93,8 @@ def test_ga(result):
     assert g["evaluations_per_generation"] == 2 * 8
     assert _finite_pos(res["ga_seconds_per_generation"])
     assert res["ga_seconds_per_generation"] == g["seconds_per_generation"]
+    assert res["ga_settings"] == {"label": "quick (reduced)", "pop_size": 8, "rollouts": 4,
+                                  "max_steps": 20, "terrain": "flat"}
 
 
 def test_level_mix_has_extreme_bodies_and_all_terrains():
