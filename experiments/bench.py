@@ -167,12 +167,18 @@ def _lockstep(states: env.WalkerState, weights: jax.Array, steps: int):
     return s, fell, s.nonfinite
 
 
-def bench_throughput(key: jax.Array, batch: int, steps: int) -> dict:
+def lockstep_levels(key: jax.Array, batch: int):
+    """Reset states (batch,) of the level mix and random controllers (batch, 2720). Walkers are
+    independent, so a prefix of a bigger batch is a smaller one: reset once, slice per batch."""
     k_lvl, k_w, k_reset = jax.random.split(key, 3)
     legs, params, _, _ = level_batch(k_lvl, batch)
-    weights = random_weights(k_w, batch)
     reset = jax.jit(jax.vmap(env.reset))
-    states = _block(reset(jax.random.split(k_reset, batch), legs, params))
+    return _block(reset(jax.random.split(k_reset, batch), legs, params)), random_weights(k_w, batch)
+
+
+def bench_throughput(states: env.WalkerState, weights: jax.Array, steps: int) -> dict:
+    """Lockstep env-steps/s of ``steps`` steps of the batch ``states`` (B,) with weights (B, 2720)."""
+    batch = weights.shape[0]
     run = lambda s, w: _lockstep(s, w, steps)
     compiled, trace_s, xla_s = _aot(run, states, weights)
     _, first_s = _timed(compiled, states, weights)
@@ -335,7 +341,7 @@ def _parse_batches(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"--batches: expected comma-separated ints, got {text!r}")
     if not out or any(b < 1 for b in out):
         raise argparse.ArgumentTypeError(f"--batches: batch sizes must be >= 1, got {text!r}")
-    return out
+    return list(dict.fromkeys(out))  # in order, without repeats
 
 
 def _positive(text: str) -> int:
@@ -392,8 +398,10 @@ def run(args: argparse.Namespace) -> dict:
         "body_kinds": list(BODY_KINDS), "steps": steps, "batches": batches,
     }
     res["throughput"] = {}
-    for i, b in enumerate(batches):
-        r = bench_throughput(jax.random.fold_in(k_tp, i), b, steps)
+    all_states, all_weights = lockstep_levels(k_tp, max(batches))
+    for b in batches:
+        states, weights = jax.tree.map(lambda x: x[:b], (all_states, all_weights))
+        r = bench_throughput(states, weights, steps)
         res["throughput"][str(b)] = r
         print(f"[bench] batch {b:>6}: {r['env_steps_per_s']:10.0f} env-steps/s "
               f"(compile {r['compile_s']:.1f} s)", flush=True)

@@ -1,16 +1,15 @@
 """experiments.bench: one tiny end-to-end run (all four sections) whose JSON must be complete and sane.
 
-The run compiles four functions; with a warm persistent compilation cache (the repository's
-``.jax_cache`` unless ``JAX_COMPILATION_CACHE_DIR`` is set) it takes well under a minute, the first
-run on a cold cache a few minutes.
+The run (in-process, via ``main()``) traces and compiles six functions; with a warm persistent
+compilation cache (conftest.py: the repository's ``.jax_cache`` unless ``JAX_COMPILATION_CACHE_DIR``
+is set) it takes well under a minute, most of it tracing; a first run on a cold cache a few minutes.
 """
 
+import contextlib
+import io
 import json
 import math
 import os
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,7 +17,6 @@ import pytest
 from experiments import bench
 from poetjax import morphology, walker
 
-ROOT = Path(__file__).resolve().parents[1]
 BATCHES = (1, 4)
 ARGS = ["--quick", "--batches", ",".join(map(str, BATCHES)), "--steps", "10", "--pen-batch", "8",
         "--pen-steps", "40", "--gym-steps", "100", "--ga-pop", "8", "--ga-steps", "20"]
@@ -30,15 +28,15 @@ def _finite_pos(x):
 
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
+    """One in-process ``main()`` run (the compilation cache comes from conftest.py); its JSON as
+    written, and what it printed."""
     out = tmp_path_factory.mktemp("bench") / "bench.json"
-    env = dict(os.environ)
-    env.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".jax_cache"))
-    env.setdefault("JAX_PLATFORMS", "cpu")
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    proc = subprocess.run([sys.executable, "-m", "experiments.bench", *ARGS, "--json", str(out)],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    return json.loads(out.read_text()), proc.stdout
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        ret = bench.main([*ARGS, "--json", str(out)])
+    res = json.loads(out.read_text())
+    assert res["env_steps_per_s"] == ret["env_steps_per_s"]
+    return res, buf.getvalue()
 
 
 def test_throughput_fields(result):
@@ -115,4 +113,4 @@ def test_cli_rejects_bad_batches():
         bench.build_parser().parse_args(["--batches", "1,0"])
     with pytest.raises(SystemExit):
         bench.build_parser().parse_args(["--batches", "a"])
-    assert bench.build_parser().parse_args(["--batches", "1,64"]).batches == [1, 64]
+    assert bench.build_parser().parse_args(["--batches", "1,64,1"]).batches == [1, 64]
