@@ -7,7 +7,9 @@ Usage::
 
 Flags: ``--seed`` ``--budget`` (evaluations) ``--generations`` (stop after this many in total)
 ``--out RUN_DIR`` ``--resume RUN_DIR`` ``--preset {paper,quick,smoke}`` ``--checkpoint-every N``
-``--keep K`` (checkpoints kept) ``--max-steps`` (episode horizon of the real evaluation).
+``--keep K`` (checkpoints kept) ``--max-steps`` (episode horizon of the real evaluation)
+``--optimizer {ga,es}`` (the agent optimiser: the paper's GA, default, or OpenAI-ES on the controller
+with a fixed body as in Wang et al.'s POET; ES perturbation pairs K per preset: ``ES_PAIRS``).
 
 Presets (see ``build_config``):
 
@@ -21,8 +23,9 @@ Presets (see ``build_config``):
 A run directory holds ``config.json`` (``poetjax.checkpoint``), ``metrics.jsonl`` (one JSON object
 per generation), ``checkpoints/`` (orbax, every ``--checkpoint-every`` generations, at generation 0
 and at the end), ``lineage.json`` (environment lineage, rewritten at every checkpoint) and
-``final_population.npz``. ``--resume RUN_DIR`` restores the latest checkpoint, truncates
-``metrics.jsonl`` back to that generation and continues; the result is bit-identical to an
+``final_population.npz``, plus ``morphologies.bin`` (every population's legs and fitness every
+generation, ``poetjax.analysis.history``). ``--resume RUN_DIR`` restores the latest checkpoint,
+truncates ``metrics.jsonl`` and ``morphologies.bin`` back to that generation and continues; the result is bit-identical to an
 uninterrupted run. On resume only ``--generations``, ``--checkpoint-every`` and ``--keep`` may
 change; any other flag given must match the saved config (else the run is refused, naming the
 differing fields).
@@ -39,6 +42,7 @@ imported lazily so that the runner (and its tests with ``--fake-eval``) does not
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import math
@@ -52,7 +56,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from poetjax import checkpoint, curricula, ga, morphology, poet, terrain
+from poetjax import checkpoint, curricula, es, ga, morphology, optimizers, poet, terrain
+from poetjax.analysis import history as _history
 
 PRESETS = ("paper", "quick", "smoke")
 METHODS = {"poet": poet, "static": curricula.Static, "rri": curricula.RRI}
@@ -88,8 +93,24 @@ def fake_eval_fn(key, weights, legs, env_params):
 # --------------------------------------------------------------------------------------------------
 
 
-def build_config(method: str, preset: str, budget: int | None = None):
-    """The method's config dataclass for a preset (``budget`` overrides the preset's)."""
+ES_PAIRS = {"paper": 256, "quick": 32, "smoke": 8}  # K: 2K + 1 evaluations per ES generation
+
+
+def build_config(method: str, preset: str, budget: int | None = None,
+                 optimizer: str | None = None):
+    """The method's config dataclass for a preset (``budget`` overrides the preset's).
+
+    ``optimizer="es"``: the same config with ``optimizer="es"`` and ``es.antithetic_pairs =
+    ES_PAIRS[preset]`` (paper: 256, i.e. Wang et al.'s 512 perturbations; quick / smoke: 2K + 1 close
+    to the GA's 2P evaluations per generation), other ES values at their POET defaults.
+    """
+    if optimizer not in (None, "ga"):
+        if optimizer not in optimizers.NAMES:
+            raise ValueError(f"--optimizer = {optimizer!r} is invalid: must be one of "
+                             f"{optimizers.NAMES}")
+        cfg = build_config(method, preset, budget)
+        return dataclasses.replace(cfg, optimizer=optimizer,
+                                   es=es.ESConfig(antithetic_pairs=ES_PAIRS[preset]))
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}: one of {sorted(METHODS)}")
     if preset not in PRESETS:
@@ -153,6 +174,9 @@ def _parser(method: str) -> argparse.ArgumentParser:
     p.add_argument("--keep", type=int, default=None, help="checkpoints kept (default 3)")
     p.add_argument("--max-steps", type=int, default=None,
                    help="episode horizon in steps (default: paper 1000, quick 400, smoke 100)")
+    p.add_argument("--optimizer", choices=optimizers.NAMES, default=None,
+                   help="agent optimiser: ga (the paper's GA on body + controller, default) or es "
+                        "(OpenAI-ES on the controller, fixed default body, as Wang et al.'s POET)")
     p.add_argument("--fake-eval", action="store_const", const=True, default=None,
                    help=argparse.SUPPRESS)
     p.add_argument("--step-delay", type=float, default=0.0, help=argparse.SUPPRESS)
@@ -161,13 +185,20 @@ def _parser(method: str) -> argparse.ArgumentParser:
 
 def _run_config(method: str, args) -> dict:
     preset = args.preset or "paper"
-    cfg = build_config(method, preset, args.budget)
+    cfg = build_config(method, preset, args.budget, getattr(args, "optimizer", None))
     run = {"seed": 0 if args.seed is None else int(args.seed), "preset": preset,
            "max_steps": int(args.max_steps or HORIZON[preset]), "fake_eval": bool(args.fake_eval)}
     options = {"generations": args.generations,
                "checkpoint_every": int(args.checkpoint_every or CHECKPOINT_EVERY[preset]),
                "keep": int(args.keep or 3)}
     return checkpoint.make_run_config(method, run, cfg, options)
+
+
+def _agents(cfg) -> str:
+    """The agent optimiser for the start line."""
+    if getattr(cfg, "optimizer", "ga") == "es":
+        return f"ES with K = {cfg.es.antithetic_pairs} antithetic pairs (fixed body)"
+    return f"P = {cfg.ga.pop_size}"
 
 
 def _check_options(options: dict) -> None:
@@ -244,7 +275,8 @@ def main(method: str, argv=None) -> Path:
             raise SystemExit(str(checkpoint.ConfigMismatchError(
                 run_dir, [("method", saved["method"], method)])))
         identity_flags = any(v is not None for v in (args.seed, args.preset, args.budget,
-                                                     args.max_steps, args.fake_eval))
+                                                     args.max_steps, args.fake_eval,
+                                                     args.optimizer))
         if identity_flags:
             merged = argparse.Namespace(**vars(args))
             for flag, key in (("seed", "seed"), ("preset", "preset"), ("max_steps", "max_steps"),
@@ -253,6 +285,8 @@ def main(method: str, argv=None) -> Path:
                     setattr(merged, flag, saved["run"][key])
             if args.preset is None and args.budget is None:
                 merged.budget = saved["config"].get("budget")
+            if args.optimizer is None:
+                merged.optimizer = saved["config"].get("optimizer", "ga")
             try:
                 checkpoint.check_config(run_dir, _run_config(method, merged))
             except checkpoint.ConfigMismatchError as e:
@@ -300,6 +334,7 @@ def main(method: str, argv=None) -> Path:
             raise SystemExit(f"cannot resume {run_dir}: {e}") from None
         gen = int(state.generation)
         n = truncate_metrics(metrics_path, gen)
+        _history.truncate(run_dir, gen)  # morphologies.bin back to the checkpoint too
         checkpoint.write_config(run_dir, config)
         print(f"[{method}] resumed {run_dir} at generation {gen} "
               f"({int(mod.evaluations(state))} evaluations; {n} metrics records kept)", flush=True)
@@ -307,8 +342,9 @@ def main(method: str, argv=None) -> Path:
         checkpoint.write_config(run_dir, config)
         metrics_path.write_text("")
         ck.save(0, state)
+        _history.HistoryWriter(run_dir, fresh=True).append(state)  # generation 0 bodies
         print(f"[{method}] new run in {run_dir}: preset {run['preset']}, seed {run['seed']}, "
-              f"budget {budget} evaluations, P = {cfg.ga.pop_size}, horizon {run['max_steps']}"
+              f"budget {budget} evaluations, {_agents(cfg)}, horizon {run['max_steps']}"
               f"{' (FAKE evaluation)' if run['fake_eval'] else ''}; backend "
               f"{jax.default_backend()}", flush=True)
         if method == "poet" and cfg.archive_capacity < cfg.archive_bound():
@@ -340,6 +376,7 @@ def main(method: str, argv=None) -> Path:
                 rec["step_seconds"] = round(dt, 4)
                 mf.write(json.dumps(rec, allow_nan=False) + "\n")
                 mf.flush()
+                _history.HistoryWriter(run_dir).append(state)  # morphologies.bin (analysis)
                 steps_here += 1
                 now = time.perf_counter()
                 evals = int(metrics["evaluations"])

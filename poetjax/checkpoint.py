@@ -16,15 +16,28 @@ Atomicity: checkpoints are saved synchronously by orbax, which writes a step int
 directory and renames it into place when complete; an interrupted save leaves only a temporary
 directory, which is ignored (and cleaned up), so the previous checkpoint stays the latest usable
 one. JSON files are written to a temporary file and ``os.replace``-d.
+
+Integrity: every checkpoint's metadata holds a SHA-256 digest of the state's arrays (names, dtypes,
+shapes, bytes), checked after restoring, so a bit flip in an array file is caught as well as a
+truncated or missing file. ``Checkpointer.restore_newest`` restores the newest checkpoint that
+passes every check and reports the refused newer ones; ``quarantine`` moves those out of the way
+(into ``run_dir/quarantine/``, never deleting them) so that a resumed run can save its own.
+
+Disk space and permissions: ``check_writable`` probes a directory before a run starts; ``save``
+checks the free space first and turns any failure (``ENOSPC``, ``EACCES``, ...) into a
+``CheckpointSaveError`` naming the directory; the previous checkpoints stay intact.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import errno
 import hashlib
 import json
 import os
+import shutil
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -36,11 +49,21 @@ import poetjax
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
 CHECKPOINT_DIR = "checkpoints"
+QUARANTINE_DIR = "quarantine"
+FREE_SPACE_MARGIN = 1 << 20  # bytes of free space kept beyond a checkpoint's size
 IDENTITY_KEYS = ("method", "run", "config")
 
 
 class CheckpointError(RuntimeError):
     """A checkpoint or run directory is missing, corrupted, or does not match what is expected."""
+
+
+class NoCheckpointError(CheckpointError):
+    """A run directory holds no (committed) checkpoint at all."""
+
+
+class CheckpointSaveError(CheckpointError):
+    """A checkpoint (or another run file) could not be written: disk full, read-only, ..."""
 
 
 class ConfigMismatchError(CheckpointError):
@@ -173,6 +196,56 @@ def check_config(run_dir, requested: dict) -> dict:
     return saved
 
 
+def check_writable(directory) -> None:
+    """Create ``directory`` if needed and prove it is writable (a probe file is written, synced and
+    removed); raises ``CheckpointSaveError`` naming the path and the OS error otherwise."""
+    directory = Path(directory)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=directory, prefix=".write-probe.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(b"poetjax")
+                f.flush()
+                os.fsync(f.fileno())
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    except OSError as e:
+        raise CheckpointSaveError(
+            f"{directory} is not writable ({_os_error(e)}); a run needs a writable run directory "
+            f"for its checkpoints, metrics and results") from e
+
+
+def _os_error(e: OSError) -> str:
+    name = errno.errorcode.get(e.errno, "") if e.errno else ""
+    return f"{type(e).__name__}{' ' + name if name else ''}: {e.strerror or e}"
+
+
+def free_bytes(directory) -> int:
+    """Free bytes on the file system holding ``directory`` (its nearest existing parent)."""
+    d = Path(directory).absolute()
+    while not d.exists() and d != d.parent:
+        d = d.parent
+    return int(shutil.disk_usage(d).free)
+
+
+def state_nbytes(tree) -> int:
+    """Bytes of the arrays of a pytree (about a checkpoint's size on disk)."""
+    return int(sum(np.dtype(x.dtype).itemsize * int(np.prod(np.shape(x)))
+                   for x in jax.tree.leaves(tree)))
+
+
+def state_digest(tree) -> str:
+    """SHA-256 of a pytree's arrays: leaf paths, dtypes, shapes and bytes, in tree order."""
+    h = hashlib.sha256()
+    for path, leaf in jax.tree_util.tree_flatten_with_path(jax.device_get(tree))[0]:
+        a = np.ascontiguousarray(np.asarray(leaf))
+        h.update(f"{jax.tree_util.keystr(path)}|{a.dtype.str}|{a.shape};".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
 # --------------------------------------------------------------------------------------------------
 # Checkpoints
 # --------------------------------------------------------------------------------------------------
@@ -198,13 +271,17 @@ class Checkpointer:
     """
 
     def __init__(self, run_dir, fingerprint: str, max_to_keep: int = 3):
-        import orbax.checkpoint as ocp
-
-        self._ocp = ocp
         self.run_dir = Path(run_dir)
         self.directory = (self.run_dir / CHECKPOINT_DIR).absolute()
         self.fingerprint = fingerprint
-        opts = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
+        self.max_to_keep = int(max_to_keep)
+        self._open()
+
+    def _open(self) -> None:
+        import orbax.checkpoint as ocp
+
+        self._ocp = ocp
+        opts = ocp.CheckpointManagerOptions(max_to_keep=self.max_to_keep, create=True,
                                             enable_async_checkpointing=False)
         self._mngr = ocp.CheckpointManager(
             self.directory, options=opts,
@@ -219,15 +296,37 @@ class Checkpointer:
 
     def save(self, step: int, state) -> None:
         """Save ``state`` as checkpoint ``step`` (blocking; overwrites nothing: an existing step is
-        kept as it is)."""
+        kept as it is).
+
+        Raises ``CheckpointSaveError`` naming the directory when there is not enough free space for
+        it (checked first) or when writing fails (disk full, read-only, ...); the checkpoints saved
+        before stay intact (an unfinished save is only a temporary directory, ignored on restore).
+        """
         ocp = self._ocp
         if step in self.all_steps():
             return
+        latest = self.latest_step()
+        intact = (f"the previous checkpoints ({'latest: ' + str(latest) if latest is not None else 'none'}) "
+                  f"are intact; fix the cause and resume the run from the latest one")
+        need = state_nbytes(state) + FREE_SPACE_MARGIN
+        try:
+            free = free_bytes(self.directory)
+        except OSError:
+            free = None
+        if free is not None and free < need:
+            raise CheckpointSaveError(
+                f"cannot save checkpoint {step} to {self.directory}: not enough free space "
+                f"({free / 1e6:.1f} MB free, about {need / 1e6:.1f} MB needed); {intact}")
         meta = {"format_version": FORMAT_VERSION, "poetjax_version": poetjax.__version__,
-                "fingerprint": self.fingerprint, "step": int(step)}
-        self._mngr.save(int(step), args=ocp.args.Composite(state=ocp.args.StandardSave(state),
-                                                           meta=ocp.args.JsonSave(meta)))
-        self._mngr.wait_until_finished()
+                "fingerprint": self.fingerprint, "step": int(step), "digest": state_digest(state)}
+        try:
+            self._mngr.save(int(step), args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                                               meta=ocp.args.JsonSave(meta)))
+            self._mngr.wait_until_finished()
+        except Exception as e:  # noqa: BLE001 - orbax may wrap the OSError
+            cause = _os_error(e) if isinstance(e, OSError) else f"{type(e).__name__}: {e}"
+            raise CheckpointSaveError(f"cannot save checkpoint {step} to {self.directory} "
+                                      f"({cause}); {intact}") from e
 
     def restore(self, template, step: int | None = None):
         """Restore checkpoint ``step`` (default: the latest) into the structure of ``template``.
@@ -246,16 +345,20 @@ class Checkpointer:
             raise CheckpointError(f"checkpoint {step} not found in {self.directory} "
                                   f"(available: {steps})")
         where = f"checkpoint {step} in {self.directory}"
-        hint = (f"available checkpoints: {steps}; delete the damaged step directory to resume "
-                f"from an earlier one")
+        hint = (f"available checkpoints: {steps}; the runner resumes from the newest one that "
+                f"restores")
         try:
             meta = self._mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
         except Exception as e:  # noqa: BLE001 - any read failure means a damaged checkpoint
             raise CheckpointError(f"{where} is corrupted or incomplete (metadata unreadable: "
                                   f"{type(e).__name__}: {e}); {hint}") from e
         if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
-            raise CheckpointError(f"{where}: unsupported or missing format_version "
-                                  f"{(meta or {}).get('format_version')!r}; {hint}")
+            found = meta.get("format_version") if isinstance(meta, dict) else None
+            raise CheckpointError(f"{where}: incompatible version: format_version {found!r} "
+                                  f"(written by poetjax "
+                                  f"{(meta.get('poetjax_version') if isinstance(meta, dict) else None)!r}) "
+                                  f"is not supported, this poetjax {poetjax.__version__} reads "
+                                  f"format_version {FORMAT_VERSION}; {hint}")
         if meta.get("fingerprint") != self.fingerprint:
             raise CheckpointError(f"{where} was written by a different run config (fingerprint "
                                   f"{str(meta.get('fingerprint'))[:12]} != {self.fingerprint[:12]})")
@@ -282,7 +385,55 @@ class Checkpointer:
         except Exception as e:  # noqa: BLE001
             raise CheckpointError(f"{where} is corrupted or incomplete ({type(e).__name__}: {e}); "
                                   f"{hint}") from e
+        digest = meta.get("digest")
+        if digest is not None and state_digest(restored) != digest:
+            raise CheckpointError(f"{where} is corrupted: its arrays do not match the SHA-256 digest "
+                                  f"saved with it; {hint}")
         return restored
+
+    def restore_newest(self, template):
+        """Restore the newest checkpoint that passes every check; returns (state, step, refused).
+
+        ``refused`` lists ``(step, reason)`` for every newer checkpoint that was refused
+        (corrupted, truncated, another config, incompatible version or layout). Raises
+        ``NoCheckpointError`` if the directory holds no checkpoint, ``CheckpointError`` listing every
+        reason if none restores (nothing is changed on disk).
+        """
+        steps = sorted(self.all_steps(), reverse=True)
+        if not steps:
+            raise NoCheckpointError(f"no checkpoint found in {self.directory}")
+        refused = []
+        for step in steps:
+            try:
+                return self.restore(template, step), int(step), refused
+            except CheckpointError as e:
+                refused.append((int(step), str(e)))
+        lines = "\n".join(f"  checkpoint {s}: {r}" for s, r in refused)
+        raise CheckpointError(f"no usable checkpoint in {self.directory}; every one was refused "
+                              f"(nothing was changed):\n{lines}")
+
+    def quarantine(self, steps) -> list:
+        """Move the step directories ``steps`` into ``run_dir/quarantine/`` (nothing is deleted);
+        returns the new paths. Reopens the manager so that these steps are forgotten."""
+        moved = []
+        self._mngr.close()
+        try:
+            for step in steps:
+                src = self.directory / str(int(step))
+                if not src.exists():
+                    continue
+                dest_dir = self.run_dir.absolute() / QUARANTINE_DIR
+                dest_dir.mkdir(parents=True, exist_ok=True)
+                dest = dest_dir / f"checkpoint-{int(step)}-{time.strftime('%Y%m%d-%H%M%S')}"
+                n = 1
+                while dest.exists():
+                    n += 1
+                    dest = dest_dir / f"checkpoint-{int(step)}-{time.strftime('%Y%m%d-%H%M%S')}-{n}"
+                os.replace(src, dest)
+                moved.append(dest)
+        finally:
+            self._open()
+        return moved
 
     def close(self) -> None:
         self._mngr.close()

@@ -1,7 +1,9 @@
 """The hand-made curricula of the paper (§3.2, REFERENCE §6): Static and RRI.
 
 Both evolve ONE agent-population with the same GA as POET (``ga.generation``) and count evaluations
-the same way (2P per generation). They share POET's protocol so one runner drives all three methods::
+the same way (2P per generation); with ``optimizer="es"`` they train one ES agent (OpenAI-ES on the
+controller, fixed body, ``poetjax.es``; 2K + 1 evaluations per generation) instead, exactly as POET
+would (``poetjax.optimizers``). They share POET's protocol so one runner drives all three methods::
 
     Method.Config            frozen, hashable config dataclass (``ga`` and ``budget`` fields)
     Method.init(key, cfg)    -> state pytree
@@ -19,10 +21,10 @@ The population trains ``block`` (5) generations in each, cycling: generation g (
 environment ``(g // block) % 5``. After every generation in one of the four feature environments, if
 the best individual's fitness that generation (``GenStats.best_fitness``: the best survivor, which is
 also the best of every individual evaluated that generation, since crowding keeps the fitter of
-each competition) is ``>= harden_threshold`` (150), that environment is hardened by one upward
-mutation step of its feature (``env_mutation.harden``): pits +0.4 on both bounds, roughness
-``+U(0, 0.6)``, stumps +0.2 on both bounds, stairs either +0.2 on both height bounds or +1 step (1/2
-each), clipped to the bounds. So an environment can harden up to ``block`` times in one visit.
+each competition; with ES: the mean's fitness that generation) is ``>= harden_threshold`` (150),
+that environment is hardened by one upward mutation step of its feature (``env_mutation.harden``):
+pits +0.4 on both bounds, roughness ``+U(0, 0.6)``, stumps +0.2 on both bounds, stairs either +0.2
+on both height bounds or +1 step (1/2 each), clipped to the bounds. So an environment can harden up to ``block`` times in one visit.
 """
 
 from __future__ import annotations
@@ -35,7 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from poetjax import env_mutation, ga, terrain
+from poetjax import env_mutation, ga, optimizers, terrain
+from poetjax.es import ESConfig
 from poetjax.ga import EvalFn, GAConfig
 from poetjax.terrain import EnvParams
 
@@ -58,6 +61,7 @@ def _check_common(name, cfg):
 
     if not isinstance(cfg.ga, GAConfig):
         bad("ga", "a poetjax.ga.GAConfig")
+    optimizers.check(cfg.optimizer, cfg, name)
     if not _is_int(cfg.budget) or not 1 <= cfg.budget <= BUDGET_MAX:
         bad("budget", f"an int in [1, {BUDGET_MAX}]")
     return bad
@@ -74,10 +78,13 @@ def _evaluations(state) -> jax.Array:
 
 @dataclasses.dataclass(frozen=True)
 class StaticConfig:
-    """Static curriculum: the GA on one flat environment for ``budget`` evaluations."""
+    """Static curriculum: the GA (or ES, ``optimizer="es"``) on one flat environment for ``budget``
+    evaluations."""
 
     budget: int = 384_000
     ga: GAConfig = dataclasses.field(default_factory=GAConfig)
+    optimizer: str = "ga"
+    es: ESConfig = dataclasses.field(default_factory=ESConfig)
 
     def __post_init__(self):
         _check_common("StaticConfig", self)
@@ -85,8 +92,8 @@ class StaticConfig:
 
 @flax.struct.dataclass
 class StaticState:
-    """env: the flat EnvParams (unbatched); pop: ga.Population (P individuals); generation,
-    evals_train () int32; key (2,) uint32."""
+    """env: the flat EnvParams (unbatched); pop: ga.Population (P individuals; ES: an es.ESState);
+    generation, evals_train () int32; key (2,) uint32."""
 
     env: EnvParams
     pop: ga.Population
@@ -97,7 +104,8 @@ class StaticState:
 
 def _static_step(state: StaticState, cfg: StaticConfig, eval_fn: EvalFn):
     key, sub = jax.random.split(state.key)
-    pop, stats = ga.generation(sub, state.pop, state.env, cfg.ga, eval_fn)
+    opt, ocfg = optimizers.of(cfg)
+    pop, stats = opt.generation(sub, state.pop, state.env, ocfg, eval_fn)
     state = state.replace(pop=pop, generation=state.generation + 1,
                           evals_train=state.evals_train + stats.evaluations, key=key)
     metrics = {"generation": state.generation, "evaluations": state.evals_train,
@@ -120,7 +128,8 @@ class Static:
     @staticmethod
     def init(key: jax.Array, cfg: StaticConfig) -> StaticState:
         k_pop, k_state = jax.random.split(key)
-        return StaticState(env=terrain.flat(), pop=ga.init(k_pop, cfg.ga),
+        opt, ocfg = optimizers.of(cfg)
+        return StaticState(env=terrain.flat(), pop=opt.init(k_pop, ocfg),
                            generation=jnp.int32(0), evals_train=jnp.int32(0), key=k_state)
 
     @staticmethod
@@ -172,6 +181,8 @@ class RRIConfig:
     harden_threshold: float = 150.0
     roughness_first: float = 0.6
     ga: GAConfig = dataclasses.field(default_factory=GAConfig)
+    optimizer: str = "ga"
+    es: ESConfig = dataclasses.field(default_factory=ESConfig)
 
     def __post_init__(self):
         bad = _check_common("RRIConfig", self)
@@ -188,8 +199,8 @@ class RRIConfig:
 
 @flax.struct.dataclass
 class RRIState:
-    """envs [5] EnvParams (flat, pits, roughness, stumps, stairs); pop: ga.Population;
-    hardenings (5,) int32 (times each environment was hardened); generation, evals_train () int32;
+    """envs [5] EnvParams (flat, pits, roughness, stumps, stairs); pop: ga.Population (ES:
+    es.ESState); hardenings (5,) int32 (times each environment was hardened); generation, evals_train () int32;
     key (2,) uint32."""
 
     envs: EnvParams
@@ -215,7 +226,8 @@ def _rri_step(state: RRIState, cfg: RRIConfig, eval_fn: EvalFn):
     key, k_gen, k_hard, k_pick = jax.random.split(state.key, 4)
     idx = (state.generation // cfg.block) % 5
     env = jax.tree.map(lambda x: x[idx], state.envs)
-    pop, stats = ga.generation(k_gen, state.pop, env, cfg.ga, eval_fn)
+    opt, ocfg = optimizers.of(cfg)
+    pop, stats = opt.generation(k_gen, state.pop, env, ocfg, eval_fn)
     harden = (idx > 0) & (stats.best_fitness >= cfg.harden_threshold)
     stair_feature = jnp.where(jax.random.bernoulli(k_pick), env_mutation.STAIR_HEIGHT,
                               env_mutation.STAIR_STEPS)
@@ -250,7 +262,8 @@ class RRI:
     @staticmethod
     def init(key: jax.Array, cfg: RRIConfig) -> RRIState:
         k_pop, k_state = jax.random.split(key)
-        return RRIState(envs=rri_environments(cfg), pop=ga.init(k_pop, cfg.ga),
+        opt, ocfg = optimizers.of(cfg)
+        return RRIState(envs=rri_environments(cfg), pop=opt.init(k_pop, ocfg),
                         hardenings=jnp.zeros((5,), jnp.int32), generation=jnp.int32(0),
                         evals_train=jnp.int32(0), key=k_state)
 

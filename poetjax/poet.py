@@ -1,5 +1,10 @@
 """POET with a GA agent-population per environment (REFERENCE §5, paper §2.1 and §3).
 
+The agent optimiser is ``cfg.optimizer``: the paper's GA (default) or OpenAI-ES on the controller
+with a fixed body (Wang et al. 2019; ``poetjax.es``, protocol in ``poetjax.optimizers``). With ES a
+slot's "population" is an ``es.ESState`` (one mean, P = 1), a generation costs 2K + 1 evaluations
+and a score 1; a copied agent (transfer, admission) gets a fresh optimiser (``es.reset``).
+
 Everything lives in one ``POETState`` pytree of **fixed capacity**: ``max_pairs`` (M) pair slots with
 an ``active`` mask, and an archive of ``archive_capacity`` (C) environments. Shapes never change
 during a run, so every function compiles once.
@@ -48,7 +53,8 @@ ANNECS (Wang et al. 2020, "accumulated number of novel environments created and 
     logged every generation.
 
 Evaluation accounting (one evaluation = one individual's multi-rollout fitness = one ``eval_fn``
-row): training adds 2P per active pair per generation (``GenStats.evaluations``); a transfer adds
+row): training adds 2P (ES: 2K + 1) per active pair per generation (``GenStats.evaluations``); a
+transfer adds
 ``n_active**2 * score_k`` (plus, with proposal transfer, ``n_active**2 * (2P * proposal_generations +
 score_k)``); a creation adds ``n_valid_children * n_active * score_k``. Children that are skipped
 (no eligible parent, duplicates of the archive or of an earlier child) cost nothing: their
@@ -66,7 +72,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from poetjax import env_mutation, ga, morphology, novelty, policy, terrain
+from poetjax import env_mutation, ga, novelty, optimizers, terrain
+from poetjax.es import ESConfig
 from poetjax.ga import EvalFn, GAConfig
 from poetjax.terrain import EnvParams
 
@@ -98,6 +105,11 @@ class POETConfig:
     candidate population for ``proposal_generations`` GA generations in the target environment
     before scoring it (the paper uses direct transfer only). ``budget`` is the total number of
     evaluations of a run (checked by the runner between generations).
+
+    ``optimizer`` picks the agent optimiser of every pair (``poetjax.optimizers``): ``"ga"`` (the
+    paper's GA, config ``ga``) or ``"es"`` (OpenAI-ES on the controller with a fixed body, as in
+    Wang et al.'s POET, config ``es``; a pair's score is then its mean's fresh fitness, one
+    evaluation, and ``score_top_k`` is ignored).
     """
 
     max_pairs: int = 20
@@ -115,6 +127,8 @@ class POETConfig:
     score_top_k: int | None = None
     budget: int = 384_000
     ga: GAConfig = dataclasses.field(default_factory=GAConfig)
+    optimizer: str = "ga"
+    es: ESConfig = dataclasses.field(default_factory=ESConfig)
 
     def __post_init__(self):
         def bad(field, allowed):
@@ -122,6 +136,7 @@ class POETConfig:
 
         if not isinstance(self.ga, GAConfig):
             bad("ga", "a poetjax.ga.GAConfig")
+        optimizers.check(self.optimizer, self, "POETConfig")
         for field in ("max_pairs", "transfer_every", "create_every", "num_children", "novelty_k",
                       "proposal_generations"):
             if not _is_int(getattr(self, field)) or getattr(self, field) < 1:
@@ -146,13 +161,16 @@ class POETConfig:
 
     @property
     def score_k(self) -> int:
-        """How many individuals one score evaluates."""
-        return self.ga.pop_size if self.score_top_k is None else int(self.score_top_k)
+        """How many evaluations one score costs (GA: individuals evaluated; ES: 1)."""
+        opt, ocfg = optimizers.of(self)
+        return opt.evaluations_per_score(ocfg, self.score_top_k)
 
     def archive_bound(self) -> int:
         """Archive rows a run can need at most: the root plus ``max_admitted`` per creation, with as
-        many generations as the budget allows for a single pair (2P evaluations each)."""
-        max_gens = self.budget // (2 * self.ga.pop_size) + 1
+        many generations as the budget allows for a single pair (2P evaluations each for the GA,
+        2K + 1 for ES)."""
+        opt, ocfg = optimizers.of(self)
+        max_gens = self.budget // opt.evaluations_per_generation(ocfg) + 1
         return 1 + self.max_admitted * (max_gens // self.create_every)
 
 
@@ -169,7 +187,8 @@ name = "poet"
 class POETState:
     """The whole POET run state (one checkpointable pytree). M = max_pairs, C = archive_capacity.
 
-    env [M] EnvParams; pop [M] ga.Population (weights (M, P, 2720), legs (M, P, 8), fitness (M, P));
+    env [M] EnvParams; pop [M] ga.Population (weights (M, P, 2720), legs (M, P, 8), fitness (M, P);
+    with ``optimizer="es"`` an ``es.ESState`` [M], P = 1, with its optax state);
     active (M,) bool; env_id, parent_id (M,) int32 (-1: padding / root's parent); score,
     train_best (M,) float32 (-inf: not yet scored / trained); archive (C, 8) float32 feature
     vectors, archive_mask (C,) bool, archive_count () int32, archive_env [C] EnvParams;
@@ -179,7 +198,7 @@ class POETState:
     """
 
     env: EnvParams
-    pop: ga.Population
+    pop: ga.Population  # or es.ESState (cfg.optimizer == "es")
     active: jax.Array
     env_id: jax.Array
     parent_id: jax.Array
@@ -232,11 +251,9 @@ def pad_env() -> EnvParams:
 
 
 def pad_population(gcfg: GAConfig) -> ga.Population:
-    """The padding population of unused slots: all-zero weights, default legs, fitness -inf."""
-    p = gcfg.pop_size
-    return ga.Population(weights=jnp.zeros((p, policy.NUM_WEIGHTS), jnp.float32),
-                         legs=jnp.tile(jnp.asarray(morphology.DEFAULT_LEGS), (p, 1)),
-                         fitness=jnp.full((p,), -jnp.inf, jnp.float32))
+    """The padding population of unused slots: all-zero weights, default legs, fitness -inf
+    (``optimizers.GA.pad``; ES: ``es.pad``)."""
+    return optimizers.GA.pad(gcfg)
 
 
 def init(key: jax.Array, cfg: POETConfig) -> POETState:
@@ -250,8 +267,9 @@ def init(key: jax.Array, cfg: POETConfig) -> POETState:
 def _init(key: jax.Array, root: EnvParams, cfg: POETConfig) -> POETState:
     k_pop, k_state = jax.random.split(key)
     m, c = cfg.max_pairs, cfg.archive_capacity
+    opt, ocfg = optimizers.of(cfg)
     env = _put(_broadcast(pad_env(), m), 0, root)
-    pop = _put(_broadcast(pad_population(cfg.ga), m), 0, ga.init(k_pop, cfg.ga))
+    pop = _put(_broadcast(opt.pad(ocfg), m), 0, opt.init(k_pop, ocfg))
     neg1_m = jnp.full((m,), -1, jnp.int32)
     neg1_c = jnp.full((c,), -1, jnp.int32)
     return POETState(
@@ -289,18 +307,12 @@ def score(key: jax.Array, pop: ga.Population, env_params: EnvParams, cfg: POETCo
           eval_fn: EvalFn) -> tuple[jax.Array, jax.Array]:
     """Score of one population in one environment: (best fresh fitness () float32, evaluations ()).
 
-    Freshly evaluates the ``cfg.score_k`` individuals with the highest stored fitness (all of them
-    by default) with one ``eval_fn`` call and returns the best result (NaN counts as -inf).
+    GA: freshly evaluates the ``cfg.score_k`` individuals with the highest stored fitness (all of
+    them by default) with one ``eval_fn`` call and returns the best result (NaN counts as -inf).
+    ES: the mean's fresh fitness (1 evaluation). See ``optimizers``.
     """
-    k = cfg.score_k
-    if k == pop.fitness.shape[0]:
-        w, l = pop.weights, pop.legs
-    else:
-        idx = jax.lax.top_k(pop.fitness, k)[1]
-        w, l = pop.weights[idx], pop.legs[idx]
-    f = jnp.asarray(eval_fn(key, w, l, env_params), jnp.float32)
-    f = jnp.where(jnp.isnan(f), -jnp.inf, f)
-    return f.max(), jnp.int32(k)
+    opt, _ = optimizers.of(cfg)
+    return opt.score(key, pop, env_params, eval_fn, cfg.score_k)
 
 
 class CrossResult(NamedTuple):
@@ -320,9 +332,11 @@ class CrossResult(NamedTuple):
     evaluations: jax.Array
 
 
-def _train_generations(key, pop, env, n, gcfg, eval_fn):
+def _train_generations(key, pop, env, n, cfg, eval_fn):
+    opt, ocfg = optimizers.of(cfg)
+
     def body(p, k):
-        return ga.generation(k, p, env, gcfg, eval_fn)[0], None
+        return opt.generation(k, p, env, ocfg, eval_fn)[0], None
     return jax.lax.scan(body, pop, jax.random.split(key, n))[0]
 
 
@@ -350,7 +364,7 @@ def _cross_score(key, pops, pop_mask, envs, env_mask, incumbent, cfg: POETConfig
             s = jnp.where(pop_mask, s, -jnp.inf)
             if proposal:
                 trained = jax.vmap(lambda kk, p: _train_generations(
-                    kk, p, env, cfg.proposal_generations, cfg.ga, eval_fn))(
+                    kk, p, env, cfg.proposal_generations, cfg, eval_fn))(
                     jax.random.split(k_train, mp), pops)
                 sp = jax.vmap(lambda kk, p: score(kk, p, env, cfg, eval_fn)[0])(
                     jax.random.split(k_prop, mp), trained)
@@ -377,8 +391,10 @@ def _cross_score(key, pops, pop_mask, envs, env_mask, incumbent, cfg: POETConfig
 
     keys = jax.random.split(key, ne)
     s, best, src, is_prop, best_pop, inc_s = jax.lax.map(one_env, (keys, envs, env_mask, incumbent))
-    per_pair = cfg.score_k + (2 * cfg.ga.pop_size * cfg.proposal_generations + cfg.score_k
-                              if proposal else 0)
+    opt, ocfg = optimizers.of(cfg)
+    best_pop = jax.vmap(lambda p: opt.reset(p, ocfg))(best_pop)  # a copied agent (ES: fresh Adam)
+    per_pair = cfg.score_k + (opt.evaluations_per_generation(ocfg) * cfg.proposal_generations
+                              + cfg.score_k if proposal else 0)
     n_evals = (env_mask.sum(dtype=jnp.int32) * pop_mask.sum(dtype=jnp.int32) * per_pair)
     return CrossResult(scores=s, best_score=best, best_src=src, best_proposal=is_prop,
                        best_pop=best_pop, incumbent_score=inc_s, evaluations=n_evals)
@@ -405,7 +421,7 @@ def _mark_solved(state: POETState, cfg: POETConfig) -> POETState:
 
 
 def train_step(state: POETState, cfg: POETConfig, eval_fn: EvalFn) -> tuple[POETState, ga.GenStats]:
-    """One GA generation for every active pair, one vmapped ``ga.generation`` over all M slots.
+    """One GA (or ES) generation for every active pair, one vmapped ``generation`` over all M slots.
 
     Inactive slots are computed (fixed shapes) but their population is left unchanged and their
     evaluations are not counted. Increments ``generation``. Returns the GenStats batched [M]
@@ -413,7 +429,8 @@ def train_step(state: POETState, cfg: POETConfig, eval_fn: EvalFn) -> tuple[POET
     """
     key, sub = jax.random.split(state.key)
     keys = jax.random.split(sub, cfg.max_pairs)
-    new_pop, stats = jax.vmap(lambda k, p, e: ga.generation(k, p, e, cfg.ga, eval_fn))(
+    opt, ocfg = optimizers.of(cfg)
+    new_pop, stats = jax.vmap(lambda k, p, e: opt.generation(k, p, e, ocfg, eval_fn))(
         keys, state.pop, state.env)
     act = state.active
     n = jnp.sum(jnp.where(act, stats.evaluations, 0), dtype=jnp.int32)

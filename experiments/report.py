@@ -1,0 +1,75 @@
+"""`python -m experiments.report RUN_DIRS... --out REPORT_DIR`: the study's figures and report.md.
+
+Usage::
+
+    python -m experiments.report runs/study/*-seed* --out runs/study/report
+    python -m experiments.report runs/study --out report      # a study directory: all its runs
+
+Writes ``poetjax.analysis.report.FIGURES`` (PNGs: diversity over generations, final diversity,
+feature maps and QD grids, global and local generalisation, the morphology strip), ``report.md``
+(each paper finding: what was measured and whether it holds) and ``results.json``. Runs made with
+``--fake-eval`` are scored with the runner's fake evaluation (and the report says so); real runs
+with ``poetjax.evaluate.make_eval_fn(rollouts, max_steps)`` of their own config.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from poetjax.analysis import report, suites
+
+
+def eval_fn_for(run):
+    """The EvalFn a run's populations are scored with (fake for --fake-eval runs)."""
+    if run.fake_eval:
+        from experiments.runner import fake_eval_fn
+        return fake_eval_fn
+    from poetjax.evaluate import make_eval_fn  # lazy: the physics stack
+    return make_eval_fn(rollouts=run.rollouts, max_steps=run.max_steps)
+
+
+def expand(paths) -> list[Path]:
+    """Run directories from the arguments: a run directory itself, or a folder of them."""
+    out = []
+    for p in map(Path, paths):
+        if (p / "config.json").exists():
+            out.append(p)
+        elif p.is_dir():
+            subs = sorted(q for q in p.iterdir() if (q / "config.json").exists())
+            if not subs:
+                raise SystemExit(f"{p}: neither a run directory nor a folder of them")
+            out.extend(subs)
+        else:
+            raise SystemExit(f"{p}: no such run directory")
+    return out
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(prog="python -m experiments.report", description=__doc__.split("\n")[0])
+    ap.add_argument("runs", nargs="+", help="run directories (or folders holding them)")
+    ap.add_argument("--out", required=True, help="report directory")
+    ap.add_argument("--per-category", type=int, default=10, help="environments per suite category")
+    ap.add_argument("--local-per-class", type=int, default=10, help="environments per local class")
+    ap.add_argument("--grid", type=int, default=20, help="QD grid cells per axis")
+    ap.add_argument("--strip-every", type=int, default=40, help="morphology strip interval")
+    ap.add_argument("--env-batch", type=int, default=None,
+                    help="environments per vmapped chunk when scoring (default: all at once)")
+    ap.add_argument("--eval-seed", type=int, default=0, help="rollout keys of the suites")
+    args = ap.parse_args(argv)
+    cfg = report.ReportConfig(suite=suites.SuiteConfig(per_category=args.per_category),
+                              local_per_class=args.local_per_class, grid_bins=args.grid,
+                              strip_every=args.strip_every, env_batch=args.env_batch,
+                              eval_seed=args.eval_seed)
+    t0 = time.perf_counter()
+    res = report.build(expand(args.runs), args.out, eval_fn_for, cfg)
+    print(f"[report] done in {time.perf_counter() - t0:.0f} s: {Path(args.out) / 'report.md'}")
+    for f in res["findings"]:
+        print(f"[report]   {f['verdict']:>15}: {f['finding']}")
+    return res
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main(sys.argv[1:])

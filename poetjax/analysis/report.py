@@ -1,0 +1,396 @@
+"""The study report: the paper's figures and a report.md of its findings, from run directories.
+
+``build(run_dirs, out_dir, eval_fn_for)`` reads every run (``rundirs.load``), measures
+
+* diversity: the per-generation curve of metrics.jsonl (POET: the oldest, flat pair) and the final
+  population's diversity (``diversity.population`` of the tracked final population);
+* feature maps: every body of ``morphologies.bin`` (all populations), the QD grid per run, the
+  fraction of cells holding a "good" body (best fitness >= ``quality_fraction`` x the best cell of
+  any run) and the late coverage (fraction of cells visited by the tracked population in the last
+  ``late_fraction`` of its generations: a low value = converged morphologies);
+* generalisation: the tracked final population scored in the 50 environments of the global suite
+  (one batched call per run); local generalisation: each final population scored in mutations of
+  its own environment(s) (one batched call per run);
+* statistics: pairwise Mann-Whitney U with Bonferroni correction per panel. Samples are runs for
+  diversity and feature-map measures, and (run, environment) scores pooled over a method's runs
+  for the suites (each point of the paper's box plots is one population in one environment);
+
+and writes ``FIGURES`` (PNGs), ``report.md`` (one line per paper finding: what was measured and
+whether it holds) and ``results.json`` (every number). ``eval_fn_for(run)`` gives the EvalFn a
+run's populations are scored with (the runner's real one, or its fake one for ``--fake-eval``
+runs); the library itself never imports ``experiments``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from poetjax.analysis import diversity, feature_maps, figures, rundirs, scoring, stats, suites
+
+FIGURES = ("diversity_over_generations.png", "final_diversity.png", "feature_maps.png",
+           "generalisation.png", "local_generalisation.png", "morphology_strip.png")
+
+
+@dataclasses.dataclass(frozen=True)
+class ReportConfig:
+    """suite: the global suite; local_counts / local_per_class: the local suites; grid_bins: QD
+    grid cells per axis; strip_every: the morphology strip's interval (the paper's 40; shorter runs
+    get ~8 frames); eval_seed: rollout keys of the suites (the same for every run); env_batch:
+    environments per vmapped chunk (None: all); quality_fraction, late_fraction: see the module."""
+
+    suite: suites.SuiteConfig = suites.SuiteConfig()
+    local_counts: tuple = suites.LOCAL_COUNTS
+    local_per_class: int = 10
+    grid_bins: int = feature_maps.DEFAULT_BINS
+    strip_every: int = 40
+    eval_seed: int = 0
+    env_batch: int | None = None
+    quality_fraction: float = 0.5
+    late_fraction: float = 0.25
+
+
+# --------------------------------------------------------------------------------------------------
+# Measurements
+# --------------------------------------------------------------------------------------------------
+
+
+def _cat_envs(envs_list):
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *envs_list)
+
+
+def _generalisation(run, suite_envs, eval_fn, cfg) -> dict:
+    w, legs, _ = run.tracked_population()
+    flat = _cat_envs([suite_envs[c] for c in suites.CATEGORIES])
+    e = len(flat.roughness)
+    key = jax.random.fold_in(jax.random.PRNGKey(cfg.eval_seed), 1)
+    s = scoring.score_in_envs(key, np.broadcast_to(w, (e,) + w.shape),
+                              np.broadcast_to(legs, (e,) + legs.shape), flat, eval_fn,
+                              cfg.env_batch)
+    per = cfg.suite.per_category
+    return {c: s[i * per:(i + 1) * per] for i, c in enumerate(suites.CATEGORIES)}
+
+
+def _local(run, eval_fn, cfg) -> dict:
+    envs, pop_index = run.own_environments()
+    w_all, l_all = run.populations()
+    suite = suites.local_suite(envs, cfg.local_counts, cfg.local_per_class)
+    flat = _cat_envs([suite[k][0] for k in cfg.local_counts])
+    pops = np.concatenate([pop_index[suite[k][1]] for k in cfg.local_counts])
+    key = jax.random.fold_in(jax.random.PRNGKey(cfg.eval_seed), 2)
+    s = scoring.score_in_envs(key, w_all[pops], l_all[pops], flat, eval_fn, cfg.env_batch)
+    n = cfg.local_per_class
+    return {int(k): s[i * n:(i + 1) * n] for i, k in enumerate(cfg.local_counts)}
+
+
+def _late_coverage(run, cfg) -> float:
+    h = run.history.tracked()
+    if len(h.generation) == 0:
+        return float("nan")
+    g_max = int(h.generation.max())
+    late = h.select(h.generation >= max(1, int(np.ceil((1 - cfg.late_fraction) * g_max))))
+    if len(late.generation) == 0:
+        late = h.select(h.generation == g_max)
+    legs, fit, _ = late.bodies()
+    return feature_maps.qd_grid(legs, fit, cfg.grid_bins).coverage
+
+
+def _best_per_generation(run, every: int):
+    h = run.history.tracked()
+    out = []
+    for g in range(0, int(h.generation.max()) + 1 if len(h.generation) else 0, every):
+        idx = np.flatnonzero(h.generation == g)
+        if idx.size == 0:
+            continue
+        f = h.fitness[idx[0]]
+        i = int(np.argmax(np.where(np.isfinite(f), f, -np.inf)))
+        out.append((g, h.legs[idx[0], i], float(f[i])))
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Findings
+# --------------------------------------------------------------------------------------------------
+
+
+def _claim_greater(name, comps, a, b, what, paper):
+    try:
+        verdict, c = stats.greater(comps, a, b)
+    except KeyError:
+        return {"finding": name, "paper": paper, "measured": f"not measured (no {a} or {b} runs)",
+                "verdict": "not measured"}
+    la, lb = figures.LABELS.get(a, a), figures.LABELS.get(b, b)
+    sw = (c.a, c.b) != (a, b)
+    u = c.n_a * c.n_b - c.u if sw else c.u
+    med_a, med_b = (c.median_b, c.median_a) if sw else (c.median_a, c.median_b)
+    measured = (f"{what}: median {la} {med_a:.3g} vs {lb} {med_b:.3g}; U={u:.1f}, p={c.p:.3g}, "
+                f"Bonferroni p={c.p_adj:.3g} ({c.stars}), n={c.n_b if sw else c.n_a},"
+                f"{c.n_a if sw else c.n_b}")
+    return {"finding": name, "paper": paper, "measured": measured, "verdict": verdict}
+
+
+def _claim_similar(name, comps, what, paper):
+    if not comps:
+        return {"finding": name, "paper": paper, "measured": "not measured",
+                "verdict": "not measured"}
+    sig = [c for c in comps if np.isfinite(c.p_adj) and c.p_adj < stats.ALPHA]
+    parts = "; ".join(f"{figures.LABELS.get(c.a, c.a)} vs {figures.LABELS.get(c.b, c.b)} "
+                      f"U={c.u:.1f}, p_bonf={c.p_adj:.3g} ({c.stars})" for c in comps)
+    verdict = "holds" if not sig else "does not hold"
+    return {"finding": name, "paper": paper, "measured": f"{what}: {parts}", "verdict": verdict}
+
+
+def findings(cmp: dict) -> list[dict]:
+    """The paper's findings (§4, §5) checked against this study's comparisons ``cmp``."""
+    d, dm = cmp["final_diversity"]["final"], cmp["mean_diversity"]["mean"]
+    g, lo = cmp["generalisation"], cmp["local_generalisation"]
+    qd, late = cmp["qd_good_cells"]["good cells"], cmp["late_coverage"]["late coverage"]
+    last = max(lo) if lo else 8
+    out = [
+        _claim_greater("POET final diversity > Static", d, "poet", "static",
+                       "final population diversity", "Fig. 4 right, p < 0.01"),
+        _claim_greater("POET final diversity > RRI", d, "poet", "rri",
+                       "final population diversity", "Fig. 4 right, p < 0.01"),
+        _claim_greater("POET diversity > Static throughout the run", dm, "poet", "static",
+                       "diversity averaged over generations", "Fig. 4 left"),
+        _claim_greater("POET diversity > RRI throughout the run", dm, "poet", "rri",
+                       "diversity averaged over generations", "Fig. 4 left"),
+        _claim_greater("RRI final diversity < Static", d, "static", "rri",
+                       "final population diversity", "§5: RRI had decreased diversity"),
+        _claim_greater("POET > RRI in flat unseen environments", g.get("flat", []), "poet", "rri",
+                       "scores in the flat category", "Fig. 6, p < 0.0001"),
+        _claim_greater("Static > RRI in flat unseen environments", g.get("flat", []), "static",
+                       "rri", "scores in the flat category", "Fig. 6, p < 0.0001"),
+        _claim_similar("All three similar in simple unseen environments", g.get("simple", []),
+                       "scores in the simple category", "Fig. 6: no significant difference"),
+        _claim_greater("RRI > POET in the hardest (three features) environments",
+                       g.get("three", []), "rri", "poet", "scores in the three-feature category",
+                       "Fig. 6, p < 0.0001"),
+        _claim_greater("RRI > Static in the hardest (three features) environments",
+                       g.get("three", []), "rri", "static",
+                       "scores in the three-feature category", "Fig. 6, p < 0.0001"),
+        _claim_greater("POET > RRI in its own (original) environments", lo.get(0, []), "poet",
+                       "rri", "local scores, 0 mutations", "Fig. 7, p < 0.05"),
+        _claim_greater("POET > RRI after 1 mutation of its environments", lo.get(1, []), "poet",
+                       "rri", "local scores, 1 mutation", "Fig. 7, p < 0.05"),
+        _claim_greater(f"RRI > POET after {last} mutations of their environments",
+                       lo.get(last, []), "rri", "poet", f"local scores, {last} mutations",
+                       "Fig. 7, p < 0.05"),
+        _claim_greater("POET finds good controllers for more morphologies than Static", qd,
+                       "poet", "static", "fraction of QD cells with a good body",
+                       "Fig. 5 / §5 (visual)"),
+        _claim_greater("POET finds good controllers for more morphologies than RRI", qd, "poet",
+                       "rri", "fraction of QD cells with a good body", "Fig. 5 / §5 (visual)"),
+        _claim_greater("POET converges morphologically more slowly than Static", late, "poet",
+                       "static", "feature-map coverage of the last quarter of the run",
+                       "Fig. 5 / §5 (visual)"),
+        _claim_greater("POET converges morphologically more slowly than RRI", late, "poet",
+                       "rri", "feature-map coverage of the last quarter of the run",
+                       "Fig. 5 / §5 (visual)"),
+    ]
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Build
+# --------------------------------------------------------------------------------------------------
+
+
+def _compare_groups(data: dict) -> dict:
+    return {g: stats.compare(v) for g, v in data.items()}
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return float(x) if np.isfinite(x) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    return x
+
+
+def _comparison_json(c: stats.Comparison) -> dict:
+    return _jsonable(c._asdict())
+
+
+def build(run_dirs, out_dir, eval_fn_for, cfg: ReportConfig = ReportConfig(), log=print,
+          strips: bool = True) -> dict:
+    """Write FIGURES, report.md and results.json for ``run_dirs`` to ``out_dir``; returns the
+    results dict (also with the matplotlib figures under ``"figures"``, for notebooks)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = [rundirs.load(d) for d in run_dirs]
+    if not runs:
+        raise ValueError("report: no run directories given")
+    fakes = {r.fake_eval for r in runs}
+    if len(fakes) > 1:
+        raise ValueError("report: mixing --fake-eval runs with real ones: "
+                         + ", ".join(f"{r.path} (fake={r.fake_eval})" for r in runs))
+    groups = rundirs.by_method(runs)
+    log(f"[report] {len(runs)} runs: " + ", ".join(f"{figures.LABELS.get(m, m)} x {len(rs)}"
+                                                   for m, rs in groups.items()))
+
+    # diversity
+    curves = {m: [r.diversity_curve()[0::2] for r in rs] for m, rs in groups.items()}
+    final_div = {m: np.array([diversity.population(r.tracked_population()[1]) for r in rs])
+                 for m, rs in groups.items()}
+    mean_div = {m: np.array([np.nanmean(r.diversity_curve()[2]) if r.metrics else np.nan
+                             for r in rs]) for m, rs in groups.items()}
+
+    # feature maps
+    grids = {m: [] for m in groups}
+    bodies = {}
+    for m, rs in groups.items():
+        for r in rs:
+            legs, fit, gen = r.history.bodies()
+            grids[m].append(feature_maps.qd_grid(legs, fit, cfg.grid_bins))
+            if r is rs[0]:
+                bodies[m] = (r.label, legs, fit, gen, grids[m][-1])
+    cell_best = [np.nanmax(gr.best) for gs in grids.values() for gr in gs
+                 if np.isfinite(gr.best).any()]
+    quality = cfg.quality_fraction * max(cell_best) if cell_best else float("nan")
+    good_cells = {m: np.array([gr.filled(quality) for gr in gs]) for m, gs in grids.items()}
+    late_cov = {m: np.array([_late_coverage(r, cfg) for r in rs]) for m, rs in groups.items()}
+
+    # generalisation
+    suite_envs = suites.generalisation_suite(cfg.suite)
+    gen_scores = {m: [] for m in groups}
+    loc_scores = {m: [] for m in groups}
+    for m, rs in groups.items():
+        for r in rs:
+            fn = eval_fn_for(r)
+            log(f"[report] scoring {r.label} ({r.path}) in the global and local suites")
+            gen_scores[m].append(_generalisation(r, suite_envs, fn, cfg))
+            loc_scores[m].append(_local(r, fn, cfg))
+    gen_data = {c: {m: np.concatenate([s[c] for s in gen_scores[m]]) for m in groups}
+                for c in suites.CATEGORIES}
+    loc_data = {k: {m: np.concatenate([s[k] for s in loc_scores[m]]) for m in groups}
+                for k in cfg.local_counts}
+
+    cmp = {
+        "final_diversity": _compare_groups({"final": final_div}),
+        "mean_diversity": _compare_groups({"mean": mean_div}),
+        "qd_good_cells": _compare_groups({"good cells": good_cells}),
+        "late_coverage": _compare_groups({"late coverage": late_cov}),
+        "generalisation": _compare_groups(gen_data),
+        "local_generalisation": _compare_groups(loc_data),
+    }
+    found = findings(cmp)
+
+    # figures
+    figs = {}
+    figs["diversity_over_generations.png"] = figures.diversity_over_generations(curves)
+    figs["final_diversity.png"] = figures.boxplots_with_stars(
+        {"final population": final_div}, {"final population": cmp["final_diversity"]["final"]},
+        "Morphological diversity of the final populations", "diversity (mean L1, px)")
+    figs["feature_maps.png"] = figures.feature_map_figure(bodies)
+    figs["generalisation.png"] = figures.boxplots_with_stars(
+        gen_data, cmp["generalisation"], "Unseen environments (global suite)", "score",
+        xlabel="category (features above threshold)")
+    figs["local_generalisation.png"] = figures.boxplots_with_stars(
+        {f"{k}": v for k, v in loc_data.items()},
+        {f"{k}": v for k, v in cmp["local_generalisation"].items()},
+        "Own environments mutated k times (local suites)", "score", xlabel="mutations k")
+    strip_info = {}
+    if strips:
+        figs["morphology_strip.png"], strip_info = _strips(groups, cfg)
+    for name, fig in figs.items():
+        figures.save(fig, out / name)
+
+    results = {
+        "created": datetime.datetime.now().isoformat(timespec="seconds"),
+        "runs": [{"path": str(r.path), "method": r.method, "seed": r.seed, "preset": r.preset,
+                  "fake_eval": r.fake_eval, "generations": r.generations,
+                  "evaluations": r.metrics[-1]["evaluations"] if r.metrics else 0}
+                 for r in runs],
+        "config": _jsonable(dataclasses.asdict(cfg)),
+        "final_diversity": final_div, "mean_diversity": mean_div,
+        "qd_quality_threshold": quality, "qd_good_cells": good_cells,
+        "late_coverage": late_cov,
+        "generalisation": {c: {m: v for m, v in d.items()} for c, d in gen_data.items()},
+        "local_generalisation": {k: {m: v for m, v in d.items()} for k, d in loc_data.items()},
+        "comparisons": {k: {g: [_comparison_json(c) for c in cs] for g, cs in v.items()}
+                        for k, v in cmp.items()},
+        "findings": found, "strips": strip_info,
+    }
+    (out / "results.json").write_text(json.dumps(_jsonable(results), indent=1))
+    (out / "report.md").write_text(_markdown(results, runs, groups, cfg))
+    log(f"[report] wrote {len(figs)} figures, report.md and results.json to {out}")
+    results["figures"] = figs
+    return results
+
+
+def _strips(groups, cfg):
+    from poetjax import render  # lazy: imports the walker geometry
+
+    images, labels, info = [], [], {}
+    for m, rs in groups.items():
+        r = rs[0]
+        every = figures.strip_every(r.generations, cfg.strip_every)
+        best = _best_per_generation(r, every)
+        if not best:
+            continue
+        f = render.morphology_strip([b[1] for b in best],
+                                    labels=[f"g{g}" + (f" {fit:.0f}" if np.isfinite(fit) else "")
+                                            for g, _, fit in best])
+        images.append(figures.to_image(f))
+        labels.append(f"{r.label}: best body of the {'flat pair' if m == 'poet' else 'population'}"
+                      f" every {every} generations (label: generation, fitness)")
+        info[m] = {"run": str(r.path), "every": every, "generations": [b[0] for b in best],
+                   "legs": [b[1].tolist() for b in best], "fitness": [b[2] for b in best]}
+    return figures.image_rows(images, labels), info
+
+
+def _markdown(results, runs, groups, cfg) -> str:
+    fake = any(r.fake_eval for r in runs)
+    lines = ["# Study report", ""]
+    lines.append(f"Created {results['created']} from {len(runs)} run directories ("
+                 + ", ".join(f"{figures.LABELS.get(m, m)}: {len(rs)}" for m, rs in groups.items())
+                 + f"; presets {sorted({r.preset for r in runs})}).")
+    if fake:
+        lines += ["", "**These runs used the runner's FAKE evaluation (`--fake-eval`): the numbers "
+                  "test the pipeline, not the paper.**"]
+    lines += ["", "Statistics: two-sided Mann-Whitney U per pair of methods, Bonferroni-corrected "
+              "over the pairs of a panel; **** p < 0.0001, *** < 0.001, ** < 0.01, * < 0.05, ns. "
+              "A directional finding holds when the corrected p < 0.05 and the first method ranks "
+              "higher. Samples: one per run for diversity and feature-map measures; one per (run, "
+              "environment) for the suites. With few runs per method nothing can be significant "
+              "(two runs vs two: the smallest two-sided p is 0.33).", ""]
+    lines += ["## Findings of the paper", "", "| # | finding (paper) | measured here | verdict |",
+              "|---|---|---|---|"]
+    for i, f in enumerate(results["findings"], 1):
+        lines.append(f"| {i} | {f['finding']} ({f['paper']}) | {f['measured']} | "
+                     f"**{f['verdict']}** |")
+    lines += ["", "## Figures", ""]
+    for name in FIGURES:
+        lines.append(f"![{name}]({name})")
+    lines += ["", "## Runs", "", "| run | method | seed | preset | generations | evaluations |",
+              "|---|---|---|---|---|---|"]
+    for r in results["runs"]:
+        lines.append(f"| `{r['path']}` | {r['method']} | {r['seed']} | {r['preset']} | "
+                     f"{r['generations']} | {r['evaluations']} |")
+    lines += ["", "## Settings", "",
+              f"- global suite: {cfg.suite.per_category} environments x {len(suites.CATEGORIES)} "
+              f"categories {suites.CATEGORIES}, seed {cfg.suite.seed}, thresholds roughness "
+              f"{suites.THRESHOLDS[0]}, pit gap {suites.THRESHOLDS[1]}, stump height "
+              f"{suites.THRESHOLDS[2]} (upper bounds), above-threshold values up to "
+              f"{cfg.suite.above_factor} x threshold",
+              f"- local suites: {cfg.local_per_class} environments per class, mutations "
+              f"{tuple(cfg.local_counts)}, offsets roughness {suites.LOCAL_OFFSETS[0]}, others "
+              f"{suites.LOCAL_OFFSETS[1]}",
+              f"- QD grid {cfg.grid_bins} x {cfg.grid_bins}; good cell: best fitness >= "
+              f"{cfg.quality_fraction} x best cell of any run = "
+              f"{results['qd_quality_threshold']:.4g}",
+              f"- late coverage: the last {cfg.late_fraction:.0%} of the tracked population's "
+              f"generations", ""]
+    return "\n".join(lines) + "\n"

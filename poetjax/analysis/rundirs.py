@@ -1,0 +1,113 @@
+"""Reading a run directory written by ``experiments.runner`` (config.json, metrics.jsonl,
+final_population.npz, morphologies.bin) into one ``Run`` record for the analysis."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from poetjax.analysis import history as _history
+from poetjax.analysis import suites
+
+METHOD_ORDER = ("static", "rri", "poet")
+METHOD_LABELS = {"static": "Static", "rri": "RRI", "poet": "POET"}
+
+
+class Run(NamedTuple):
+    """path; method ('static' | 'rri' | 'poet'); seed; preset; fake_eval; max_steps; rollouts;
+    pop_size; config (config.json's dict); metrics (list of metrics.jsonl records); final (the
+    arrays of final_population.npz); history (``history.History``)."""
+
+    path: Path
+    method: str
+    seed: int
+    preset: str
+    fake_eval: bool
+    max_steps: int
+    rollouts: int
+    pop_size: int
+    config: dict
+    metrics: list
+    final: dict
+    history: _history.History
+
+    @property
+    def label(self) -> str:
+        return f"{METHOD_LABELS.get(self.method, self.method)} seed {self.seed}"
+
+    @property
+    def generations(self) -> int:
+        return int(self.metrics[-1]["generation"]) if self.metrics else 0
+
+    def diversity_curve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(generation (G,), evaluations (G,), diversity (G,)) from metrics.jsonl: the population's
+        (POET: the oldest, flat pair's) diversity after every generation."""
+        g = np.array([r["generation"] for r in self.metrics], np.int64)
+        e = np.array([r["evaluations"] for r in self.metrics], np.int64)
+        d = np.array([np.nan if r.get("diversity") is None else r["diversity"]
+                      for r in self.metrics], np.float64)
+        return g, e, d
+
+    def tracked_population(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(weights (P, W), legs (P, 8), fitness (P,)) of the final population that the paper
+        follows: the only one (Static, RRI) or POET's oldest active pair (the flat root's)."""
+        w, legs, fit = self.final["weights"], self.final["legs"], self.final["fitness"]
+        if w.ndim == 2:
+            return w, legs, fit
+        i = int(np.argmin(self.final["env_id"]))
+        return w[i], legs[i], fit[i]
+
+    def own_environments(self):
+        """(EnvParams [n] of the run's final environments, population index (n,) into
+        ``populations()``): Static its flat environment, RRI its five, POET its active pairs'."""
+        f = np.asarray(self.final["env_features"], np.float32).reshape(-1, 8)
+        pop_index = (np.arange(len(f)) if self.final["weights"].ndim == 3
+                     else np.zeros(len(f), np.int64))
+        return suites.params_from_features(f), pop_index
+
+    def populations(self) -> tuple[np.ndarray, np.ndarray]:
+        """(weights (n, P, W), legs (n, P, 8)) of every final population (n = 1 except POET)."""
+        w, legs = self.final["weights"], self.final["legs"]
+        return (w, legs) if w.ndim == 3 else (w[None], legs[None])
+
+
+def load(run_dir) -> Run:
+    """Read one run directory; raises FileNotFoundError naming the missing file."""
+    path = Path(run_dir)
+    cfg_path = path / "config.json"
+    if not cfg_path.exists():
+        raise FileNotFoundError(f"{path}: no config.json (not a run directory)")
+    config = json.loads(cfg_path.read_text())
+    final_path = path / "final_population.npz"
+    if not final_path.exists():
+        raise FileNotFoundError(f"{path}: no final_population.npz (the run has not finished; "
+                                f"resume it with --resume {path})")
+    metrics = []
+    mpath = path / "metrics.jsonl"
+    if mpath.exists():
+        for line in mpath.read_text().splitlines():
+            try:
+                metrics.append(json.loads(line))
+            except ValueError:
+                break
+    with np.load(final_path) as z:
+        final = {k: z[k] for k in z.files}
+    run = config["run"]
+    ga = config["config"]["ga"]
+    return Run(path=path, method=config["method"], seed=int(run["seed"]), preset=run["preset"],
+               fake_eval=bool(run.get("fake_eval", False)), max_steps=int(run["max_steps"]),
+               rollouts=int(ga.get("rollouts", 4)), pop_size=int(ga["pop_size"]), config=config,
+               metrics=metrics, final=final, history=_history.load(path))
+
+
+def by_method(runs) -> dict[str, list[Run]]:
+    """{method: runs (by seed)} in the paper's order (Static, RRI, POET), methods present only."""
+    out = {}
+    for m in METHOD_ORDER + tuple(sorted({r.method for r in runs} - set(METHOD_ORDER))):
+        rs = sorted((r for r in runs if r.method == m), key=lambda r: r.seed)
+        if rs:
+            out[m] = rs
+    return out

@@ -1,0 +1,43 @@
+"""A population's score in many environments, batched in one call.
+
+The score of a population in an environment is POET's (``poetjax.poet.score`` with the whole
+population): the best fresh ``eval_fn`` fitness (the mean of ``rollouts`` rollouts, 4 in the paper)
+over its individuals, NaN counting as -inf. ``score_in_envs`` vmaps that over E environments, each
+with its own population (so a POET run's pairs are each scored in their own environments), in one
+jitted call per shape; ``env_batch`` bounds memory by mapping over chunks of environments.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from poetjax.terrain import EnvParams
+
+
+@functools.partial(jax.jit, static_argnames=("eval_fn", "env_batch"))
+def _score(keys, weights, legs, envs, eval_fn, env_batch):
+    def one(args):
+        k, w, l, e = args
+        f = jnp.asarray(eval_fn(k, w, l, e), jnp.float32)
+        return jnp.where(jnp.isnan(f), -jnp.inf, f).max()
+
+    return jax.lax.map(one, (keys, weights, legs, envs), batch_size=env_batch)
+
+
+def score_in_envs(key: jax.Array, weights, legs, envs: EnvParams, eval_fn,
+                  env_batch: int | None = None) -> np.ndarray:
+    """Scores (E,) float32 of populations weights (E, P, 2720) / legs (E, P, 8) (one per environment)
+    in envs [E]. Environment e is scored with ``fold_in(key, e)``'s rollouts, so two calls with the
+    same key and suite use the same rollout keys (common random numbers across methods and runs).
+    ``env_batch``: environments per vmapped chunk (None: all at once). Costs E * P evaluations."""
+    weights = jnp.asarray(weights, jnp.float32)
+    legs = jnp.asarray(legs, jnp.float32)
+    e = int(weights.shape[0])
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(e))
+    envs = jax.tree.map(jnp.asarray, envs)
+    batch = e if env_batch is None else max(1, min(int(env_batch), e))
+    return np.asarray(_score(keys, weights, legs, envs, eval_fn=eval_fn, env_batch=batch))

@@ -1,0 +1,49 @@
+"""Every notebook in notebooks/ executes top to bottom (nbclient, python3 kernel), so a notebook
+broken by an API change fails CI.
+
+The kernel runs with ``POETJAX_NB_SMALL=1`` (the notebooks' smallest settings), the repository's
+JAX compilation cache (inherited from conftest's environment) and ``POETJAX_NB_OUT`` in a temporary
+directory, so nothing is written into the repository. Outputs are not stored back. Both notebooks
+together take about 2-3 minutes on 2 CPU cores from a cold compilation cache, most of it compiling
+the physics.
+"""
+
+import os
+import pathlib
+
+import nbformat
+import pytest
+
+nbclient = pytest.importorskip("nbclient")
+
+NB_DIR = pathlib.Path(__file__).resolve().parents[1] / "notebooks"
+NOTEBOOKS = sorted(NB_DIR.glob("*.ipynb"))
+CELL_TIMEOUT_S = 600
+
+
+def test_notebooks_exist():
+    assert [p.name for p in NOTEBOOKS][:2] == ["01_walker.ipynb", "02_poet.ipynb"]
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_notebook_is_clean_v4(path):
+    """Valid nbformat v4, python3 kernel, no stored outputs."""
+    nb = nbformat.read(path, as_version=nbformat.NO_CONVERT)
+    assert nb.nbformat == 4
+    nbformat.validate(nb)
+    assert nb.metadata["kernelspec"]["name"] == "python3"
+    for cell in nb.cells:
+        if cell.cell_type == "code":
+            assert cell.outputs == [] and cell.execution_count is None, "outputs are stored"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_notebook_executes(path, tmp_path, monkeypatch):
+    monkeypatch.setenv("POETJAX_NB_SMALL", "1")
+    monkeypatch.setenv("POETJAX_NB_OUT", str(tmp_path))
+    nb = nbformat.read(path, as_version=4)
+    client = nbclient.NotebookClient(nb, timeout=CELL_TIMEOUT_S, kernel_name="python3",
+                                     resources={"metadata": {"path": str(NB_DIR)}})
+    client.execute()  # raises CellExecutionError naming the failing cell
+    assert any(tmp_path.rglob("*.png")), "the notebook wrote no pictures"
