@@ -29,7 +29,7 @@ VIEW_W, VIEW_H = 600.0 / walker.SCALE, 400.0 / walker.SCALE
 @flax.struct.dataclass
 class WalkerState:
     """One episode's state. Shapes: obs (24,), legs (8,), tx/ty (N,) terrain polyline; scalars:
-    reward/ret/shaping/max_pen float32, t int32, done/fell/finished/nonfinite bool."""
+    reward/ret/shaping/max_pen/push float32, t int32, done/fell/finished/nonfinite/started bool."""
 
     phys: Physics
     tx: jax.Array
@@ -45,6 +45,8 @@ class WalkerState:
     nonfinite: jax.Array
     t: jax.Array
     max_pen: jax.Array  # deepest leg penetration (m) before any fall
+    push: jax.Array  # hull x force (N) of the reset step
+    started: jax.Array  # False until the reset step has been taken
 
     @property
     def hull_pos(self) -> jax.Array:
@@ -85,31 +87,31 @@ def _physics(st: WalkerState, target, cap, push):
     return ph, jnp.minimum(dists.min(0), final)
 
 
-def _advance(st: WalkerState, action: jax.Array, push: jax.Array, max_steps: int,
-             first: bool) -> WalkerState:
-    a = jnp.asarray(action, jnp.float32)
+def _advance(st: WalkerState, action: jax.Array, max_steps: int) -> WalkerState:
+    """One 20 ms step. The first step of an episode (``started`` False) is the reset step: zero
+    action, the stored push, reward 0, no time counted."""
+    first = ~st.started
+    a = jnp.where(first, 0.0, jnp.asarray(action, jnp.float32))
     mag = jnp.clip(jnp.abs(a), 0.0, 1.0)
     target = jnp.asarray(walker.MOTOR_SPEED) * jnp.sign(a)
     cap = walker.MOTOR_TORQUE * mag
-    ph, dmin = _physics(st, target, cap, push)
+    ph, dmin = _physics(st, target, cap, jnp.where(first, st.push, 0.0))
     finite = jnp.all(jnp.isfinite(ph.q)) & jnp.all(jnp.isfinite(ph.qd)) & jnp.all(
         jnp.isfinite(ph.lam))
     ph = jax.tree.map(lambda new, old: jnp.where(finite, new, old), ph, st.phys)
     # lower-leg spheres are 2, 3 (left shin) and 6, 7 (right shin)
     touch = jnp.stack([jnp.min(dmin[2:4]), jnp.min(dmin[6:8])]) < CONTACT_MARGIN
-    nxt = st.replace(phys=ph, t=st.t + (0 if first else 1))
+    nxt = st.replace(phys=ph, t=st.t + jnp.where(first, 0, 1).astype(jnp.int32),
+                     started=jnp.ones((), bool))
     obs = _observe(nxt, touch)
     q = ph.q
     hull_hit = contacts.polygon_hits_ground(st.tx, st.ty, walker.hull_polygon(q))
-    fell = hull_hit | (q[0] < 0.0) | ~finite
-    finished = q[0] > terrain.FINISH_X
+    fell = (hull_hit | (q[0] < 0.0)) & ~first | ~finite
+    finished = (q[0] > terrain.FINISH_X) & ~first
     shaping = _shaping(q)
     reward = shaping - st.shaping - TORQUE_COST * mag.sum()
     reward = jnp.where(fell, FALL_REWARD, reward)
-    if first:
-        reward = jnp.zeros(())
-        fell = jnp.zeros((), bool) | ~finite
-        finished = jnp.zeros((), bool)
+    reward = jnp.where(first, 0.0, reward)
     done = fell | finished | (nxt.t >= max_steps)
     pen = jnp.where(fell, st.max_pen, jnp.maximum(st.max_pen, -jnp.min(dmin)))
     return nxt.replace(obs=obs, reward=reward, ret=st.ret + reward, shaping=shaping, done=done,
@@ -117,26 +119,32 @@ def _advance(st: WalkerState, action: jax.Array, push: jax.Array, max_steps: int
                        max_pen=pen)
 
 
-def reset(key: jax.Array, legs: jax.Array, env_params: terrain.EnvParams) -> WalkerState:
-    """A fresh episode: new terrain from env_params, the body legs (8,) px, the random push, and
-    the first zero-action step (its observation is the first observation; reward 0)."""
+def init(key: jax.Array, legs: jax.Array, env_params: terrain.EnvParams) -> WalkerState:
+    """A fresh episode before its reset step: new terrain from env_params, the body legs (8,) px
+    standing at the start, the random push stored for the first step. ``reset`` = init + that step;
+    batched rollouts take the reset step inside their loop so the physics is compiled once."""
     k_terrain, k_push = jax.random.split(key)
     tr = terrain.generate(k_terrain, env_params)
     legs = jnp.asarray(legs, jnp.float32)
     q0 = walker.initial_q(legs, jnp.float32(terrain.TERRAIN_HEIGHT), terrain.START_X)
     phys = Physics(q=q0, qd=jnp.zeros(walker.NQ), lam=jnp.zeros(walker.NUM_ROWS))
     f32 = lambda v: jnp.asarray(v, jnp.float32)
-    st = WalkerState(
+    no = jnp.zeros((), bool)
+    return WalkerState(
         phys=phys, tx=tr.x, ty=tr.y, legs=legs, obs=jnp.zeros(24), reward=f32(0.0),
-        ret=f32(0.0), shaping=_shaping(q0), done=jnp.zeros((), bool), fell=jnp.zeros((), bool),
-        finished=jnp.zeros((), bool), nonfinite=jnp.zeros((), bool), t=jnp.int32(0),
-        max_pen=f32(0.0))
-    push = jax.random.uniform(k_push, (), jnp.float32, -PUSH_FORCE, PUSH_FORCE)
-    st = _advance(st, jnp.zeros(4), push, MAX_STEPS, first=True)
-    return st.replace(shaping=_shaping(st.phys.q), ret=f32(0.0), reward=f32(0.0))
+        ret=f32(0.0), shaping=_shaping(q0), done=no, fell=no, finished=no, nonfinite=no,
+        t=jnp.int32(0), max_pen=f32(0.0),
+        push=jax.random.uniform(k_push, (), jnp.float32, -PUSH_FORCE, PUSH_FORCE), started=no)
+
+
+def reset(key: jax.Array, legs: jax.Array, env_params: terrain.EnvParams) -> WalkerState:
+    """A fresh episode: new terrain from env_params, the body legs (8,) px, the random push, and
+    the first zero-action step (its observation is the first observation; reward 0)."""
+    return _advance(init(key, legs, env_params), jnp.zeros(4), MAX_STEPS)
 
 
 def step(state: WalkerState, action: jax.Array, max_steps: int = MAX_STEPS) -> WalkerState:
-    """One env step with raw (unsquashed) action (4,); a done state is returned unchanged."""
-    nxt = _advance(state, action, jnp.float32(0.0), max_steps, first=False)
+    """One env step with raw (unsquashed) action (4,); a done state is returned unchanged. On a
+    state from ``init`` this is the reset step (action ignored)."""
+    nxt = _advance(state, action, max_steps)
     return jax.tree.map(lambda o, n: jnp.where(state.done, o, n), state, nxt)

@@ -3,6 +3,17 @@
 ``evaluate(key, weights (P, 2720), legs (P, 8), env_params)`` -> fitness (P,) = mean return of
 ``rollouts`` episodes per individual, each with fresh terrain and push. One while-loop steps the
 whole batch in lockstep and stops as soon as every episode has ended; ended episodes are frozen.
+
+Inputs are validated where they enter: called with concrete arrays (not under ``jit`` / ``vmap``),
+``episodes`` / ``evaluate`` / ``rollout`` check shapes, leg sizes (``morphology.validate``), the
+environment parameters (``terrain.validate``), finiteness of the weights, ``rollouts`` and
+``max_steps``, raising ValueError naming the field, the value and the allowed range. Traced calls are
+not checked (the checks need concrete values).
+
+Non-finite physics is contained by ``env``: an episode whose state would become NaN/inf is frozen
+at its last finite state and ends with the fall penalty (-100), ``EpisodeStats.nonfinite`` is set,
+and the other episodes of the batch are unaffected. ``make_eval_fn(...).with_nonfinite`` reports
+the count per individual (the GA sums it into ``GenStats.nonfinite``).
 """
 
 from __future__ import annotations
@@ -12,8 +23,9 @@ import functools
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from poetjax import env, policy
+from poetjax import env, morphology, policy, terrain
 
 ROLLOUTS = 4
 
@@ -46,14 +58,53 @@ def _run(states: env.WalkerState, weights: jax.Array, max_steps: int) -> env.Wal
     return jax.lax.while_loop(cond, body, states)
 
 
+def _is_traced(tree) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
+
+
+def check_inputs(weights, legs, env_params, rollouts=ROLLOUTS, max_steps=env.MAX_STEPS) -> None:
+    """Validate concrete ``episodes`` inputs; ValueError naming the field, value and allowed range.
+
+    Traced values (inside ``jit`` / ``vmap``) are skipped; so are ``rollouts`` / ``max_steps`` when
+    they are not Python / numpy ints (e.g. traced).
+    """
+    for name, v, lo in (("rollouts", rollouts, 1), ("max_steps", max_steps, 0)):
+        if isinstance(v, (bool, np.bool_)) or (isinstance(v, (int, np.integer)) and v < lo):
+            raise ValueError(f"{name} = {v!r} is invalid: must be an int >= {lo}")
+    if _is_traced((weights, legs, env_params)):
+        return
+    w = np.asarray(weights)
+    if w.ndim != 2 or w.shape[1] != policy.NUM_WEIGHTS:
+        raise ValueError(f"weights: shape {w.shape} is invalid: must be (P, {policy.NUM_WEIGHTS})")
+    if not np.issubdtype(w.dtype, np.floating) and not np.issubdtype(w.dtype, np.integer):
+        raise ValueError(f"weights: dtype {w.dtype} is invalid: must be a real number type")
+    bad = ~np.isfinite(w)
+    if bad.any():
+        i, j = map(int, np.argwhere(bad)[0])
+        raise ValueError(f"weights[{i}, {j}] = {w[i, j]} is invalid: must be finite")
+    l = np.asarray(legs)
+    if l.shape != (w.shape[0], morphology.NUM_LEG_PARAMS):
+        raise ValueError(f"legs: shape {l.shape} is invalid: must be (P, 8) = "
+                         f"({w.shape[0]}, {morphology.NUM_LEG_PARAMS}) to match weights")
+    morphology.validate(l)
+    if not isinstance(env_params, terrain.EnvParams):
+        raise ValueError(f"env_params: {type(env_params).__name__} is invalid: must be a "
+                         f"terrain.EnvParams")
+    if np.ndim(env_params.roughness) != 0:
+        raise ValueError(f"env_params: batched (roughness shape {np.shape(env_params.roughness)}) "
+                         f"is invalid: must be one unbatched environment")
+    terrain.validate(env_params)
+
+
 def episodes(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params,
              rollouts: int = ROLLOUTS, max_steps: int = env.MAX_STEPS) -> EpisodeStats:
     """Episodes of every individual: weights (P, 2720), legs (P, 8), one env_params (unbatched)
-    -> EpisodeStats with shape (P, rollouts)."""
+    -> EpisodeStats with shape (P, rollouts). Concrete inputs are validated (``check_inputs``)."""
+    check_inputs(weights, legs, env_params, rollouts, max_steps)
     p = weights.shape[0]
     keys = jax.random.split(key, p * rollouts).reshape(p, rollouts, -1)
-    reset = jax.vmap(jax.vmap(env.reset, (0, None, None)), (0, 0, None))
-    states = reset(keys, legs, env_params)
+    init = jax.vmap(jax.vmap(env.init, (0, None, None)), (0, 0, None))
+    states = init(keys, legs, env_params)  # the reset step is the loop's first iteration
     states = states.replace(done=states.done | (max_steps <= 0))
     s = _run(states, weights, max_steps)
     return EpisodeStats(ret=s.ret, length=s.t, fell=s.fell, finished=s.finished,
@@ -84,5 +135,11 @@ def _eval_fn(rollouts_: int, max_steps: int):
     def eval_fn(key, weights, legs, env_params):
         return evaluate(key, weights, legs, env_params, rollouts_, max_steps)
 
+    def with_nonfinite(key, weights, legs, env_params):
+        """(fitness (P,), nonfinite (P,) int32: episodes whose physics went non-finite)."""
+        st = episodes(key, weights, legs, env_params, rollouts_, max_steps)
+        return st.ret.mean(-1), st.nonfinite.sum(-1, dtype=jnp.int32)
+
     eval_fn.__name__ = f"eval_fn_r{rollouts_}_t{max_steps}"
+    eval_fn.with_nonfinite = with_nonfinite
     return eval_fn
