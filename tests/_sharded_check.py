@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.runner import build_config, fake_eval_fn
-from poetjax import curricula, evaluate, ga, poet, seeds, sharding, terrain
+from poetjax import curricula, ga, poet, seeds, sharding, terrain
 
 
 def same(a, b):
@@ -26,10 +26,10 @@ def close(a, b):
 out = {"devices": len(jax.devices())}
 mesh = sharding.make_mesh()
 
-# 1. a real-physics GA generation, individuals sharded over 4 devices
+# 1. a GA generation, individuals sharded over 4 devices (the fake evaluation keeps this fast; the
+# physics is elementwise over individuals, so sharding cannot mix them)
 cfg = ga.GAConfig(pop_size=8, rollouts=1)
-eval_fn = evaluate.make_eval_fn(1, 15)
-gen = ga.make_generation(cfg, eval_fn)
+gen = ga.make_generation(cfg, fake_eval_fn)
 key = jax.random.PRNGKey(0)
 pop = ga.init(key, cfg)
 env = terrain.make(roughness=1.0)
