@@ -48,7 +48,8 @@ def expand(paths) -> list[Path]:
 
 
 def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(prog="python -m experiments.report", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m experiments.report",
+                                 description=__doc__.split("\n")[0])
     ap.add_argument("runs", nargs="+", help="run directories (or folders holding them)")
     ap.add_argument("--out", required=True, help="report directory")
     ap.add_argument("--per-category", type=int, default=10, help="environments per suite category")

@@ -30,10 +30,20 @@ uninterrupted run. On resume only ``--generations``, ``--checkpoint-every`` and 
 change; any other flag given must match the saved config (else the run is refused, naming the
 differing fields).
 
+Reliability (README "Guarantees"): every flag and every field of a resumed config.json is validated
+before any work (SystemExit naming the field, the value and the allowed range); the run directory
+must be writable and have room for a checkpoint. On resume the newest checkpoint that passes every
+check (fingerprint, format version, layout, SHA-256 digest) is used; newer refused ones are moved to
+``quarantine/``, never deleted or overwritten; a run killed before its first checkpoint starts over.
+A write failure mid-run (disk full, read-only) stops the run with a message naming the path and the
+latest complete checkpoint, from which ``--resume`` continues. metrics.jsonl records ``nonfinite``:
+episodes of the generation's training whose physics went non-finite (contained by ``poetjax.env``).
+
 Hidden flags (for tests): ``--fake-eval`` replaces the physics with ``fake_eval_fn``, a cheap,
 deterministic, trainable stand-in, so runner / resume tests take seconds; it is recorded in
 config.json (``run.fake_eval``), so a fake run can never be resumed as a real one.
-``--step-delay SECONDS`` sleeps after every generation (so a test can kill a run mid-way).
+``--step-delay SECONDS`` sleeps after every generation (so a test can kill a run mid-way) and
+announces every checkpoint save before it starts (``checkpoint saving: generation G``).
 
 The real evaluation function comes from ``poetjax.evaluate.make_eval_fn(rollouts, max_steps)``,
 imported lazily so that the runner (and its tests with ``--fake-eval``) does not need the physics.
@@ -201,13 +211,137 @@ def _agents(cfg) -> str:
     return f"P = {cfg.ga.pop_size}"
 
 
-def _check_options(options: dict) -> None:
-    if options["checkpoint_every"] < 1:
-        raise SystemExit(f"--checkpoint-every = {options['checkpoint_every']} must be >= 1")
-    if options["keep"] < 1:
-        raise SystemExit(f"--keep = {options['keep']} must be >= 1")
-    if options["generations"] is not None and options["generations"] < 0:
-        raise SystemExit(f"--generations = {options['generations']} must be >= 0")
+def _is_int(x) -> bool:
+    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+
+
+SEED_MAX = 2**63 - 1
+OPTION_NAMES = ("generations", "checkpoint_every", "keep")
+
+
+def _invalid(field: str, value, allowed: str, where: str = "") -> SystemExit:
+    return SystemExit(f"{where}{field} = {value!r} is invalid: must be {allowed}")
+
+
+def _check_options(options: dict, where: str = "", style: str = "flag") -> None:
+    """Check the run options (``style="flag"``: named as the CLI flags, else as config.json
+    ``options.<name>``); raises SystemExit naming the field, the value and the allowed range."""
+    def name(key):
+        return "--" + key.replace("_", "-") if style == "flag" else f"options.{key}"
+
+    for key, allowed, ok in (
+            ("checkpoint_every", "an int >= 1", lambda v: _is_int(v) and v >= 1),
+            ("keep", "an int >= 1", lambda v: _is_int(v) and v >= 1),
+            ("generations", "None or an int >= 0", lambda v: v is None or (_is_int(v) and v >= 0))):
+        if not ok(options.get(key)):
+            raise _invalid(name(key), options.get(key), allowed, where)
+
+
+def _validate_args(method: str, args) -> None:
+    """Check every flag's value before anything is read or written (SystemExit naming the flag,
+    the value and the allowed range). ``--preset`` and ``--optimizer`` are checked by argparse."""
+    if args.seed is not None and not 0 <= args.seed <= SEED_MAX:
+        raise _invalid("--seed", args.seed, f"an int in [0, {SEED_MAX}]")
+    if args.budget is not None and not 1 <= args.budget <= poet.BUDGET_MAX:
+        raise _invalid("--budget", args.budget, f"an int in [1, {poet.BUDGET_MAX}] (evaluations)")
+    if args.max_steps is not None and args.max_steps < 1:
+        raise _invalid("--max-steps", args.max_steps, "an int >= 1 (env steps per episode)")
+    if not (math.isfinite(args.step_delay) and args.step_delay >= 0):
+        raise _invalid("--step-delay", args.step_delay, "a finite number of seconds >= 0")
+    _check_options({"generations": args.generations,
+                    "checkpoint_every": 1 if args.checkpoint_every is None else args.checkpoint_every,
+                    "keep": 1 if args.keep is None else args.keep})
+    if args.resume is not None and args.out is not None and (
+            Path(args.out).absolute() != Path(args.resume).absolute()):
+        raise _invalid("--out", args.out, f"omitted with --resume (the run stays in {args.resume})")
+    if args.out is not None and Path(args.out).exists() and not Path(args.out).is_dir():
+        raise _invalid("--out", args.out, "a directory (a file of that name exists)")
+
+
+def _read_saved(method: str, run_dir: Path) -> dict:
+    """Read and validate ``run_dir/config.json`` for ``--resume``: the directory must exist and hold
+    a run of ``method``; ``run``, ``options`` and ``config`` must have only known fields with valid
+    values. Raises SystemExit naming the file, the field, the value and the allowed range."""
+    if not run_dir.exists():
+        raise _invalid("--resume", str(run_dir), "an existing run directory (it does not exist)")
+    if not run_dir.is_dir():
+        raise _invalid("--resume", str(run_dir), "a run directory (it is not a directory)")
+    try:
+        saved = checkpoint.read_config(run_dir)
+    except checkpoint.CheckpointError as e:
+        raise SystemExit(f"--resume = {str(run_dir)!r} is invalid: {e}") from None
+    where = f"cannot resume {run_dir}: {run_dir / checkpoint.CONFIG_FILE}: "
+    if saved["method"] not in METHODS:
+        raise _invalid("method", saved["method"], f"one of {sorted(METHODS)}", where)
+    if saved["method"] != method:
+        raise SystemExit(str(checkpoint.ConfigMismatchError(
+            run_dir, [("method", saved["method"], method)])))
+    run = saved["run"]
+    if not isinstance(run, dict):
+        raise _invalid("run", run, "an object", where)
+    known = set(_run_config(method, _parser(method).parse_args([]))["run"])
+    for key in sorted(run):
+        if key not in known:
+            raise SystemExit(f"{where}unknown field run.{key} (known fields: {sorted(known)})")
+    for key, allowed, ok in (
+            ("seed", f"an int in [0, {SEED_MAX}]", lambda v: _is_int(v) and 0 <= v <= SEED_MAX),
+            ("preset", f"one of {PRESETS}", lambda v: v in PRESETS),
+            ("max_steps", "an int >= 1", lambda v: _is_int(v) and v >= 1),
+            ("fake_eval", "a bool", lambda v: isinstance(v, bool))):
+        if key not in run:
+            raise SystemExit(f"{where}missing field run.{key} ({allowed})")
+        if not ok(run[key]):
+            raise _invalid(f"run.{key}", run[key], allowed, where)
+    options = saved.get("options", {})
+    if not isinstance(options, dict):
+        raise _invalid("options", options, "an object", where)
+    for key in sorted(options):
+        if key not in OPTION_NAMES:
+            raise SystemExit(f"{where}unknown field options.{key} (known fields: "
+                             f"{list(OPTION_NAMES)})")
+    _check_options({"checkpoint_every": 1, "keep": 1, "generations": None, **options}, where,
+                   style="config")
+    try:
+        config_from_saved(method, saved)
+    except (checkpoint.CheckpointError, ValueError, TypeError) as e:
+        raise SystemExit(f"{where}config: {e}") from None
+    return saved
+
+
+def _committed_steps(run_dir: Path) -> list:
+    """The committed checkpoint steps of a run directory (integer-named step directories)."""
+    d = Path(run_dir) / checkpoint.CHECKPOINT_DIR
+    if not d.is_dir():
+        return []
+    return sorted(int(c.name) for c in d.iterdir() if c.is_dir() and c.name.isdigit())
+
+
+def _prepare_run_dir(run_dir: Path, resume: bool, ctx: dict) -> None:
+    """Check (and for a new run create) the run directory before any work: it must be writable."""
+    try:
+        checkpoint.check_writable(run_dir)
+        if (run_dir / checkpoint.CHECKPOINT_DIR).is_dir():
+            checkpoint.check_writable(run_dir / checkpoint.CHECKPOINT_DIR)
+    except checkpoint.CheckpointSaveError as e:
+        raise SystemExit(f"cannot {'resume' if resume else 'start'} the run: {e}") from None
+    ctx["run_dir"] = run_dir
+
+
+def _restore(method: str, ck, template, run_dir: Path):
+    """Restore the newest checkpoint that passes every check; newer refused ones are moved to
+    ``run_dir/quarantine/`` (never deleted) and reported. SystemExit if none restores."""
+    try:
+        state, step, refused = ck.restore_newest(template)
+    except checkpoint.CheckpointError as e:
+        raise SystemExit(f"cannot resume {run_dir}: {e}") from None
+    if refused:
+        moved = ck.quarantine([s for s, _ in refused])
+        for (s, why), dest in zip(refused, moved):
+            print(f"[{method}] warning: checkpoint {s} refused ({why}); moved to {dest}",
+                  flush=True)
+        print(f"[{method}] warning: resuming from the newest good checkpoint, generation {step}",
+              flush=True)
+    return state
 
 
 # --------------------------------------------------------------------------------------------------
@@ -237,6 +371,20 @@ def truncate_metrics(path: Path, generation: int) -> int:
     return len(kept)
 
 
+def _count_records(path: Path) -> int:
+    """How many complete records metrics.jsonl holds (0 if it does not exist); reads only."""
+    if not path.exists():
+        return 0
+    n = 0
+    for line in path.read_text().splitlines():
+        try:
+            json.loads(line)
+        except ValueError:
+            break
+        n += 1
+    return n
+
+
 def _save_npz_atomic(path: Path, arrays: dict) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.npz")
     os.close(fd)
@@ -264,16 +412,46 @@ def _fmt(x, spec=".2f") -> str:
 
 
 def main(method: str, argv=None) -> Path:
-    """Parse flags, run (or resume) one run of ``method``; returns the run directory."""
+    """Parse flags, run (or resume) one run of ``method``; returns the run directory.
+
+    Invalid flags or a damaged / mismatching run directory stop it before any work with a message
+    naming the field. A failure to write the run directory mid-run (disk full, read-only, ...)
+    stops it with a message naming the path; what was saved before is intact (the latest complete
+    checkpoint is reported), so ``--resume`` continues once the cause is fixed.
+    """
+    ctx: dict = {}
+    try:
+        return _main(method, argv, ctx)
+    except (checkpoint.CheckpointSaveError, OSError) as e:
+        run_dir = ctx.get("run_dir")
+        if run_dir is None:
+            raise
+        if ctx.get("ck") is not None:
+            try:
+                ctx["ck"].close()
+            except Exception:  # noqa: BLE001 - best effort; the message matters
+                pass
+        if isinstance(e, OSError):
+            what = checkpoint.describe_os_error(e) + (f" ({e.filename})" if e.filename else "")
+        else:
+            what = str(e)
+        steps = _committed_steps(run_dir)
+        raise SystemExit(
+            f"[{method}] stopped: cannot write to the run directory: {what}\n"
+            f"[{method}] nothing saved before is lost: the latest complete checkpoint is "
+            f"{'generation ' + str(steps[-1]) if steps else 'none'} in "
+            f"{run_dir / checkpoint.CHECKPOINT_DIR}; free disk space / make {run_dir} writable "
+            f"and continue with --resume {run_dir}") from None
+
+
+def _main(method: str, argv, ctx: dict) -> Path:
     args = _parser(method).parse_args(argv)
+    _validate_args(method, args)
     mod = METHODS[method]
     resume = args.resume is not None
     if resume:
         run_dir = Path(args.resume)
-        saved = checkpoint.read_config(run_dir)
-        if saved["method"] != method:
-            raise SystemExit(str(checkpoint.ConfigMismatchError(
-                run_dir, [("method", saved["method"], method)])))
+        saved = _read_saved(method, run_dir)
         identity_flags = any(v is not None for v in (args.seed, args.preset, args.budget,
                                                      args.max_steps, args.fake_eval,
                                                      args.optimizer))
@@ -310,6 +488,9 @@ def main(method: str, argv=None) -> Path:
         if (run_dir / checkpoint.CONFIG_FILE).exists():
             raise SystemExit(f"{run_dir} already holds a run; use --resume {run_dir} to continue "
                              f"it or choose another --out")
+        if _committed_steps(run_dir):
+            raise SystemExit(f"{run_dir} holds checkpoints but no {checkpoint.CONFIG_FILE}; "
+                             f"refusing to mix runs: choose another --out")
     _check_options(options)
     cfg = config_from_saved(method, config)
     run = config["run"]
@@ -322,16 +503,30 @@ def main(method: str, argv=None) -> Path:
         from poetjax.evaluate import make_eval_fn  # lazy: needs the physics stack
         eval_fn = make_eval_fn(rollouts=cfg.ga.rollouts, max_steps=int(run["max_steps"]))
 
-    run_dir.mkdir(parents=True, exist_ok=True)
+    _prepare_run_dir(run_dir, resume, ctx)
     metrics_path = run_dir / "metrics.jsonl"
+    if resume and not _committed_steps(run_dir):
+        if _count_records(metrics_path):
+            raise SystemExit(f"cannot resume {run_dir}: it holds no checkpoint but its "
+                             f"metrics.jsonl has records; refusing to overwrite them")
+        # killed before its first checkpoint: start over (the run is a function of its config)
+        print(f"[{method}] {run_dir} holds no checkpoint yet: starting it from generation 0",
+              flush=True)
+        resume = False
     state = mod.init(jax.random.PRNGKey(int(run["seed"])), cfg)
+    need = checkpoint.state_nbytes(state) + checkpoint.FREE_SPACE_MARGIN
+    free = checkpoint.free_bytes(run_dir)
+    if free < need:
+        raise SystemExit(f"cannot {'resume' if resume else 'start'} the run: {run_dir} has "
+                         f"{free / 1e6:.1f} MB free, a checkpoint needs about {need / 1e6:.1f} MB")
+    if free < (int(options["keep"]) + 1) * need:
+        print(f"[{method}] warning: {run_dir} has {free / 1e6:.1f} MB free, less than "
+              f"{int(options['keep']) + 1} checkpoints of {need / 1e6:.1f} MB", flush=True)
     ck = checkpoint.Checkpointer(run_dir, checkpoint.fingerprint(config),
-                                 max_to_keep=int(options["keep"]))
+                                 max_to_keep=int(options["keep"]), cleanup_tmp=True)
+    ctx["ck"] = ck
     if resume:
-        try:
-            state = ck.restore(state)
-        except checkpoint.CheckpointError as e:
-            raise SystemExit(f"cannot resume {run_dir}: {e}") from None
+        state = _restore(method, ck, state, run_dir)
         gen = int(state.generation)
         n = truncate_metrics(metrics_path, gen)
         _history.truncate(run_dir, gen)  # morphologies.bin back to the checkpoint too
@@ -341,8 +536,8 @@ def main(method: str, argv=None) -> Path:
     else:
         checkpoint.write_config(run_dir, config)
         metrics_path.write_text("")
-        ck.save(0, state)
         _history.HistoryWriter(run_dir, fresh=True).append(state)  # generation 0 bodies
+        ck.save(0, state)  # last: a run killed before it has no checkpoint and starts over
         print(f"[{method}] new run in {run_dir}: preset {run['preset']}, seed {run['seed']}, "
               f"budget {budget} evaluations, {_agents(cfg)}, horizon {run['max_steps']}"
               f"{' (FAKE evaluation)' if run['fake_eval'] else ''}; backend "
@@ -373,6 +568,8 @@ def main(method: str, argv=None) -> Path:
                 state = new_state
                 gen = int(metrics["generation"])
                 rec = mod.to_json(state, metrics)
+                if "nonfinite" in metrics:  # episodes whose physics went non-finite (contained)
+                    rec["nonfinite"] = int(metrics["nonfinite"])
                 rec["step_seconds"] = round(dt, 4)
                 mf.write(json.dumps(rec, allow_nan=False) + "\n")
                 mf.flush()
@@ -399,12 +596,16 @@ def main(method: str, argv=None) -> Path:
                             print(f"[{method}] this is a long run on a CPU; for a quick look use "
                                   f"--preset quick (or --preset smoke)", flush=True)
                 extra = mod.progress(metrics)
+                if rec.get("nonfinite"):
+                    extra = f"{extra + ' | ' if extra else ''}non-finite episodes {rec['nonfinite']}"
                 print(f"[{method}] gen {gen:5d} | evals {evals}/{budget} "
                       f"({100.0 * evals / budget:5.1f}%) | pairs {int(metrics['active_pairs'])} "
                       f"| best {_fmt(metrics['best_fitness'])} | ANNECS "
                       f"{int(metrics.get('annecs', 0))}{' | ' + extra if extra else ''} "
                       f"| {dt:.2f} s | ETA {_fmt_duration(eta)}", flush=True)
                 if gen % int(options["checkpoint_every"]) == 0:
+                    if args.step_delay > 0:  # test mode: lets a test kill the run during a save
+                        print(f"[{method}] checkpoint saving: generation {gen}", flush=True)
                     ck.save(gen, state)
                     checkpoint.write_json_atomic(run_dir / "lineage.json", mod.lineage(state))
                     print(f"[{method}] checkpoint saved: generation {gen}", flush=True)

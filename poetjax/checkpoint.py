@@ -94,10 +94,14 @@ def config_from_dict(cls, d: dict):
     Nested dataclass fields are recognised by their default (``default_factory``) type. Unknown keys
     raise ``CheckpointError`` naming them; missing keys take the class default.
     """
+    if not isinstance(d, dict):
+        raise CheckpointError(f"{cls.__name__}: the saved config must be an object of fields, got "
+                              f"{type(d).__name__} {d!r}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(d) - set(fields))
     if unknown:
-        raise CheckpointError(f"{cls.__name__}: unknown config field(s) {unknown} in saved config")
+        raise CheckpointError(f"{cls.__name__}: unknown config field(s) {unknown} in saved config "
+                              f"(known fields: {sorted(fields)})")
     kwargs = {}
     for name, value in d.items():
         f = fields[name]
@@ -213,11 +217,11 @@ def check_writable(directory) -> None:
                 os.unlink(tmp)
     except OSError as e:
         raise CheckpointSaveError(
-            f"{directory} is not writable ({_os_error(e)}); a run needs a writable run directory "
-            f"for its checkpoints, metrics and results") from e
+            f"{directory} is not writable ({describe_os_error(e)}); a run needs a writable run "
+            f"directory for its checkpoints, metrics and results") from e
 
 
-def _os_error(e: OSError) -> str:
+def describe_os_error(e: OSError) -> str:
     name = errno.errorcode.get(e.errno, "") if e.errno else ""
     return f"{type(e).__name__}{' ' + name if name else ''}: {e.strerror or e}"
 
@@ -267,14 +271,17 @@ class Checkpointer:
     """Saves / restores the state pytree of one run directory (``run_dir/checkpoints``).
 
     ``fingerprint`` (see ``fingerprint``) is stored with every checkpoint and checked on restore.
-    Saves are synchronous and atomic; the ``max_to_keep`` newest are kept.
+    Saves are synchronous and atomic; the ``max_to_keep`` newest are kept. ``cleanup_tmp``: delete
+    the temporary directories of interrupted saves on opening (only for the process that owns the
+    run, i.e. the runner: a reader of a live run must not delete a save in progress).
     """
 
-    def __init__(self, run_dir, fingerprint: str, max_to_keep: int = 3):
+    def __init__(self, run_dir, fingerprint: str, max_to_keep: int = 3, cleanup_tmp: bool = False):
         self.run_dir = Path(run_dir)
         self.directory = (self.run_dir / CHECKPOINT_DIR).absolute()
         self.fingerprint = fingerprint
         self.max_to_keep = int(max_to_keep)
+        self.cleanup_tmp = bool(cleanup_tmp)
         self._open()
 
     def _open(self) -> None:
@@ -282,7 +289,8 @@ class Checkpointer:
 
         self._ocp = ocp
         opts = ocp.CheckpointManagerOptions(max_to_keep=self.max_to_keep, create=True,
-                                            enable_async_checkpointing=False)
+                                            enable_async_checkpointing=False,
+                                            cleanup_tmp_directories=self.cleanup_tmp)
         self._mngr = ocp.CheckpointManager(
             self.directory, options=opts,
             item_handlers={"state": ocp.StandardCheckpointHandler(),
@@ -306,8 +314,9 @@ class Checkpointer:
         if step in self.all_steps():
             return
         latest = self.latest_step()
-        intact = (f"the previous checkpoints ({'latest: ' + str(latest) if latest is not None else 'none'}) "
-                  f"are intact; fix the cause and resume the run from the latest one")
+        last = "none" if latest is None else f"latest: {latest}"
+        intact = (f"the previous checkpoints ({last}) are intact; fix the cause and resume the run "
+                  f"from the latest one")
         need = state_nbytes(state) + FREE_SPACE_MARGIN
         try:
             free = free_bytes(self.directory)
@@ -324,7 +333,7 @@ class Checkpointer:
                                                                meta=ocp.args.JsonSave(meta)))
             self._mngr.wait_until_finished()
         except Exception as e:  # noqa: BLE001 - orbax may wrap the OSError
-            cause = _os_error(e) if isinstance(e, OSError) else f"{type(e).__name__}: {e}"
+            cause = describe_os_error(e) if isinstance(e, OSError) else f"{type(e).__name__}: {e}"
             raise CheckpointSaveError(f"cannot save checkpoint {step} to {self.directory} "
                                       f"({cause}); {intact}") from e
 
@@ -354,9 +363,9 @@ class Checkpointer:
                                   f"{type(e).__name__}: {e}); {hint}") from e
         if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
             found = meta.get("format_version") if isinstance(meta, dict) else None
+            writer = meta.get("poetjax_version") if isinstance(meta, dict) else None
             raise CheckpointError(f"{where}: incompatible version: format_version {found!r} "
-                                  f"(written by poetjax "
-                                  f"{(meta.get('poetjax_version') if isinstance(meta, dict) else None)!r}) "
+                                  f"(written by poetjax {writer!r}) "
                                   f"is not supported, this poetjax {poetjax.__version__} reads "
                                   f"format_version {FORMAT_VERSION}; {hint}")
         if meta.get("fingerprint") != self.fingerprint:

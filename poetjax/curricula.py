@@ -112,6 +112,7 @@ def _static_step(state: StaticState, cfg: StaticConfig, eval_fn: EvalFn):
                "evals_train": state.evals_train, "active_pairs": jnp.int32(1),
                "best_fitness": stats.best_fitness, "mean_fitness": stats.mean_fitness,
                "median_fitness": stats.median_fitness, "diversity": stats.diversity,
+               "nonfinite": ga.nonfinite_of(stats),
                "best_legs": stats.best_legs}
     return state, metrics
 
@@ -246,6 +247,7 @@ def _rri_step(state: RRIState, cfg: RRIConfig, eval_fn: EvalFn):
                "hardenings": state.hardenings, "env_features": terrain.feature_vector(envs),
                "best_fitness": stats.best_fitness, "mean_fitness": stats.mean_fitness,
                "median_fitness": stats.median_fitness, "diversity": stats.diversity,
+               "nonfinite": ga.nonfinite_of(stats),
                "best_legs": stats.best_legs}
     return state, metrics
 

@@ -177,7 +177,10 @@ def centered_ranks(x: jax.Array) -> jax.Array:
         return jnp.zeros((n,), jnp.float32)
     ranks = jnp.zeros((n,), jnp.float32).at[jnp.argsort(x, stable=True)].set(
         jnp.arange(n, dtype=jnp.float32))
-    return ranks / (n - 1) - 0.5
+    # (2 rank - (n - 1)) / (2 (n - 1)): the integers are exact and the ranks r and n - 1 - r give
+    # exact negatives, so the result is symmetric (sums to 0) and the clip only absorbs rounding
+    # of the division (XLA may multiply by a reciprocal).
+    return jnp.clip((2.0 * ranks - (n - 1)) / (2.0 * (n - 1)), -0.5, 0.5)
 
 
 def antithetic(key: jax.Array, k: int, sigma, dim: int = policy.NUM_WEIGHTS):

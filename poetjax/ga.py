@@ -16,7 +16,10 @@ A generation spends ``2 * P`` evaluations (one evaluation = one individual's mul
 ``(key, pop, env_params)``, so POET trains all its pairs with one vmapped call.
 
 Fitness values that are NaN (e.g. a simulation that blew up) are stored as ``-inf``: they never win a
-tournament and never survive a comparison.
+tournament and never survive a comparison. ``GenStats.nonfinite`` counts the generation's non-finite
+events: episodes whose physics went NaN/inf (reported by ``eval_fn.with_nonfinite`` when the eval_fn
+has it, as ``evaluate.make_eval_fn``'s does; those episodes end with the fall penalty, so their
+fitness stays finite) plus non-finite fitness values.
 """
 
 from __future__ import annotations
@@ -36,7 +39,9 @@ from poetjax import morphology, policy
 EvalFn = Callable[[jax.Array, jax.Array, jax.Array, Any], jax.Array]
 """``eval_fn(key, weights (P, 2720), legs (P, 8), env_params) -> fitness (P,) float32``.
 
-Costs P evaluations; must be pure and vmappable (POET vmaps it over pairs).
+Costs P evaluations; must be pure and vmappable (POET vmaps it over pairs). Optionally it has an
+attribute ``with_nonfinite``: the same call returning ``(fitness (P,), nonfinite (P,) int32)``, the
+number of each individual's episodes whose physics became non-finite (``evaluate.make_eval_fn``).
 """
 
 CROWDING_METHODS = ("deterministic", "rtr")
@@ -133,6 +138,9 @@ class GenStats:
     evaluations: jax.Array  # () int32, evaluations spent this generation (= 2 * P)
     best_legs: jax.Array  # (8,) legs of the best survivor
     best_weights: jax.Array  # (2720,) its weights
+    # () int32: non-finite episodes + non-finite fitness values among this generation's 2P
+    # evaluations (see ``eval_with_nonfinite``); None where an optimiser does not count them
+    nonfinite: jax.Array | None = None
 
 
 def _clean(fitness: jax.Array) -> jax.Array:
@@ -172,6 +180,33 @@ def init(key: jax.Array, cfg: GAConfig) -> Population:
 def evaluate(key: jax.Array, pop: Population, env_params: Any, eval_fn: EvalFn) -> Population:
     """``pop`` with its fitness replaced by one fresh ``eval_fn`` call (P evaluations)."""
     return pop.replace(fitness=_clean(eval_fn(key, pop.weights, pop.legs, env_params)))
+
+
+def eval_with_nonfinite(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params: Any,
+                        eval_fn: EvalFn) -> tuple[jax.Array, jax.Array]:
+    """One ``eval_fn`` call: (raw fitness (P,) float32, nonfinite () int32).
+
+    ``nonfinite`` = the episodes whose physics went non-finite (``eval_fn.with_nonfinite``, if the
+    eval_fn has it; 0 otherwise) plus the fitness values that are not finite (NaN / inf).
+    """
+    fn = getattr(eval_fn, "with_nonfinite", None)
+    if fn is None:
+        fitness, episodes = eval_fn(key, weights, legs, env_params), jnp.int32(0)
+    else:
+        fitness, per = fn(key, weights, legs, env_params)
+        episodes = jnp.sum(jnp.asarray(per, jnp.int32), dtype=jnp.int32)
+    fitness = jnp.asarray(fitness, jnp.float32)
+    return fitness, episodes + jnp.sum(~jnp.isfinite(fitness), dtype=jnp.int32)
+
+
+def nonfinite_of(stats: GenStats) -> jax.Array:
+    """``stats.nonfinite`` as an int32 array (0 where the optimiser did not count)."""
+    return jnp.int32(0) if stats.nonfinite is None else jnp.asarray(stats.nonfinite, jnp.int32)
+
+
+def _evaluate_counted(key, pop: Population, env_params, eval_fn) -> tuple[Population, jax.Array]:
+    fitness, n = eval_with_nonfinite(key, pop.weights, pop.legs, env_params, eval_fn)
+    return pop.replace(fitness=_clean(fitness)), n
 
 
 def _sample_distinct(key: jax.Array, pop_size: int, n: int, size: int) -> jax.Array:
@@ -345,13 +380,15 @@ def diversity(legs: jax.Array) -> jax.Array:
     return (d.sum() / (p * (p - 1))).astype(jnp.float32)
 
 
-def stats(pop: Population, evaluations) -> GenStats:
-    """Statistics of a population (best, mean, median fitness, diversity, best individual)."""
+def stats(pop: Population, evaluations, nonfinite=0) -> GenStats:
+    """Statistics of a population (best, mean, median fitness, diversity, best individual) and the
+    generation's ``nonfinite`` count."""
     f = _clean(pop.fitness)
     i = jnp.argmax(f)
     return GenStats(best_fitness=f[i], mean_fitness=f.mean(), median_fitness=jnp.median(f),
                     diversity=diversity(pop.legs), evaluations=jnp.asarray(evaluations, jnp.int32),
-                    best_legs=pop.legs[i], best_weights=pop.weights[i])
+                    best_legs=pop.legs[i], best_weights=pop.weights[i],
+                    nonfinite=jnp.asarray(nonfinite, jnp.int32))
 
 
 def generation(key: jax.Array, pop: Population, env_params: Any, cfg: GAConfig,
@@ -374,7 +411,7 @@ def generation(key: jax.Array, pop: Population, env_params: Any, cfg: GAConfig,
         raise ValueError(f"population has {p} individuals but cfg.pop_size = {cfg.pop_size}")
     k_eval, k_tour, k_shuf, k_cross, k_mut, k_child, k_crowd = jax.random.split(key, 7)
 
-    pop = evaluate(k_eval, pop, env_params, eval_fn)
+    pop, nf_pop = _evaluate_counted(k_eval, pop, env_params, eval_fn)
     winners = jax.random.permutation(k_shuf, tournament(k_tour, pop.fitness, p, cfg.tournament_size))
     idx_a, idx_b = winners[: p // 2], winners[p // 2:]
     parents_a, parents_b = _take(pop, idx_a), _take(pop, idx_b)
@@ -382,12 +419,12 @@ def generation(key: jax.Array, pop: Population, env_params: Any, cfg: GAConfig,
     c1, c2 = crossover(k_cross, parents_a, parents_b)
     children = _interleave(c1, c2)
     w, l = mutate(k_mut, children.weights, children.legs, cfg)
-    children = evaluate(k_child, Population(weights=w, legs=l, fitness=children.fitness),
-                        env_params, eval_fn)
+    children, nf_child = _evaluate_counted(
+        k_child, Population(weights=w, legs=l, fitness=children.fitness), env_params, eval_fn)
     c1, c2 = _take(children, slice(0, None, 2)), _take(children, slice(1, None, 2))
 
     new_pop = crowd(parents_a, parents_b, c1, c2, cfg, k_crowd, pop=pop, idx_a=idx_a, idx_b=idx_b)
-    return new_pop, stats(new_pop, 2 * p)
+    return new_pop, stats(new_pop, 2 * p, nf_pop + nf_child)
 
 
 def make_generation(cfg: GAConfig, eval_fn: EvalFn) -> Callable[[jax.Array, Population, Any],

@@ -650,6 +650,7 @@ def _summary(state: POETState, stats: ga.GenStats, t_info: dict, c_info: dict, d
         "evals_mc": state.evals_mc,
         "active_pairs": n,
         "best_fitness": jnp.max(jnp.where(act, stats.best_fitness, -jnp.inf)),
+        "nonfinite": jnp.sum(jnp.where(act, ga.nonfinite_of(stats), 0), dtype=jnp.int32),
         "mean_fitness": jnp.sum(jnp.where(act, stats.mean_fitness, 0.0)) / jnp.maximum(n, 1),
         "diversity": stats.diversity[oldest], "diversity_env_id": state.env_id[oldest],
         "best_score": jnp.max(jnp.where(act, state.score, -jnp.inf)),

@@ -284,16 +284,19 @@ class Rollout(NamedTuple):
 def _jitted(max_steps: int):
     def act_step(state, weights):
         return env.step(state, policy.apply(weights, state.obs), max_steps)
-    return jax.jit(env.reset), jax.jit(act_step)
+    # env.init has no physics; the first act_step on its state is the reset step (action ignored),
+    # so the physics is compiled once, in act_step
+    return jax.jit(env.init), jax.jit(act_step)
 
 
 def rollout_frames(key, weights, legs, env_params, steps: int = 200,
                    max_steps: int = env.MAX_STEPS) -> Rollout:
     """Run one episode (weights (2720,), legs (8,) px, one EnvParams) for ``steps`` env steps with
-    a Python loop over a jitted ``env.step`` and record q after the reset and after every step."""
-    reset, act_step = _jitted(int(max_steps))
+    a Python loop over a jitted ``env.step`` and record q after the reset and after every step
+    (the same episode as ``env.reset(key, legs, env_params)`` followed by ``env.step``)."""
+    init, act_step = _jitted(int(max_steps))
     weights = jax.numpy.asarray(weights, jax.numpy.float32)
-    st = reset(key, jax.numpy.asarray(legs, jax.numpy.float32), env_params)
+    st = act_step(init(key, jax.numpy.asarray(legs, jax.numpy.float32), env_params), weights)
     recs = [jax.device_get((st.phys.q, st.reward, st.ret, st.done))]
     for _ in range(int(steps)):
         st = act_step(st, weights)
@@ -316,7 +319,7 @@ def frames_figure(ro: Rollout, indices, cols: int = 3, width: float = 4.0) -> Fi
     return fig
 
 
-def write_gif(ro: Rollout, path, every: int = 2, size=(6.0, 3.0), dpi: int = 60) -> int:
+def write_gif(ro: Rollout, path, every: int = 2, size=(6.0, 3.0), dpi: int = 80) -> int:
     """Animate a recorded rollout into a GIF at ``path`` (every ``every``-th frame, real-time
     speed); the camera follows the hull. Returns the number of frames written:
     ``len(range(0, len(ro.q), every))``."""
@@ -325,7 +328,7 @@ def write_gif(ro: Rollout, path, every: int = 2, size=(6.0, 3.0), dpi: int = 60)
     every = max(int(every), 1)
     idx = range(0, len(ro.q), every)
     fig = new_figure(*size, dpi=dpi)
-    ax = fig.add_subplot(1, 1, 1)
+    ax = fig.add_axes((0.0, 0.0, 1.0, 1.0))
     # a 10 m x 5 m window that follows the hull, its floor 1.5 m below the ground under the hull
     ground = np.interp(ro.q[:, 0], ro.tx, ro.ty)
     writer = PillowWriter(fps=max(1, round(walker.FPS / every)))

@@ -139,6 +139,11 @@ def _cmd(*args):
             "--generations", "12", "--checkpoint-every", "3", *args]
 
 
+def _flags(*args):
+    """``_cmd``'s runner flags (for in-process ``runner.main``); later flags override."""
+    return _cmd(*args)[3:]
+
+
 def _records(run_dir):
     recs = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     for r in recs:
@@ -146,12 +151,11 @@ def _records(run_dir):
     return recs
 
 
-def test_kill_and_resume_is_bit_identical(tmp_path, tmp_path_factory):
+def test_kill_and_resume_is_bit_identical(tmp_path, tmp_path_factory, reference):
     from experiments import runner
 
     env = _env(tmp_path_factory)
-    ref, run = tmp_path / "ref", tmp_path / "run"
-    runner.main("poet", _cmd("--out", str(ref))[3:])  # the uninterrupted reference, in-process
+    ref, run = reference, tmp_path / "run"  # the uninterrupted reference: an in-process run
 
     proc = subprocess.Popen(_cmd("--out", str(run), "--step-delay", "0.2"), cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -172,7 +176,7 @@ def test_kill_and_resume_is_bit_identical(tmp_path, tmp_path_factory):
     with pytest.raises(SystemExit, match=r"run\.seed: saved 0, requested 5"):
         runner.main("poet", ["--resume", str(run), "--seed", "5"])
     with pytest.raises(SystemExit, match="--resume"):
-        runner.main("poet", _cmd("--out", str(run))[3:])
+        runner.main("poet", _flags("--out", str(run)))
 
     out = subprocess.run([sys.executable, "-m", "experiments.poet", "--resume", str(run)],
                          cwd=ROOT, env=env, check=True, capture_output=True, text=True, timeout=300)
@@ -194,3 +198,318 @@ def test_kill_and_resume_is_bit_identical(tmp_path, tmp_path_factory):
     assert g_run == g_ref == 12
     _assert_equal(s_run, s_ref)
     assert int(s_run.archive_count) > 1  # environments were created during the run
+
+
+# --------------------------------------------------------------------------------------------------
+# Reliability (issue 7): damaged checkpoints are refused and the newest good one is used; random
+# kills (also during saves) always leave a resumable directory; disk-full / read-only directories
+# stop a run with a clear message and lose nothing saved before.
+# --------------------------------------------------------------------------------------------------
+
+import errno  # noqa: E402
+import random  # noqa: E402
+import shutil  # noqa: E402
+import time  # noqa: E402
+
+GENS = 12
+
+
+def _data_files(run_dir_or_ck, step):
+    d = Path(run_dir_or_ck) / "checkpoints" / str(step) / "state"
+    return sorted((f for f in d.rglob("*") if f.is_file() and f.parent.name == "d"),
+                  key=lambda f: f.stat().st_size)
+
+
+def _truncate(step_dir_root, step):
+    for f in _data_files(step_dir_root, step):
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+
+
+def _flip_byte(step_dir_root, step):
+    f = _data_files(step_dir_root, step)[-1]  # the largest array file
+    b = bytearray(f.read_bytes())
+    b[len(b) // 2] ^= 0xFF
+    f.write_bytes(bytes(b))
+
+
+def _set_meta(step_dir_root, step, **kv):
+    f = Path(step_dir_root) / "checkpoints" / str(step) / "meta" / "metadata"
+    meta = json.loads(f.read_text())
+    meta.update(kv)
+    f.write_text(json.dumps(meta))
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+@pytest.mark.parametrize("damage", ["truncated", "bit_flip", "version", "other_config",
+                                    "missing_state"])
+def test_damaged_checkpoint_refused_and_newest_good_used(tmp_path, damage):
+    st = _state()
+    with checkpoint.Checkpointer(tmp_path, FP) as ck:
+        ck.save(1, st.replace(generation=jnp.int32(1)))
+        ck.save(2, st)
+    if damage == "truncated":
+        _truncate(tmp_path, 2)
+        match = "corrupted"
+    elif damage == "bit_flip":
+        _flip_byte(tmp_path, 2)
+        match = "corrupted"
+    elif damage == "version":
+        _set_meta(tmp_path, 2, format_version=99)
+        match = "incompatible version: format_version 99"
+    elif damage == "other_config":
+        _set_meta(tmp_path, 2, fingerprint="f" * 64)
+        match = "different run config"
+    else:
+        shutil.rmtree(tmp_path / "checkpoints" / "2" / "state")
+        match = "corrupted or incomplete"
+    with checkpoint.Checkpointer(tmp_path, FP) as ck:
+        with pytest.raises(checkpoint.CheckpointError, match=match):
+            ck.restore(st, step=2)
+        back, step, refused = ck.restore_newest(st)
+        assert step == 1 and [s for s, _ in refused] == [2] and match.split(":")[0] in refused[0][1]
+        _assert_equal(back, st.replace(generation=jnp.int32(1)))
+        moved = ck.quarantine([2])
+        assert ck.all_steps() == [1] and moved[0].parent == tmp_path / "quarantine"
+        assert moved[0].is_dir()  # kept, never deleted
+        ck.save(2, st)  # the resumed run can write its own checkpoint 2
+        _assert_equal(ck.restore(st), st)
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_no_usable_checkpoint_is_refused_and_nothing_changes(tmp_path):
+    st = _state()
+    with checkpoint.Checkpointer(tmp_path, FP) as ck:
+        with pytest.raises(checkpoint.NoCheckpointError):
+            ck.restore_newest(st)
+        ck.save(1, st)
+        ck.save(2, st)
+    _truncate(tmp_path, 1)
+    _set_meta(tmp_path, 2, format_version=0)
+    before = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*"))
+    with checkpoint.Checkpointer(tmp_path, FP) as ck:
+        with pytest.raises(checkpoint.CheckpointError, match=r"no usable checkpoint(.|\n)*"
+                                                             r"checkpoint 2: (.|\n)*checkpoint 1"):
+            ck.restore_newest(st)
+    assert sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")) == before
+
+
+# ---- the runner ----------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """An uninterrupted in-process run: 12 generations, fake evaluation."""
+    from experiments import runner
+
+    ref = tmp_path_factory.mktemp("reference") / "ref"
+    runner.main("poet", _flags("--out", str(ref)))
+    return ref
+
+
+def _assert_same_run(run, ref):
+    assert _records(run) == _records(ref)
+    assert [r["generation"] for r in _records(run)] == list(range(1, GENS + 1))
+    assert json.loads((run / "lineage.json").read_text()) == json.loads(
+        (ref / "lineage.json").read_text())
+    a, b = np.load(run / "final_population.npz"), np.load(ref / "final_population.npz")
+    assert sorted(a.files) == sorted(b.files)
+    for k in a.files:
+        np.testing.assert_array_equal(a[k], b[k])
+    if (ref / "morphologies.bin").exists():
+        assert (run / "morphologies.bin").read_bytes() == (ref / "morphologies.bin").read_bytes()
+    cfg = checkpoint.config_from_dict(poet.POETConfig, checkpoint.read_config(run)["config"])
+    template = poet.init(jax.random.PRNGKey(0), cfg)
+    s_run, g_run = checkpoint.restore(run, template)
+    s_ref, g_ref = checkpoint.restore(ref, template)
+    assert g_run == g_ref == GENS
+    _assert_equal(s_run, s_ref)
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_runner_falls_back_to_newest_good_checkpoint(tmp_path, reference, capsys):
+    from experiments import runner
+
+    run = tmp_path / "run"
+    runner.main("poet", _flags("--generations", "9", "--out", str(run)))
+    assert runner._committed_steps(run) == [3, 6, 9]
+    _truncate(run, 9)
+    _set_meta(run, 6, fingerprint="0" * 64)  # "from another config"
+    capsys.readouterr()
+    runner.main("poet", ["--resume", str(run), "--generations", str(GENS)])
+    out = capsys.readouterr().out
+    assert "checkpoint 9 refused" in out and "checkpoint 6 refused" in out
+    assert "newest good checkpoint, generation 3" in out and "resumed" in out
+    assert sorted(p.name.split("-")[1] for p in (run / "quarantine").iterdir()) == ["6", "9"]
+    _assert_same_run(run, reference)
+
+
+def test_runner_resumes_a_run_killed_before_its_first_checkpoint(tmp_path, reference):
+    from experiments import runner
+
+    run = tmp_path / "run"
+    runner.main("poet", _flags("--out", str(run), "--generations", "0"))
+    shutil.rmtree(run / "checkpoints")  # as if killed between config.json and checkpoint 0
+    (run / "metrics.jsonl").write_text("")
+    runner.main("poet", ["--resume", str(run), "--generations", str(GENS)])
+    _assert_same_run(run, reference)
+    # but a run with records and no checkpoint is never overwritten
+    shutil.rmtree(run / "checkpoints")
+    with pytest.raises(SystemExit, match="no checkpoint but its metrics.jsonl has records"):
+        runner.main("poet", ["--resume", str(run)])
+
+
+def _proc(cmd, env):
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, bufsize=1)
+
+
+def test_random_kills_then_resume_are_bit_identical(tmp_path, tmp_path_factory, reference):
+    """SIGKILL a runner subprocess 4 times at random points (seeded): right after it announces a
+    checkpoint save (so mid-save) or a random delay into a generation; resume after each kill. The
+    final run equals the uninterrupted reference bit for bit; no checkpoint is ever damaged."""
+    env = _env(tmp_path_factory)
+    rng = random.Random(7)
+    run = tmp_path / "run"
+    first = _cmd("--out", str(run), "--checkpoint-every", "1", "--step-delay", "0.02")
+    resume = [sys.executable, "-m", "experiments.poet", "--resume", str(run), "--step-delay", "0.02"]
+    log = []
+    for i in range(4):
+        mode = "save" if i % 2 == 0 else "time"
+        nth = rng.randint(1, 3)
+        delay = rng.uniform(0.0, 0.4)
+        proc = _proc(first if i == 0 else resume, env)
+        seen = 0
+        try:
+            for line in proc.stdout:
+                if mode == "save" and "checkpoint saving" in line:
+                    seen += 1
+                    if seen == nth:
+                        proc.send_signal(signal.SIGKILL)
+                        break
+                if mode == "time" and "| evals" in line:
+                    time.sleep(delay)
+                    proc.send_signal(signal.SIGKILL)
+                    break
+        finally:
+            proc.kill()
+            proc.wait(timeout=60)
+        tmp_dirs = [p.name for p in (run / "checkpoints").glob("*.orbax-checkpoint-tmp*")]
+        log.append((mode, nth if mode == "save" else round(delay, 3), proc.returncode,
+                    runner_steps(run), tmp_dirs))
+    out = subprocess.run(resume, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "resumed" in out.stdout
+    assert not (run / "quarantine").exists(), log  # no committed checkpoint was ever damaged
+    assert not list((run / "checkpoints").glob("*tmp*"))  # interrupted saves were cleaned up
+    assert all(rc == -signal.SIGKILL for _, _, rc, _, _ in log), log
+    _assert_same_run(run, reference)
+    assert all(r["nonfinite"] == 0 for r in _records(run))  # counted every generation
+    print(log)
+
+
+def runner_steps(run):
+    from experiments import runner
+
+    return runner._committed_steps(run)
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_disk_full_during_save_stops_cleanly_and_loses_nothing(tmp_path, reference, monkeypatch):
+    import orbax.checkpoint as ocp
+
+    from experiments import runner
+
+    run = tmp_path / "run"
+    real_save = ocp.CheckpointManager.save
+
+    def full_disk(self, step, *a, **kw):
+        if step == 6:  # what a full disk leaves: a partial temporary step directory, then ENOSPC
+            partial = Path(self.directory) / "6.orbax-checkpoint-tmp-42" / "state"
+            partial.mkdir(parents=True)
+            (partial / "chunk").write_bytes(b"\0" * 100)
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(partial / "chunk"))
+        return real_save(self, step, *a, **kw)
+
+    monkeypatch.setattr(ocp.CheckpointManager, "save", full_disk)
+    with pytest.raises(SystemExit) as e:
+        runner.main("poet", _flags("--out", str(run)))
+    msg = str(e.value)
+    assert "No space left on device" in msg and "ENOSPC" in msg and str(run / "checkpoints") in msg
+    assert "latest complete checkpoint is generation 3" in msg and f"--resume {run}" in msg
+    monkeypatch.undo()
+    assert runner._committed_steps(run) == [0, 3]
+    runner.main("poet", ["--resume", str(run)])  # space freed: the run continues, nothing lost
+    _assert_same_run(run, reference)
+    assert not list((run / "checkpoints").glob("*tmp*"))  # the partial save was cleaned up
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_not_enough_free_space_is_refused_before_writing(tmp_path, monkeypatch):
+    from experiments import runner
+
+    st = _state()
+    with checkpoint.Checkpointer(tmp_path / "ck", FP) as ck:
+        ck.save(1, st)
+        monkeypatch.setattr(checkpoint, "free_bytes", lambda d: 1000)
+        with pytest.raises(checkpoint.CheckpointSaveError, match=r"not enough free space "
+                                                                 r"\(0\.0 MB free"):
+            ck.save(2, st)
+        assert ck.all_steps() == [1]
+    with checkpoint.Checkpointer(tmp_path / "ck", FP) as ck:
+        _assert_equal(ck.restore(st), st)
+    with pytest.raises(SystemExit, match="MB free, a checkpoint needs about"):
+        runner.main("poet", _flags("--out", str(tmp_path / "run")))
+    assert not (tmp_path / "run" / "config.json").exists()
+
+
+def _deny_writes_under(monkeypatch, root):
+    """chmod alone does not stop root: also make probe files under ``root`` fail with EACCES."""
+    real = checkpoint.tempfile.mkstemp
+
+    def mkstemp(*a, dir=None, **kw):
+        if dir is not None and Path(dir).absolute().is_relative_to(Path(root).absolute()):
+            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(dir))
+        return real(*a, dir=dir, **kw)
+
+    monkeypatch.setattr(checkpoint.tempfile, "mkstemp", mkstemp)
+
+
+def test_read_only_run_directory_is_refused_before_any_work(tmp_path, monkeypatch):
+    from experiments import runner
+
+    run = tmp_path / "run"
+    runner.main("poet", _flags("--generations", "3", "--out", str(run)))
+    snapshot = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    os.chmod(run, 0o555)
+    try:
+        _deny_writes_under(monkeypatch, run)
+        with pytest.raises(SystemExit, match=rf"cannot resume the run: {run} is not writable "
+                                             r"\(PermissionError EACCES"):
+            runner.main("poet", ["--resume", str(run), "--generations", "6"])
+        with pytest.raises(SystemExit, match="cannot start the run: .* is not writable"):
+            runner.main("poet", _flags("--out", str(run / "sub")))
+    finally:
+        os.chmod(run, 0o755)
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == snapshot
+
+
+def test_disk_full_on_other_run_files_names_the_path(tmp_path, reference, monkeypatch):
+    from experiments import runner
+
+    run = tmp_path / "run"
+    real = checkpoint.write_json_atomic
+
+    def full(path, obj):
+        if Path(path).name == "lineage.json":
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        return real(path, obj)
+
+    monkeypatch.setattr(checkpoint, "write_json_atomic", full)
+    with pytest.raises(SystemExit) as e:
+        runner.main("poet", _flags("--out", str(run)))
+    msg = str(e.value)
+    assert f"OSError ENOSPC: No space left on device ({run / 'lineage.json'})" in msg
+    assert "latest complete checkpoint is generation 3" in msg  # saved just before lineage.json
+    monkeypatch.undo()
+    runner.main("poet", ["--resume", str(run)])
+    _assert_same_run(run, reference)

@@ -3,12 +3,12 @@ broken by an API change fails CI.
 
 The kernel runs with ``POETJAX_NB_SMALL=1`` (the notebooks' smallest settings), the repository's
 JAX compilation cache (inherited from conftest's environment) and ``POETJAX_NB_OUT`` in a temporary
-directory, so nothing is written into the repository. Outputs are not stored back. Both notebooks
-together take about 2-3 minutes on 2 CPU cores from a cold compilation cache, most of it compiling
-the physics.
+directory, so nothing is written into the repository. Outputs are not stored back. Under
+``POETJAX_NB_SMALL`` 01_walker takes ~25-50 s and 02_poet ~1.5-4 min on 2 CPU cores (cold
+compilation cache; the range is how busy the cores are), nearly all of it tracing and compiling
+the physics; with a warm cache about 25 s and 70 s.
 """
 
-import os
 import pathlib
 
 import nbformat
@@ -42,6 +42,7 @@ def test_notebook_is_clean_v4(path):
 def test_notebook_executes(path, tmp_path, monkeypatch):
     monkeypatch.setenv("POETJAX_NB_SMALL", "1")
     monkeypatch.setenv("POETJAX_NB_OUT", str(tmp_path))
+    monkeypatch.delenv("POETJAX_NB_GENERATIONS", raising=False)  # the small default
     nb = nbformat.read(path, as_version=4)
     client = nbclient.NotebookClient(nb, timeout=CELL_TIMEOUT_S, kernel_name="python3",
                                      resources={"metadata": {"path": str(NB_DIR)}})

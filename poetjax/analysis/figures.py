@@ -112,6 +112,10 @@ def boxplots_with_stars(data: dict, comparisons: dict, title: str, ylabel: str,
                     patch.set_alpha(0.6)
                 for med in bp["medians"]:
                     med.set_color("k")
+                jitter = (np.random.default_rng(gi * 31 + mi).uniform(-1, 1, v.size)
+                          * step * 0.25)
+                ax.scatter(x + jitter, v, s=6, color=_color(m), edgecolors="k",
+                           linewidths=0.3, zorder=3)
         level = 0
         for c in comparisons.get(g, []):
             if c.a not in pos or c.b not in pos:
@@ -125,7 +129,7 @@ def boxplots_with_stars(data: dict, comparisons: dict, title: str, ylabel: str,
     ax.set_ylim(lo - 0.05 * span, hi + span * (0.15 + 0.12 * 3))
     handles = [ax.plot([], [], "s", color=_color(m), alpha=0.6, label=_label(m))[0]
                for m in methods]
-    ax.legend(handles=handles, fontsize=8, loc="lower left")
+    ax.legend(handles=handles, fontsize=8, loc="best")
     ax.set_ylabel(ylabel)
     if xlabel:
         ax.set_xlabel(xlabel)
@@ -147,7 +151,8 @@ def feature_map_figure(maps: dict) -> Figure:
         ax = fig.add_subplot(n, 2, 2 * r + 1)
         length, width = feature_maps.features(legs)
         order = np.argsort(gen, kind="stable")
-        sc = ax.scatter(length[order], width[order], c=gen[order], s=4, cmap="viridis",
+        size = float(np.clip(3000.0 / max(len(gen), 1), 2.0, 16.0))
+        sc = ax.scatter(length[order], width[order], c=gen[order], s=size, cmap="viridis",
                         rasterized=True, linewidths=0)
         fig.colorbar(sc, ax=ax, label="generation")
         ax.set_xlim(*lr)

@@ -364,8 +364,20 @@ def _markdown(results, runs, groups, cfg) -> str:
               "over the pairs of a panel; **** p < 0.0001, *** < 0.001, ** < 0.01, * < 0.05, ns. "
               "A directional finding holds when the corrected p < 0.05 and the first method ranks "
               "higher. Samples: one per run for diversity and feature-map measures; one per (run, "
-              "environment) for the suites. With few runs per method nothing can be significant "
-              "(two runs vs two: the smallest two-sided p is 0.33).", ""]
+              "environment) for the suites. With few runs per method the per-run measures cannot "
+              "be significant (two runs vs two: the smallest two-sided p is 0.33); the pooled "
+              "suite "
+              "scores can, but then describe these few populations rather than the methods.", ""]
+    budgets = {m: sorted({r.metrics[-1]["evaluations"] if r.metrics else 0 for r in rs})
+               for m, rs in groups.items()}
+    if len({b for v in budgets.values() for b in v}) > 1:
+        lines += ["**The methods' runs used different numbers of evaluations ("
+                  + ", ".join(f"{figures.LABELS.get(m, m)}: {'/'.join(map(str, v))}"
+                              for m, v in budgets.items())
+                  + "), so these comparisons confound the method with its budget** (the smoke and "
+                  "quick presets give POET a larger budget; the paper preset gives every method "
+                  "384 000).",
+                  ""]
     lines += ["## Findings of the paper", "", "| # | finding (paper) | measured here | verdict |",
               "|---|---|---|---|"]
     for i, f in enumerate(results["findings"], 1):

@@ -13,7 +13,9 @@ from poetjax.analysis import history as _history
 from poetjax.analysis import suites
 
 METHOD_ORDER = ("static", "rri", "poet")
-METHOD_LABELS = {"static": "Static", "rri": "RRI", "poet": "POET"}
+METHOD_LABELS = {"static": "Static", "rri": "RRI", "poet": "POET",
+                 "static-es": "Static + ES (fixed body)", "rri-es": "RRI + ES (fixed body)",
+                 "poet-es": "POET + ES (fixed body)"}
 
 
 class Run(NamedTuple):
@@ -97,7 +99,9 @@ def load(run_dir) -> Run:
         final = {k: z[k] for k in z.files}
     run = config["run"]
     ga = config["config"]["ga"]
-    return Run(path=path, method=config["method"], seed=int(run["seed"]), preset=run["preset"],
+    optimizer = config["config"].get("optimizer", "ga")  # ES runs are their own method variant
+    method = config["method"] if optimizer == "ga" else f"{config['method']}-{optimizer}"
+    return Run(path=path, method=method, seed=int(run["seed"]), preset=run["preset"],
                fake_eval=bool(run.get("fake_eval", False)), max_steps=int(run["max_steps"]),
                rollouts=int(ga.get("rollouts", 4)), pop_size=int(ga["pop_size"]), config=config,
                metrics=metrics, final=final, history=_history.load(path))

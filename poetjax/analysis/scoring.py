@@ -30,9 +30,10 @@ def _score(keys, weights, legs, envs, eval_fn, env_batch):
 
 def score_in_envs(key: jax.Array, weights, legs, envs: EnvParams, eval_fn,
                   env_batch: int | None = None) -> np.ndarray:
-    """Scores (E,) float32 of populations weights (E, P, 2720) / legs (E, P, 8) (one per environment)
-    in envs [E]. Environment e is scored with ``fold_in(key, e)``'s rollouts, so two calls with the
-    same key and suite use the same rollout keys (common random numbers across methods and runs).
+    """Scores (E,) float32 of populations weights (E, P, 2720) / legs (E, P, 8) (one per
+    environment) in envs [E]. Environment e is scored with ``fold_in(key, e)``'s rollouts, so two
+    calls with the same key and suite use the same rollout keys (common random numbers across
+    methods and runs).
     ``env_batch``: environments per vmapped chunk (None: all at once). Costs E * P evaluations."""
     weights = jnp.asarray(weights, jnp.float32)
     legs = jnp.asarray(legs, jnp.float32)

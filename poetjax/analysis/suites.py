@@ -9,13 +9,13 @@ Global suite: 5 categories x ``per_category`` (10) environments, drawn from a FI
   uniformly per environment) AT OR ABOVE their threshold, the others below.
 
 Thresholds (the paper's, after Wang et al. 2019): roughness 3.0, pit gap 2.5, stump height 1.5 TS.
-Decision: a range feature's difficulty value is its UPPER bound (``pit_gap[1]``, ``stump_height[1]``,
-as Wang et al.'s "stump_high", "gap_high"), so "below" means ``hi < threshold``. Values are drawn
-uniformly: below, roughness in [0, 3), pit hi in [0.8, 2.5), stump hi in [0.4, 1.5); above, in
-[threshold, ``above_factor`` x threshold) (default x2: roughness [3, 6), pit hi [2.5, 5), stump hi
-[1.5, 3); the paper gives no upper limit, and the feature bounds (10, 10, 5) would make most
-environments impossible); a range's lower bound is uniform in [its minimum, hi]. No stairs (the
-paper's categories name only stumps, pits and roughness).
+Decision: a range feature's difficulty value is its UPPER bound (``pit_gap[1]``,
+``stump_height[1]``, as Wang et al.'s "stump_high", "gap_high"), so "below" means ``hi <
+threshold``. Values are drawn uniformly: below, roughness in [0, 3), pit hi in [0.8, 2.5), stump hi
+in [0.4, 1.5); above, in [threshold, ``above_factor`` x threshold) (default x2: roughness [3, 6),
+pit hi [2.5, 5), stump hi [1.5, 3); the paper gives no upper limit, and the feature bounds (10, 10,
+5) would make most environments impossible); a range's lower bound is uniform in [its minimum, hi].
+No stairs (the paper's categories name only stumps, pits and roughness).
 
 Local suites: a run's OWN environments (Static: flat; RRI: its five; POET: its active pairs', each
 scored with the population trained there), mutated 0 (the originals), 1, 2, 4 and 8 times, where a
@@ -67,7 +67,7 @@ class SuiteConfig:
 
 
 def difficulty_values(params: EnvParams) -> np.ndarray:
-    """(..., 3) [roughness, pit gap hi, stump height hi] (absent features: 0) of (batched) params."""
+    """(..., 3) [roughness, pit gap hi, stump height hi] (absent: 0) of (batched) params."""
     f = np.asarray(terrain.feature_vector(params))
     return f[..., [0, 2, 4]]
 
@@ -127,9 +127,10 @@ def generalisation_suite(cfg: SuiteConfig = SuiteConfig()) -> dict[str, EnvParam
 
 
 def params_from_features(features) -> EnvParams:
-    """EnvParams [...] from feature vectors (..., 8) (``terrain.feature_vector``; final_population.npz
-    stores them): a range feature (and stairs) is present when its upper entry is > 0; roughness is
-    always present (absent roughness and roughness 0 give the same terrain)."""
+    """EnvParams [...] from feature vectors (..., 8) (``terrain.feature_vector``;
+    final_population.npz stores them): a range feature (and stairs) is present when its upper
+    entry is > 0; roughness is always present (absent roughness and roughness 0 give the same
+    terrain)."""
     f = np.asarray(features, np.float32)
     return EnvParams(roughness=f[..., 0], pit_gap=f[..., 1:3], stump_height=f[..., 3:5],
                      stair_height=f[..., 5:7], stair_steps=np.rint(f[..., 7]).astype(np.int32),

@@ -1,0 +1,50 @@
+"""The GA learns on REAL physics: a test that a broken GA (selection, crowding, crossover or mutation
+wired wrongly) or a broken fitness signal would fail, unlike the fake-fitness GA tests.
+
+Flat ground, P = 16, 150-step episodes, 1 rollout, 25 generations of ``ga.make_generation`` with
+``evaluate.make_eval_fn``, fixed key. Random U(-1, 1) controllers mostly fall (return about -100)
+or stand and burn torque (about -12 .. -16); within a few generations the GA finds controllers
+that step forward without falling, so both the best and the mean fitness rise.
+
+"Initial" is the first generation's statistics (the initial population re-evaluated plus its first
+children: already at least the initial best, so the test is conservative); "final" is the mean of
+the last 5 generations (fitness is re-evaluated every generation and the random push makes it
+noisy, so single generations jitter by a few points).
+
+Measured (jax 0.10.2, CPU; this key): best -12.3 -> 5-generation mean -0.3 (+12.0); mean fitness
+-79.3 -> -65.7 (+13.6). Other keys gave best gains of +7 .. +12 and mean gains of +14 .. +37.
+The margins below are about half the measured gains. Runtime on 2 CPU cores: ~10 s for the 25
+generations plus 30-60 s to trace and compile the generation (two physics rollout loops).
+"""
+
+import jax
+import numpy as np
+
+from poetjax import evaluate, ga, terrain
+
+POP, HORIZON, ROLLOUTS, GENERATIONS = 16, 150, 1, 25
+BEST_GAIN = 5.0  # measured +12.0
+MEAN_GAIN = 6.0  # measured +13.6
+
+
+def test_ga_learns_to_walk_on_flat_ground():
+    cfg = ga.GAConfig(pop_size=POP, rollouts=ROLLOUTS)
+    generation = ga.make_generation(cfg, evaluate.make_eval_fn(ROLLOUTS, HORIZON))
+    env_params = terrain.flat()
+    key = jax.random.PRNGKey(0)
+    k_init, key = jax.random.split(key)
+    pop = ga.init(k_init, cfg)
+    best, mean = [], []
+    for _ in range(GENERATIONS):
+        key, k = jax.random.split(key)
+        pop, st = generation(k, pop, env_params)
+        best.append(float(st.best_fitness))
+        mean.append(float(st.mean_fitness))
+    best, mean = np.array(best), np.array(mean)
+    msg = f"best per generation {np.round(best, 1)}; mean {np.round(mean, 1)}"
+    assert np.all(np.isfinite(best)) and np.all(np.isfinite(mean)), msg
+    assert np.all(np.isfinite(np.asarray(pop.fitness))), msg  # no NaN / blown-up episode survived
+    assert best[-5:].mean() >= best[0] + BEST_GAIN, msg
+    assert mean[-5:].mean() >= mean[0] + MEAN_GAIN, msg
+    # the survivors' stored fitness is what the final generation measured
+    assert np.isclose(np.asarray(pop.fitness).max(), best[-1]), msg
