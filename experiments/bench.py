@@ -459,7 +459,7 @@ def table(res: dict) -> str:
         f"dt {res['dt']} s x {res['substeps']} substeps, {res['sweeps']} PGS sweeps"
         + ("  [QUICK]" if res["quick"] else ""),
         "",
-        f"| batch | steps | env-steps/s | compile s | 1st call s | timed s | peak MiB | fell |",
+        "| batch | steps | env-steps/s | compile s | 1st call s | timed s | peak MiB | fell |",
         "|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for b, r in res["throughput"].items():

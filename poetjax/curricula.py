@@ -37,6 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from poetjax.checks import is_int as _is_int
+
 from poetjax import env_mutation, ga, optimizers, terrain
 from poetjax.es import ESConfig
 from poetjax.ga import EvalFn, GAConfig
@@ -44,10 +46,6 @@ from poetjax.terrain import EnvParams
 
 BUDGET_MAX = 2_000_000_000
 RRI_ENV_NAMES = ("flat", "pits", "roughness", "stumps", "stairs")
-
-
-def _is_int(x) -> bool:
-    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
 
 
 def _num(x):

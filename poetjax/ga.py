@@ -26,13 +26,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from typing import Any, Callable
 
 import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from poetjax.checks import is_int as _is_int, is_real as _is_real
 
 from poetjax import morphology, policy
 
@@ -50,15 +51,6 @@ CROWDING_METHODS = ("deterministic", "rtr")
 # --------------------------------------------------------------------------------------------------
 # Configuration and state
 # --------------------------------------------------------------------------------------------------
-
-
-def _is_int(x) -> bool:
-    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
-
-
-def _is_real(x) -> bool:
-    return (isinstance(x, (int, float, np.integer, np.floating))
-            and not isinstance(x, (bool, np.bool_)) and math.isfinite(float(x)))
 
 
 @dataclasses.dataclass(frozen=True)

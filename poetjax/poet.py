@@ -72,6 +72,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from poetjax.checks import is_int as _is_int, is_real as _is_real
+
 from poetjax import env_mutation, ga, novelty, optimizers, terrain
 from poetjax.es import ESConfig
 from poetjax.ga import EvalFn, GAConfig
@@ -84,15 +86,6 @@ BUDGET_MAX = 2_000_000_000  # counters are int32; keep room for one generation o
 # --------------------------------------------------------------------------------------------------
 # Configuration
 # --------------------------------------------------------------------------------------------------
-
-
-def _is_int(x) -> bool:
-    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
-
-
-def _is_real(x) -> bool:
-    return (isinstance(x, (int, float, np.integer, np.floating))
-            and not isinstance(x, (bool, np.bool_)) and math.isfinite(float(x)))
 
 
 @dataclasses.dataclass(frozen=True)
