@@ -1,5 +1,7 @@
-"""The GA learns on REAL physics: a test that a broken GA (selection, crowding, crossover or mutation
-wired wrongly) or a broken fitness signal would fail, unlike the fake-fitness GA tests.
+"""The GA learns on REAL physics, unlike the fake-fitness GA tests: it fails when selection or the
+fitness signal is broken. Checked once by patching ``ga``: children that always replace their
+parents (no survivor selection) give best -35.2 / mean -14.8 instead of +12.0 / +13.6 and fail; a
+reversed tournament alone still passes (+9.7 / +44.1), since deterministic crowding selects too.
 
 Flat ground, P = 16, 150-step episodes, 1 rollout, 25 generations of ``ga.make_generation`` with
 ``evaluate.make_eval_fn``, fixed key. Random U(-1, 1) controllers mostly fall (return about -100)
@@ -13,8 +15,9 @@ noisy, so single generations jitter by a few points).
 
 Measured (jax 0.10.2, CPU; this key): best -12.3 -> 5-generation mean -0.3 (+12.0); mean fitness
 -79.3 -> -65.7 (+13.6). Other keys gave best gains of +7 .. +12 and mean gains of +14 .. +37.
-The margins below are about half the measured gains. Runtime on 2 CPU cores: ~10 s for the 25
-generations plus 30-60 s to trace and compile the generation (two physics rollout loops).
+The margins below are about half the measured gains. Runtime on 2 CPU cores: 28 s from a cold
+compilation cache on idle cores (about 0.3 s per generation, the rest tracing and compiling
+the generation); up to ~90 s when the cores are heavily shared.
 """
 
 import jax

@@ -4,9 +4,9 @@ broken by an API change fails CI.
 The kernel runs with ``POETJAX_NB_SMALL=1`` (the notebooks' smallest settings), the repository's
 JAX compilation cache (inherited from conftest's environment) and ``POETJAX_NB_OUT`` in a temporary
 directory, so nothing is written into the repository. Outputs are not stored back. Under
-``POETJAX_NB_SMALL`` 01_walker takes ~25-50 s and 02_poet ~1.5-4 min on 2 CPU cores (cold
-compilation cache; the range is how busy the cores are), nearly all of it tracing and compiling
-the physics; with a warm cache about 25 s and 70 s.
+``POETJAX_NB_SMALL`` from a cold compilation cache on 2 idle CPU cores, 01_walker takes ~10-25 s
+and 02_poet ~90 s, nearly all of it tracing and compiling the physics (2-3x that when the cores are
+heavily shared); with a warm cache about 10 s and 30 s.
 """
 
 import pathlib
