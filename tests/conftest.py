@@ -1,10 +1,14 @@
-"""Test setup: a persistent JAX compilation cache so repeated runs (and subprocesses) skip compiles."""
+"""Test setup: a persistent JAX compilation cache so repeated runs (and subprocesses) skip compiles.
+
+The default lives in the user's cache folder (``~/.cache/poetjax/jax``), not in the checkout, so a
+fresh clone on a machine that ran the tests before reuses the compiled programs.
+"""
 
 import os
 import pathlib
 
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
-                      str(pathlib.Path(__file__).resolve().parents[1] / ".jax_cache"))
+_default = pathlib.Path(os.environ.get("XDG_CACHE_HOME", pathlib.Path.home() / ".cache"))
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_default / "poetjax" / "jax"))
 
 import jax  # noqa: E402
 
