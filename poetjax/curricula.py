@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from poetjax.checks import is_int as _is_int
+from poetjax.checks import field_error, is_int as _is_int
 
 from poetjax import env_mutation, ga, optimizers, terrain
 from poetjax.es import ESConfig
@@ -54,8 +54,7 @@ def _num(x):
 
 
 def _check_common(name, cfg):
-    def bad(field, allowed):
-        raise ValueError(f"{name}.{field} = {getattr(cfg, field)!r} is invalid: must be {allowed}")
+    bad = field_error(cfg, name)
 
     if not isinstance(cfg.ga, GAConfig):
         bad("ga", "a poetjax.ga.GAConfig")
@@ -100,19 +99,23 @@ class StaticState:
     key: jax.Array
 
 
+def _generation_metrics(state, stats, extra=None) -> dict:
+    """The per-generation metrics of a one-population curriculum; ``extra`` entries (method-specific)
+    follow ``active_pairs``."""
+    return {"generation": state.generation, "evaluations": state.evals_train,
+            "evals_train": state.evals_train, "active_pairs": jnp.int32(1), **(extra or {}),
+            "best_fitness": stats.best_fitness, "mean_fitness": stats.mean_fitness,
+            "median_fitness": stats.median_fitness, "diversity": stats.diversity,
+            "nonfinite": ga.nonfinite_of(stats), "best_legs": stats.best_legs}
+
+
 def _static_step(state: StaticState, cfg: StaticConfig, eval_fn: EvalFn):
     key, sub = jax.random.split(state.key)
     opt, ocfg = optimizers.of(cfg)
     pop, stats = opt.generation(sub, state.pop, state.env, ocfg, eval_fn)
     state = state.replace(pop=pop, generation=state.generation + 1,
                           evals_train=state.evals_train + stats.evaluations, key=key)
-    metrics = {"generation": state.generation, "evaluations": state.evals_train,
-               "evals_train": state.evals_train, "active_pairs": jnp.int32(1),
-               "best_fitness": stats.best_fitness, "mean_fitness": stats.mean_fitness,
-               "median_fitness": stats.median_fitness, "diversity": stats.diversity,
-               "nonfinite": ga.nonfinite_of(stats),
-               "best_legs": stats.best_legs}
-    return state, metrics
+    return state, _generation_metrics(state, stats)
 
 
 _static_step_jit = jax.jit(_static_step, static_argnames=("cfg", "eval_fn"))
@@ -239,15 +242,9 @@ def _rri_step(state: RRIState, cfg: RRIConfig, eval_fn: EvalFn):
     state = state.replace(envs=envs, pop=pop, generation=state.generation + 1,
                           hardenings=state.hardenings.at[idx].add(harden.astype(jnp.int32)),
                           evals_train=state.evals_train + stats.evaluations, key=key)
-    metrics = {"generation": state.generation, "evaluations": state.evals_train,
-               "evals_train": state.evals_train, "active_pairs": jnp.int32(1),
-               "env_index": idx.astype(jnp.int32), "hardened": harden,
-               "hardenings": state.hardenings, "env_features": terrain.feature_vector(envs),
-               "best_fitness": stats.best_fitness, "mean_fitness": stats.mean_fitness,
-               "median_fitness": stats.median_fitness, "diversity": stats.diversity,
-               "nonfinite": ga.nonfinite_of(stats),
-               "best_legs": stats.best_legs}
-    return state, metrics
+    return state, _generation_metrics(state, stats, {
+        "env_index": idx.astype(jnp.int32), "hardened": harden,
+        "hardenings": state.hardenings, "env_features": terrain.feature_vector(envs)})
 
 
 _rri_step_jit = jax.jit(_rri_step, static_argnames=("cfg", "eval_fn"))

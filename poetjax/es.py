@@ -53,7 +53,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from poetjax.checks import is_int as _is_int, is_real as _is_real
+from poetjax.checks import field_error, is_int as _is_int, is_real as _is_real
 import optax
 
 from poetjax import morphology, policy
@@ -84,8 +84,7 @@ class ESConfig:
     reset_on_transfer: bool = True
 
     def __post_init__(self):
-        def bad(field, allowed):
-            raise ValueError(f"ESConfig.{field} = {getattr(self, field)!r} is invalid: must be {allowed}")
+        bad = field_error(self)
 
         if not _is_int(self.antithetic_pairs) or self.antithetic_pairs < 1:
             bad("antithetic_pairs", "an int >= 1")

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from poetjax.checks import is_int as _is_int, is_real as _is_real
+from poetjax.checks import field_error, is_int as _is_int, is_real as _is_real
 
 from poetjax import morphology, policy
 
@@ -72,8 +72,7 @@ class GAConfig:
     rtr_window: int = 20
 
     def __post_init__(self):
-        def bad(field, allowed):
-            raise ValueError(f"GAConfig.{field} = {getattr(self, field)!r} is invalid: must be {allowed}")
+        bad = field_error(self)
 
         if not _is_int(self.pop_size) or self.pop_size < 2 or self.pop_size % 2:
             bad("pop_size", "an even int >= 2")

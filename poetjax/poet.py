@@ -72,7 +72,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from poetjax.checks import is_int as _is_int, is_real as _is_real
+from poetjax.checks import field_error, is_int as _is_int, is_real as _is_real
 
 from poetjax import env_mutation, ga, novelty, optimizers, terrain
 from poetjax.es import ESConfig
@@ -124,8 +124,7 @@ class POETConfig:
     es: ESConfig = dataclasses.field(default_factory=ESConfig)
 
     def __post_init__(self):
-        def bad(field, allowed):
-            raise ValueError(f"POETConfig.{field} = {getattr(self, field)!r} is invalid: must be {allowed}")
+        bad = field_error(self)
 
         if not isinstance(self.ga, GAConfig):
             bad("ga", "a poetjax.ga.GAConfig")

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from poetjax import checkpoint, curricula, ga, poet
+from runhelpers import kill_at, records, subprocess_env
 
 ROOT = Path(__file__).resolve().parents[1]
 GCFG = ga.GAConfig(pop_size=8)
@@ -126,14 +127,6 @@ def test_config_json_and_mismatch_names_field(tmp_path):
 # --------------------------------------------------------------------------------------------------
 
 
-def _env(tmp_path_factory):
-    env = dict(os.environ)
-    env.setdefault("JAX_COMPILATION_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "jax_cache"))
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    env.setdefault("JAX_PLATFORMS", "cpu")
-    return env
-
-
 def _cmd(*args):
     return [sys.executable, "-m", "experiments.poet", "--preset", "smoke", "--fake-eval",
             "--generations", "12", "--checkpoint-every", "3", *args]
@@ -144,30 +137,15 @@ def _flags(*args):
     return _cmd(*args)[3:]
 
 
-def _records(run_dir):
-    recs = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    for r in recs:
-        r.pop("step_seconds")
-    return recs
-
-
 def test_kill_and_resume_is_bit_identical(tmp_path, tmp_path_factory, reference):
     from experiments import runner
 
-    env = _env(tmp_path_factory)
+    env = subprocess_env(tmp_path_factory)
     ref, run = reference, tmp_path / "run"  # the uninterrupted reference: an in-process run
 
-    proc = subprocess.Popen(_cmd("--out", str(run), "--step-delay", "0.2"), cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        for line in proc.stdout:
-            if "checkpoint saved: generation 6" in line:
-                proc.send_signal(signal.SIGKILL)
-                break
-    finally:
-        proc.kill()
-        proc.wait(timeout=60)
-    assert proc.returncode == -signal.SIGKILL
+    rc = kill_at(_cmd("--out", str(run), "--step-delay", "0.2"), "checkpoint saved: generation 6",
+                 env)
+    assert rc == -signal.SIGKILL
     n_before = len((run / "metrics.jsonl").read_text().splitlines())
     assert 6 <= n_before < 12
 
@@ -182,14 +160,7 @@ def test_kill_and_resume_is_bit_identical(tmp_path, tmp_path_factory, reference)
                          cwd=ROOT, env=env, check=True, capture_output=True, text=True, timeout=300)
     assert "resumed" in out.stdout
 
-    assert _records(run) == _records(ref)
-    assert [r["generation"] for r in _records(run)] == list(range(1, 13))
-    assert json.loads((run / "lineage.json").read_text()) == json.loads(
-        (ref / "lineage.json").read_text())
-    a, b = np.load(run / "final_population.npz"), np.load(ref / "final_population.npz")
-    assert sorted(a.files) == sorted(b.files)
-    for k in a.files:
-        np.testing.assert_array_equal(a[k], b[k])
+    _assert_same_run(run, ref)
     saved = checkpoint.read_config(run)
     cfg = checkpoint.config_from_dict(poet.POETConfig, saved["config"])
     template = poet.init(jax.random.PRNGKey(0), cfg)
@@ -307,8 +278,8 @@ def reference(tmp_path_factory):
 
 
 def _assert_same_run(run, ref):
-    assert _records(run) == _records(ref)
-    assert [r["generation"] for r in _records(run)] == list(range(1, GENS + 1))
+    assert records(run) == records(ref)
+    assert [r["generation"] for r in records(run)] == list(range(1, GENS + 1))
     assert json.loads((run / "lineage.json").read_text()) == json.loads(
         (ref / "lineage.json").read_text())
     a, b = np.load(run / "final_population.npz"), np.load(ref / "final_population.npz")
@@ -367,7 +338,7 @@ def test_random_kills_then_resume_are_bit_identical(tmp_path, tmp_path_factory, 
     """SIGKILL a runner subprocess 4 times at random points (seeded): right after it announces a
     checkpoint save (so mid-save) or a random delay into a generation; resume after each kill. The
     final run equals the uninterrupted reference bit for bit; no checkpoint is ever damaged."""
-    env = _env(tmp_path_factory)
+    env = subprocess_env(tmp_path_factory)
     rng = random.Random(7)
     run = tmp_path / "run"
     first = _cmd("--out", str(run), "--checkpoint-every", "1", "--step-delay", "0.02")
@@ -403,7 +374,7 @@ def test_random_kills_then_resume_are_bit_identical(tmp_path, tmp_path_factory, 
     assert not list((run / "checkpoints").glob("*tmp*"))  # interrupted saves were cleaned up
     assert all(rc == -signal.SIGKILL for _, _, rc, _, _ in log), log
     _assert_same_run(run, reference)
-    assert all(r["nonfinite"] == 0 for r in _records(run))  # counted every generation
+    assert all(r["nonfinite"] == 0 for r in records(run))  # counted every generation
     print(log)
 
 

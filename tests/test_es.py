@@ -9,7 +9,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -24,6 +23,7 @@ import pytest
 from experiments import runner
 from experiments.runner import fake_eval_fn
 from poetjax import checkpoint, curricula, es, morphology, optimizers, poet, policy, terrain
+from runhelpers import kill_at, records, subprocess_env
 
 ROOT = Path(__file__).resolve().parents[1]
 K = 8
@@ -288,44 +288,21 @@ def test_optax_state_round_trips_through_orbax(tmp_path):
 # ----------------------------------------------------------------------------- runner kill/resume
 
 
-def _env(tmp_path_factory):
-    env = dict(os.environ)
-    env.setdefault("JAX_COMPILATION_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "jax_cache"))
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    env.setdefault("JAX_PLATFORMS", "cpu")
-    return env
-
-
 def _cmd(*args):
     return [sys.executable, "-m", "experiments.poet", "--preset", "smoke", "--fake-eval",
             "--optimizer", "es", "--generations", "12", "--checkpoint-every", "3", *args]
 
 
-def _records(run_dir):
-    recs = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    for r in recs:
-        r.pop("step_seconds")
-    return recs
-
-
 def test_es_run_killed_and_resumed_is_bit_identical(tmp_path, tmp_path_factory):
-    env = _env(tmp_path_factory)
+    env = subprocess_env(tmp_path_factory)
     ref, run = tmp_path / "ref", tmp_path / "run"
     runner.main("poet", _cmd("--out", str(ref))[3:])  # the uninterrupted reference, in-process
     saved = checkpoint.read_config(ref)
     assert saved["config"]["optimizer"] == "es" and saved["config"]["es"]["antithetic_pairs"] == K
 
-    proc = subprocess.Popen(_cmd("--out", str(run), "--step-delay", "0.2"), cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        for line in proc.stdout:
-            if "checkpoint saved: generation 6" in line:
-                proc.send_signal(signal.SIGKILL)
-                break
-    finally:
-        proc.kill()
-        proc.wait(timeout=60)
-    assert proc.returncode == -signal.SIGKILL
+    rc = kill_at(_cmd("--out", str(run), "--step-delay", "0.2"), "checkpoint saved: generation 6",
+                 env)
+    assert rc == -signal.SIGKILL
     assert 6 <= len((run / "metrics.jsonl").read_text().splitlines()) < 12
 
     with pytest.raises(SystemExit, match=r"config\.optimizer: saved 'es', requested 'ga'"):
@@ -334,8 +311,8 @@ def test_es_run_killed_and_resumed_is_bit_identical(tmp_path, tmp_path_factory):
                          cwd=ROOT, env=env, check=True, capture_output=True, text=True, timeout=300)
     assert "resumed" in out.stdout
 
-    assert _records(run) == _records(ref)
-    assert [r["generation"] for r in _records(run)] == list(range(1, 13))
+    assert records(run) == records(ref)
+    assert [r["generation"] for r in records(run)] == list(range(1, 13))
     a, b = np.load(run / "final_population.npz"), np.load(ref / "final_population.npz")
     for k in b.files:
         np.testing.assert_array_equal(a[k], b[k])

@@ -1,0 +1,45 @@
+"""Helpers shared by the tests that drive the runner in subprocesses (kill / resume tests)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def subprocess_env(tmp_path_factory) -> dict:
+    """Environment for a runner subprocess: the repository importable, CPU, a compilation cache."""
+    env = dict(os.environ)
+    env.setdefault("JAX_COMPILATION_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "jax_cache"))
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env.setdefault("JAX_PLATFORMS", "cpu")
+    return env
+
+
+def records(run_dir) -> list[dict]:
+    """metrics.jsonl of a run without its wall-clock field (which differs between runs)."""
+    recs = [json.loads(line) for line in (Path(run_dir) / "metrics.jsonl").read_text().splitlines()]
+    for r in recs:
+        r.pop("step_seconds")
+    return recs
+
+
+def kill_at(cmd: list[str], marker: str, env: dict) -> int:
+    """Start ``cmd``, SIGKILL it as soon as a line containing ``marker`` is printed; return its exit
+    code (-SIGKILL when the kill landed)."""
+    import signal
+    import subprocess
+
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        for line in proc.stdout:
+            if marker in line:
+                proc.send_signal(signal.SIGKILL)
+                break
+    finally:
+        proc.kill()
+        proc.wait(timeout=60)
+    return proc.returncode
