@@ -187,6 +187,19 @@ def _parser(method: str) -> argparse.ArgumentParser:
     p.add_argument("--optimizer", choices=optimizers.NAMES, default=None,
                    help="agent optimiser: ga (the paper's GA on body + controller, default) or es "
                         "(OpenAI-ES on the controller, fixed default body, as Wang et al.'s POET)")
+    p.add_argument("--seeds", type=str, default=None, metavar="LIST",
+                   help="run several seeds in one program (e.g. 0-9 or 0,3,5): one run directory "
+                        "per seed under --out, each identical to that seed run alone")
+    p.add_argument("--shard", action="store_true",
+                   help="split every population's individuals over all devices (same results); "
+                        "always on with several processes")
+    p.add_argument("--coordinator", type=str, default=None, metavar="HOST:PORT",
+                   help="jax.distributed coordinator (process 0's address); with --num-processes "
+                        "and --process-id")
+    p.add_argument("--num-processes", type=int, default=None, help="processes in the run")
+    p.add_argument("--process-id", type=int, default=None, help="this process's index")
+    p.add_argument("--distributed", action="store_true",
+                   help="join a jax.distributed run autodetected from SLURM / Open MPI")
     p.add_argument("--fake-eval", action="store_const", const=True, default=None,
                    help=argparse.SUPPRESS)
     p.add_argument("--step-delay", type=float, default=0.0, help=argparse.SUPPRESS)
@@ -407,12 +420,274 @@ def _fmt(x, spec=".2f") -> str:
 
 
 # --------------------------------------------------------------------------------------------------
+# Seeds, devices and processes
+# --------------------------------------------------------------------------------------------------
+
+SEEDS_FILE = "seeds.json"  # marks a batched-seeds directory: {"method", "seeds", "runs"}
+
+
+def parse_seeds(text: str) -> list:
+    """``--seeds``: ``"0,1,2"``, ``"0-9"`` (inclusive) or a mix (``"0-2,7"``) -> sorted unique ints.
+
+    Raises SystemExit naming the flag, the value and the allowed form.
+    """
+    allowed = (f"a comma-separated list of seeds or inclusive ranges (e.g. 0-9 or 0,3,5-7), each in "
+               f"[0, {SEED_MAX}], at least one")
+    out = []
+    try:
+        for part in str(text).split(","):
+            part = part.strip()
+            if "-" in part[1:]:
+                a, b = part.split("-", 1)
+                a, b = int(a), int(b)
+                if b < a:
+                    raise ValueError
+                out.extend(range(a, b + 1))
+            else:
+                out.append(int(part))
+    except ValueError:
+        raise _invalid("--seeds", text, allowed) from None
+    if not out or any(not 0 <= s <= SEED_MAX for s in out):
+        raise _invalid("--seeds", text, allowed)
+    if len(set(out)) != len(out):
+        raise _invalid("--seeds", text, allowed + ", no seed twice")
+    return sorted(out)
+
+
+def _join_processes(args) -> None:
+    """``jax.distributed.initialize`` when any of ``--coordinator/--num-processes/--process-id/
+    --distributed`` is given (``--distributed`` alone: SLURM / Open MPI autodetection)."""
+    explicit = (args.coordinator, args.num_processes, args.process_id)
+    if not args.distributed and all(v is None for v in explicit):
+        return
+    if args.num_processes is not None and args.num_processes < 1:
+        raise _invalid("--num-processes", args.num_processes, "an int >= 1")
+    if args.process_id is not None and args.num_processes is not None and not (
+            0 <= args.process_id < args.num_processes):
+        raise _invalid("--process-id", args.process_id,
+                       f"an int in [0, {args.num_processes - 1}] (--num-processes - 1)")
+    if any(v is not None for v in explicit) and any(v is None for v in explicit):
+        missing = [f for f, v in zip(("--coordinator", "--num-processes", "--process-id"), explicit)
+                   if v is None]
+        raise SystemExit(f"{', '.join(missing)} missing: give --coordinator HOST:PORT, "
+                         f"--num-processes N and --process-id I together, or --distributed alone "
+                         f"to autodetect them (SLURM / Open MPI)")
+    from poetjax import distributed
+
+    try:
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    except (RuntimeError, ValueError) as e:
+        raise SystemExit(f"cannot join the distributed run: {e}") from None
+
+
+def _multi() -> bool:
+    return jax.process_count() > 1
+
+
+def _share(payload_fn):
+    """Run ``payload_fn`` (returning a JSON-friendly object) on process 0 and give its result, or
+    its SystemExit, to every process. Single-process: just calls it."""
+    if not _multi():
+        return payload_fn()
+    from jax.experimental import multihost_utils as mu
+
+    if jax.process_index() == 0:
+        try:
+            msg = {"ok": payload_fn()}
+        except SystemExit as e:
+            msg = {"exit": str(e.code)}
+        data = np.frombuffer(json.dumps(msg).encode(), np.uint8)
+    else:
+        data = np.zeros(0, np.uint8)
+    n = int(mu.broadcast_one_to_all(np.asarray([data.size], np.int32))[0])
+    buf = np.zeros(n, np.uint8)
+    buf[:data.size] = data
+    msg = json.loads(bytes(np.asarray(mu.broadcast_one_to_all(buf), np.uint8)).decode())
+    if "exit" in msg:
+        raise SystemExit(msg["exit"] if jax.process_index() == 0
+                         else f"process 0 stopped the run: {msg['exit']}")
+    return msg["ok"]
+
+
+def _place(state, args, cfg, batched: bool):
+    """Lay ``state`` (host values, identical on every process) out for the step: individuals over
+    every device (``--shard``, and always with several processes), else as it is."""
+    if not (args.shard or _multi()):
+        return state
+    from poetjax import sharding
+
+    mesh = sharding.make_mesh()
+    try:
+        shardings = sharding.state_shardings(state, mesh, cfg.ga.pop_size, batched=batched)
+    except ValueError as e:
+        raise SystemExit(f"--shard: {e}") from None
+
+    def put(leaf, s):
+        a = np.asarray(leaf)
+        return jax.make_array_from_callback(a.shape, s, lambda idx: a[idx])
+
+    return jax.tree.map(put, state, shardings)
+
+
+def _to_host(tree):
+    """``tree`` with every leaf readable here (numpy): a collective gather with several processes."""
+    if not _multi():
+        return tree
+    from poetjax import distributed
+
+    return distributed.gather(tree)
+
+
+def _broadcast_state(state):
+    """Process 0's state (restored or initial) on every process (host numpy)."""
+    if not _multi():
+        return state
+    from jax.experimental import multihost_utils as mu
+
+    return jax.tree.map(np.asarray, mu.broadcast_one_to_all(state))
+
+
+# --------------------------------------------------------------------------------------------------
+# One run directory
+# --------------------------------------------------------------------------------------------------
+
+
+class _RunDir:
+    """The files of one run (one seed): config.json, checkpoints, metrics.jsonl, morphologies.bin,
+    lineage.json, final_population.npz. Only process 0 writes (``write=False`` elsewhere)."""
+
+    def __init__(self, method: str, run_dir: Path, config: dict, resume: bool, args, ctx: dict,
+                 write: bool = True):
+        self.method, self.mod = method, METHODS[method]
+        self.run_dir, self.config, self.resume, self.args = Path(run_dir), config, resume, args
+        self.options = config["options"]
+        self.cfg = config_from_saved(method, config)
+        self.write, self.ctx = write, ctx
+        self.metrics_path = self.run_dir / "metrics.jsonl"
+        self.ck, self.mf, self.done = None, None, False
+
+    @property
+    def seed(self) -> int:
+        return int(self.config["run"]["seed"])
+
+    def prepare(self, template) -> None:
+        """Check the directory (writable, room for checkpoints) and open the checkpointer; a resume
+        of a run killed before its first checkpoint becomes a fresh start."""
+        if not self.write:
+            return
+        _prepare_run_dir(self.run_dir, self.resume, self.ctx)
+        if self.resume and not _committed_steps(self.run_dir):
+            if _count_records(self.metrics_path):
+                raise SystemExit(f"cannot resume {self.run_dir}: it holds no checkpoint but its "
+                                 f"metrics.jsonl has records; refusing to overwrite them")
+            print(f"[{self.method}] {self.run_dir} holds no checkpoint yet: starting it from "
+                  f"generation 0", flush=True)
+            self.resume = False
+        need = checkpoint.state_nbytes(template) + checkpoint.FREE_SPACE_MARGIN
+        free = checkpoint.free_bytes(self.run_dir)
+        what = "resume" if self.resume else "start"
+        if free < need:
+            raise SystemExit(f"cannot {what} the run: {self.run_dir} has {free / 1e6:.1f} MB free, "
+                             f"a checkpoint needs about {need / 1e6:.1f} MB")
+        keep = int(self.options["keep"])
+        if free < (keep + 1) * need:
+            print(f"[{self.method}] warning: {self.run_dir} has {free / 1e6:.1f} MB free, less "
+                  f"than {keep + 1} checkpoints of {need / 1e6:.1f} MB", flush=True)
+        self.ck = checkpoint.Checkpointer(self.run_dir, checkpoint.fingerprint(self.config),
+                                          max_to_keep=keep, cleanup_tmp=True)
+        self.ctx.setdefault("cks", []).append(self.ck)
+
+    def restore_newest(self, template):
+        """(state, generation) of the newest checkpoint that passes every check (refused newer ones
+        are quarantined), or (template, None) for a fresh start."""
+        if not self.resume:
+            return template, None
+        state = _restore(self.method, self.ck, template, self.run_dir)
+        return state, int(state.generation)
+
+    def restore_at(self, template, generation: int):
+        """The checkpoint of ``generation`` (a batched resume goes back to the seeds' common one)."""
+        try:
+            return self.ck.restore(template, generation)
+        except checkpoint.CheckpointError as e:
+            raise SystemExit(f"cannot resume {self.run_dir} at generation {generation}, the newest "
+                             f"generation every seed of the batch has: {e}") from None
+
+    def start(self, state) -> None:
+        """Write the start of the run (fresh: config, empty metrics, generation-0 bodies and
+        checkpoint; resume: files truncated back to the restored generation)."""
+        if not self.write:
+            return
+        gen = int(state.generation)
+        if self.resume:
+            n = truncate_metrics(self.metrics_path, gen)
+            _history.truncate(self.run_dir, gen)  # morphologies.bin back to the checkpoint too
+            checkpoint.write_config(self.run_dir, self.config)
+            print(f"[{self.method}] resumed {self.run_dir} at generation {gen} "
+                  f"({int(self.mod.evaluations(state))} evaluations; {n} metrics records kept)",
+                  flush=True)
+        else:
+            checkpoint.write_config(self.run_dir, self.config)
+            self.metrics_path.write_text("")
+            _history.HistoryWriter(self.run_dir, fresh=True).append(state)  # generation 0 bodies
+            self.ck.save(0, state)  # last: a run killed before it has no checkpoint, starts over
+        self.mf = open(self.metrics_path, "a")
+
+    def record(self, state, metrics, dt: float) -> dict:
+        """Append the generation's metrics record and bodies; returns the record."""
+        rec = self.mod.to_json(state, metrics)
+        if "nonfinite" in metrics:  # episodes whose physics went non-finite (contained)
+            rec["nonfinite"] = int(metrics["nonfinite"])
+        rec["step_seconds"] = round(dt, 4)
+        if self.write:
+            self.mf.write(json.dumps(rec, allow_nan=False) + "\n")
+            self.mf.flush()
+            _history.HistoryWriter(self.run_dir).append(state)  # morphologies.bin (analysis)
+        return rec
+
+    def save(self, state, announce: bool = False) -> None:
+        """Checkpoint ``state`` and rewrite lineage.json."""
+        if not self.write:
+            return
+        gen = int(state.generation)
+        if announce:  # test mode: lets a test kill the run during a save
+            print(f"[{self.method}] checkpoint saving: generation {gen}", flush=True)
+        self.ck.save(gen, state)
+        checkpoint.write_json_atomic(self.run_dir / "lineage.json", self.mod.lineage(state))
+        print(f"[{self.method}] checkpoint saved: generation {gen}"
+              f"{'' if self.args.seeds is None else f' (seed {self.seed})'}", flush=True)
+
+    def finish(self, state, reason: str) -> None:
+        """Final checkpoint, lineage and final_population.npz."""
+        self.done = True
+        if not self.write:
+            return
+        gen = int(state.generation)
+        self.ck.save(gen, state)
+        checkpoint.write_json_atomic(self.run_dir / "lineage.json", self.mod.lineage(state))
+        _save_npz_atomic(self.run_dir / "final_population.npz", self.mod.final_arrays(state))
+        self.close()
+        print(f"[{self.method}] done ({reason}): generation {gen}, "
+              f"{int(self.mod.evaluations(state))} evaluations; results in {self.run_dir}",
+              flush=True)
+
+    def close(self) -> None:
+        if self.mf is not None:
+            self.mf.close()
+            self.mf = None
+        if self.ck is not None:
+            self.ck.close()
+            self.ck = None
+
+
+# --------------------------------------------------------------------------------------------------
 # Main
 # --------------------------------------------------------------------------------------------------
 
 
 def main(method: str, argv=None) -> Path:
-    """Parse flags, run (or resume) one run of ``method``; returns the run directory.
+    """Parse flags, run (or resume) one run of ``method`` (or a batch of seeds); returns the run
+    directory (for ``--seeds``, the directory holding one run directory per seed).
 
     Invalid flags or a damaged / mismatching run directory stop it before any work with a message
     naming the field. A failure to write the run directory mid-run (disk full, read-only, ...)
@@ -426,9 +701,9 @@ def main(method: str, argv=None) -> Path:
         run_dir = ctx.get("run_dir")
         if run_dir is None:
             raise
-        if ctx.get("ck") is not None:
+        for ck in ctx.get("cks", []):
             try:
-                ctx["ck"].close()
+                ck.close()
             except Exception:  # noqa: BLE001 - best effort; the message matters
                 pass
         if isinstance(e, OSError):
@@ -444,187 +719,277 @@ def main(method: str, argv=None) -> Path:
             f"and continue with --resume {run_dir}") from None
 
 
+def _resume_config(method: str, args, run_dir: Path) -> dict:
+    """The saved config of ``run_dir`` with the changeable options of ``args`` applied; identity
+    flags given must match it (SystemExit naming the differing fields)."""
+    saved = _read_saved(method, run_dir)
+    identity_flags = any(v is not None for v in (args.seed, args.preset, args.budget,
+                                                 args.max_steps, args.fake_eval, args.optimizer))
+    if identity_flags:
+        merged = argparse.Namespace(**vars(args))
+        merged.seed = saved["run"]["seed"] if args.seed is None else args.seed
+        for flag in ("preset", "max_steps", "fake_eval"):
+            if getattr(merged, flag) is None:
+                setattr(merged, flag, saved["run"][flag])
+        if args.preset is None and args.budget is None:
+            merged.budget = saved["config"].get("budget")
+        if args.optimizer is None:
+            merged.optimizer = saved["config"].get("optimizer", "ga")
+        try:
+            checkpoint.check_config(run_dir, _run_config(method, merged))
+        except checkpoint.ConfigMismatchError as e:
+            raise SystemExit(str(e)) from None
+    options = dict(saved.get("options", {}))
+    for flag in OPTION_NAMES:
+        if getattr(args, flag) is not None:
+            options[flag] = getattr(args, flag)
+    options.setdefault("checkpoint_every", CHECKPOINT_EVERY[saved["run"]["preset"]])
+    options.setdefault("keep", 3)
+    options.setdefault("generations", None)
+    _check_options(options)
+    return dict(saved, options=options)
+
+
+def _new_run_dir(run_dir: Path) -> None:
+    if (run_dir / checkpoint.CONFIG_FILE).exists() or (run_dir / SEEDS_FILE).exists():
+        raise SystemExit(f"{run_dir} already holds a run; use --resume {run_dir} to continue it or "
+                         f"choose another --out")
+    if _committed_steps(run_dir):
+        raise SystemExit(f"{run_dir} holds checkpoints but no {checkpoint.CONFIG_FILE}; refusing "
+                         f"to mix runs: choose another --out")
+
+
+def _plan(method: str, args) -> dict:
+    """Every run of this invocation, decided (on process 0) before any work: ``{"top": dir,
+    "batched": bool, "runs": [{"dir", "config", "resume"}, ...]}``."""
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    if args.resume is not None:
+        top = Path(args.resume)
+        seeds_file = top / SEEDS_FILE
+        if seeds_file.is_file():
+            try:
+                batch = json.loads(seeds_file.read_text())
+                names, listed = list(batch["runs"]), [int(s) for s in batch["seeds"]]
+                if batch["method"] != method or len(names) != len(listed):
+                    raise ValueError(f"method {batch['method']!r}, {len(names)} runs for "
+                                     f"{len(listed)} seeds")
+            except (ValueError, KeyError, TypeError) as e:
+                raise SystemExit(f"cannot resume {top}: {seeds_file} is damaged or not a "
+                                 f"{method} batch ({e})") from None
+            if args.seeds is not None and parse_seeds(args.seeds) != listed:
+                raise SystemExit(f"--seeds = {args.seeds!r} does not match the batch in {top} "
+                                 f"(seeds {listed})")
+            runs = [{"dir": str(top / n), "config": _resume_config(method, args, top / n),
+                     "resume": True} for n in names]
+            return {"top": str(top), "batched": True, "runs": runs}
+        if args.seeds is not None:
+            raise _invalid("--seeds", args.seeds, f"omitted when resuming a single run ({top} "
+                           f"holds no {SEEDS_FILE})")
+        return {"top": str(top), "batched": False,
+                "runs": [{"dir": str(top), "config": _resume_config(method, args, top),
+                          "resume": True}]}
+    if args.seeds is None:
+        config = _run_config(method, args)
+        run = config["run"]
+        top = Path(args.out or Path("runs") / f"{method}-{run['preset']}-seed{run['seed']}-{stamp}")
+        _new_run_dir(top)
+        return {"top": str(top), "batched": False,
+                "runs": [{"dir": str(top), "config": config, "resume": False}]}
+    if args.seed is not None:
+        raise _invalid("--seed", args.seed, "omitted with --seeds (the batch's seeds)")
+    listed = parse_seeds(args.seeds)
+    preset = args.preset or "paper"
+    top = Path(args.out or Path("runs") / f"{method}-{preset}-seeds{listed[0]}-{listed[-1]}-{stamp}")
+    _new_run_dir(top)
+    runs = []
+    for s in listed:
+        config = _run_config(method, argparse.Namespace(**dict(vars(args), seed=s)))
+        _new_run_dir(top / f"seed{s}")
+        runs.append({"dir": str(top / f"seed{s}"), "config": config, "resume": False})
+    return {"top": str(top), "batched": True, "runs": runs}
+
+
 def _main(method: str, argv, ctx: dict) -> Path:
     args = _parser(method).parse_args(argv)
     _validate_args(method, args)
+    _join_processes(args)
+    write = jax.process_index() == 0
     mod = METHODS[method]
-    resume = args.resume is not None
-    if resume:
-        run_dir = Path(args.resume)
-        saved = _read_saved(method, run_dir)
-        identity_flags = any(v is not None for v in (args.seed, args.preset, args.budget,
-                                                     args.max_steps, args.fake_eval,
-                                                     args.optimizer))
-        if identity_flags:
-            merged = argparse.Namespace(**vars(args))
-            for flag, key in (("seed", "seed"), ("preset", "preset"), ("max_steps", "max_steps"),
-                              ("fake_eval", "fake_eval")):
-                if getattr(merged, flag) is None:
-                    setattr(merged, flag, saved["run"][key])
-            if args.preset is None and args.budget is None:
-                merged.budget = saved["config"].get("budget")
-            if args.optimizer is None:
-                merged.optimizer = saved["config"].get("optimizer", "ga")
-            try:
-                checkpoint.check_config(run_dir, _run_config(method, merged))
-            except checkpoint.ConfigMismatchError as e:
-                raise SystemExit(str(e)) from None
-        config = saved
-        options = dict(saved.get("options", {}))
-        for flag in ("generations", "checkpoint_every", "keep"):
-            if getattr(args, flag) is not None:
-                options[flag] = getattr(args, flag)
-        options.setdefault("checkpoint_every", CHECKPOINT_EVERY[config["run"]["preset"]])
-        options.setdefault("keep", 3)
-        options.setdefault("generations", None)
-        config = dict(config, options=options)
-    else:
-        config = _run_config(method, args)
-        options = config["options"]
-        run = config["run"]
-        run_dir = Path(args.out or Path("runs") / (
-            f"{method}-{run['preset']}-seed{run['seed']}-"
-            f"{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}"))
-        if (run_dir / checkpoint.CONFIG_FILE).exists():
-            raise SystemExit(f"{run_dir} already holds a run; use --resume {run_dir} to continue "
-                             f"it or choose another --out")
-        if _committed_steps(run_dir):
-            raise SystemExit(f"{run_dir} holds checkpoints but no {checkpoint.CONFIG_FILE}; "
-                             f"refusing to mix runs: choose another --out")
-    _check_options(options)
-    cfg = config_from_saved(method, config)
-    run = config["run"]
-    budget = int(cfg.budget)
+    plan = _share(lambda: _plan(method, args))
+    top, batched = Path(plan["top"]), plan["batched"]
+    runs = [_RunDir(method, Path(r["dir"]), r["config"], r["resume"], args, ctx, write)
+            for r in plan["runs"]]
+    cfg, run0 = runs[0].cfg, runs[0].config["run"]
+    budget, options = int(cfg.budget), runs[0].options
     generations = options["generations"]
-
-    if run["fake_eval"]:
+    if run0["fake_eval"]:
         eval_fn = fake_eval_fn
     else:
         from poetjax.evaluate import make_eval_fn  # lazy: needs the physics stack
-        eval_fn = make_eval_fn(rollouts=cfg.ga.rollouts, max_steps=int(run["max_steps"]))
+        eval_fn = make_eval_fn(rollouts=cfg.ga.rollouts, max_steps=int(run0["max_steps"]))
 
-    _prepare_run_dir(run_dir, resume, ctx)
-    metrics_path = run_dir / "metrics.jsonl"
-    if resume and not _committed_steps(run_dir):
-        if _count_records(metrics_path):
-            raise SystemExit(f"cannot resume {run_dir}: it holds no checkpoint but its "
-                             f"metrics.jsonl has records; refusing to overwrite them")
-        # killed before its first checkpoint: start over (the run is a function of its config)
-        print(f"[{method}] {run_dir} holds no checkpoint yet: starting it from generation 0",
-              flush=True)
-        resume = False
-    state = mod.init(jax.random.PRNGKey(int(run["seed"])), cfg)
-    need = checkpoint.state_nbytes(state) + checkpoint.FREE_SPACE_MARGIN
-    free = checkpoint.free_bytes(run_dir)
-    if free < need:
-        raise SystemExit(f"cannot {'resume' if resume else 'start'} the run: {run_dir} has "
-                         f"{free / 1e6:.1f} MB free, a checkpoint needs about {need / 1e6:.1f} MB")
-    if free < (int(options["keep"]) + 1) * need:
-        print(f"[{method}] warning: {run_dir} has {free / 1e6:.1f} MB free, less than "
-              f"{int(options['keep']) + 1} checkpoints of {need / 1e6:.1f} MB", flush=True)
-    ck = checkpoint.Checkpointer(run_dir, checkpoint.fingerprint(config),
-                                 max_to_keep=int(options["keep"]), cleanup_tmp=True)
-    ctx["ck"] = ck
-    if resume:
-        state = _restore(method, ck, state, run_dir)
-        gen = int(state.generation)
-        n = truncate_metrics(metrics_path, gen)
-        _history.truncate(run_dir, gen)  # morphologies.bin back to the checkpoint too
-        checkpoint.write_config(run_dir, config)
-        print(f"[{method}] resumed {run_dir} at generation {gen} "
-              f"({int(mod.evaluations(state))} evaluations; {n} metrics records kept)", flush=True)
-    else:
-        checkpoint.write_config(run_dir, config)
-        metrics_path.write_text("")
-        _history.HistoryWriter(run_dir, fresh=True).append(state)  # generation 0 bodies
-        ck.save(0, state)  # last: a run killed before it has no checkpoint and starts over
-        print(f"[{method}] new run in {run_dir}: preset {run['preset']}, seed {run['seed']}, "
-              f"budget {budget} evaluations, {_agents(cfg)}, horizon {run['max_steps']}"
-              f"{' (FAKE evaluation)' if run['fake_eval'] else ''}; backend "
-              f"{jax.default_backend()}", flush=True)
+    # the state of every run on process 0: restored (batched: at the newest generation all the
+    # batch's unfinished seeds have), or initial; then the same on every process
+    def prepare():
+        if write and batched and not top.exists():
+            top.mkdir(parents=True)
+        if write and batched:
+            _prepare_run_dir(top, any(r.resume for r in runs), ctx)
+            checkpoint.write_json_atomic(top / SEEDS_FILE, {
+                "method": method, "seeds": [r.seed for r in runs],
+                "runs": [r.run_dir.name for r in runs]})
+        for r in runs:
+            r.prepare(mod.init(jax.random.PRNGKey(r.seed), r.cfg))
+        return [r.resume for r in runs]
+
+    for r, resumed in zip(runs, _share(prepare)):
+        r.resume = resumed
+    states = []
+    for r in runs:
+        template = mod.init(jax.random.PRNGKey(r.seed), r.cfg)
+        states.append(r.restore_newest(template)[0] if write else template)
+    if batched and write:
+        finished = [int(mod.evaluations(s)) >= budget for s in states]
+        gens = [int(s.generation) for s, f in zip(states, finished) if not f]
+        for i, r in enumerate(runs):
+            if not finished[i] and int(states[i].generation) != min(gens):
+                states[i] = r.restore_at(states[i], min(gens))
+    states = [_broadcast_state(s) for s in states]
+    for r, s in zip(runs, states):
+        r.start(s)
+        if batched and int(mod.evaluations(s)) >= budget:
+            r.finish(s, "budget")  # finished before the kill: its files are rewritten, unchanged
+    live = [i for i, r in enumerate(runs) if not r.done]
+    if not live:
+        print(f"[{method}] every seed of {top} had already finished", flush=True)
+        return top
+    if write:
+        r = runs[live[0]]
+        seeds_txt = (f"seed {r.seed}" if not batched else
+                     f"{len(live)} seeds {[runs[i].seed for i in live]} in one program")
+        if not any(runs[i].resume for i in live):
+            print(f"[{method}] new run in {top}: preset {run0['preset']}, {seeds_txt}, budget "
+                  f"{budget} evaluations, {_agents(cfg)}, horizon {run0['max_steps']}"
+                  f"{' (FAKE evaluation)' if run0['fake_eval'] else ''}; backend "
+                  f"{jax.default_backend()}, {jax.device_count()} device(s), "
+                  f"{jax.process_count()} process(es)", flush=True)
         if method == "poet" and cfg.archive_capacity < cfg.archive_bound():
             print(f"[{method}] warning: archive_capacity {cfg.archive_capacity} < "
                   f"{cfg.archive_bound()} rows the budget could need; admissions stop when it is "
                   f"full", flush=True)
+    runs = [runs[i] for i in live]
+    if batched:
+        from poetjax import seeds
 
-    gen = int(state.generation)
-    steps_here, t_first_done, evals_first_done = 0, None, None
-    estimated = False
-    reason = "budget"
+        state = seeds.stack([states[i] for i in live])
+        step = lambda s: seeds.step(mod, s, cfg, eval_fn)  # noqa: E731
+        views = lambda h: [seeds.unstack(h, i) for i in range(len(runs))]  # noqa: E731
+        pick = lambda m, i: jax.tree.map(lambda x: x[i], m)  # noqa: E731
+    else:
+        state = states[live[0]]
+        step = lambda s: mod.step(s, cfg, eval_fn)  # noqa: E731
+        views = lambda h: [h]  # noqa: E731
+        pick = lambda m, i: m  # noqa: E731
+    state = _place(state, args, cfg, batched)
+    _loop(method, args, runs, state, step, views, pick, budget, generations, options, batched)
+    return top
+
+
+def _loop(method, args, runs, state, step, views, pick, budget, generations, options,
+          batched) -> None:
+    """Generations until every run has spent its budget (or ``--generations``): records, progress,
+    checkpoints. A batched run's seeds advance in lockstep; a finished seed's slot is ignored."""
+    mod = METHODS[method]
+    host = _to_host(state)
+    gen = int(host.generation if host.generation.ndim == 0 else host.generation[0])
+    steps_here, t_first_done, evals_first_done, estimated = 0, None, None, False
     try:
-        with open(metrics_path, "a") as mf:
-            while True:
-                evals = int(mod.evaluations(state))
-                if evals >= budget:
-                    reason = "budget"
-                    break
-                if generations is not None and gen >= generations:
-                    reason = "generations"
-                    break
-                t0 = time.perf_counter()
-                new_state, metrics = mod.step(state, cfg, eval_fn)
-                metrics = jax.device_get(metrics)
-                dt = time.perf_counter() - t0
-                state = new_state
-                gen = int(metrics["generation"])
-                rec = mod.to_json(state, metrics)
-                if "nonfinite" in metrics:  # episodes whose physics went non-finite (contained)
-                    rec["nonfinite"] = int(metrics["nonfinite"])
-                rec["step_seconds"] = round(dt, 4)
-                mf.write(json.dumps(rec, allow_nan=False) + "\n")
-                mf.flush()
-                _history.HistoryWriter(run_dir).append(state)  # morphologies.bin (analysis)
-                steps_here += 1
-                now = time.perf_counter()
-                evals = int(metrics["evaluations"])
-                if steps_here == 1:
-                    t_first_done, evals_first_done = now, evals
-                    eta = math.nan
-                else:
-                    rate = (evals - evals_first_done) / max(now - t_first_done, 1e-9)
-                    left_e = max(budget - evals, 0) / max(rate, 1e-9)
-                    gen_rate = (steps_here - 1) / max(now - t_first_done, 1e-9)
-                    left_g = (math.inf if generations is None
-                              else max(generations - gen, 0) / max(gen_rate, 1e-9))
-                    eta = min(left_e, left_g)
-                    if not estimated:
-                        estimated = True
-                        print(f"[{method}] estimated duration: ~{_fmt_duration(eta)} more "
-                              f"({rate:.0f} evaluations/s after compilation, backend "
-                              f"{jax.default_backend()})", flush=True)
-                        if eta > LONG_RUN_S and jax.default_backend() == "cpu":
-                            print(f"[{method}] this is a long run on a CPU; for a quick look use "
-                                  f"--preset quick (or --preset smoke)", flush=True)
-                extra = mod.progress(metrics)
-                if rec.get("nonfinite"):
-                    extra = f"{extra + ' | ' if extra else ''}non-finite episodes {rec['nonfinite']}"
-                print(f"[{method}] gen {gen:5d} | evals {evals}/{budget} "
-                      f"({100.0 * evals / budget:5.1f}%) | pairs {int(metrics['active_pairs'])} "
-                      f"| best {_fmt(metrics['best_fitness'])} | ANNECS "
-                      f"{int(metrics.get('annecs', 0))}{' | ' + extra if extra else ''} "
-                      f"| {dt:.2f} s | ETA {_fmt_duration(eta)}", flush=True)
-                if gen % int(options["checkpoint_every"]) == 0:
-                    if args.step_delay > 0:  # test mode: lets a test kill the run during a save
-                        print(f"[{method}] checkpoint saving: generation {gen}", flush=True)
-                    ck.save(gen, state)
-                    checkpoint.write_json_atomic(run_dir / "lineage.json", mod.lineage(state))
-                    print(f"[{method}] checkpoint saved: generation {gen}", flush=True)
-                if args.step_delay > 0:
-                    time.sleep(args.step_delay)
+        while True:
+            per_run = views(host)
+            for r, s in zip(runs, per_run):
+                if not r.done and int(mod.evaluations(s)) >= budget:
+                    r.finish(s, "budget")
+            if generations is not None and gen >= generations:
+                for r, s in zip(runs, per_run):
+                    if not r.done:
+                        r.finish(s, "generations")
+            if all(r.done for r in runs):
+                break
+            t0 = time.perf_counter()
+            state, metrics = step(state)
+            metrics = _to_host(metrics)
+            metrics = jax.device_get(metrics)
+            host = _to_host(state)
+            dt = time.perf_counter() - t0
+            per_run = views(host)
+            recs = [(r, r.record(s, pick(metrics, i), dt))
+                    for i, (r, s) in enumerate(zip(runs, per_run)) if not r.done]
+            gen = int(recs[0][1]["generation"])
+            steps_here += 1
+            now = time.perf_counter()
+            evals = min(int(rec["evaluations"]) for _, rec in recs)
+            if steps_here == 1:
+                t_first_done, evals_first_done = now, evals
+                eta = math.nan
+            else:
+                rate = (evals - evals_first_done) / max(now - t_first_done, 1e-9)
+                left_e = max(budget - evals, 0) / max(rate, 1e-9)
+                gen_rate = (steps_here - 1) / max(now - t_first_done, 1e-9)
+                left_g = (math.inf if generations is None
+                          else max(generations - gen, 0) / max(gen_rate, 1e-9))
+                eta = min(left_e, left_g)
+                if not estimated and runs[0].write:
+                    estimated = True
+                    print(f"[{method}] estimated duration: ~{_fmt_duration(eta)} more "
+                          f"({rate * len(recs):.0f} evaluations/s after compilation, backend "
+                          f"{jax.default_backend()})", flush=True)
+                    if eta > LONG_RUN_S and jax.default_backend() == "cpu":
+                        print(f"[{method}] this is a long run on a CPU; for a quick look use "
+                              f"--preset quick (or --preset smoke)", flush=True)
+            if runs[0].write:
+                print(_progress_line(method, mod, metrics, recs, batched, pick, budget, dt, eta),
+                      flush=True)
+            if gen % int(options["checkpoint_every"]) == 0:
+                for r, s in zip(runs, per_run):
+                    if not r.done:
+                        r.save(s, announce=args.step_delay > 0)
+            if args.step_delay > 0:
+                time.sleep(args.step_delay)
     except KeyboardInterrupt:
-        ck.save(int(state.generation), state)
-        print(f"\n[{method}] interrupted: checkpoint saved at generation {int(state.generation)}; "
-              f"resume with --resume {run_dir}", flush=True)
-        ck.close()
+        for r, s in zip(runs, views(host)):
+            if not r.done and r.write:
+                r.ck.save(int(s.generation), s)
+                r.close()
+        print(f"\n[{method}] interrupted: checkpoint saved at generation {gen}; resume with "
+              f"--resume {runs[0].run_dir.parent if batched else runs[0].run_dir}", flush=True)
         raise SystemExit(130)
+    for r in runs:
+        r.close()
 
-    ck.save(gen, state)
-    ck.close()
-    checkpoint.write_json_atomic(run_dir / "lineage.json", mod.lineage(state))
-    _save_npz_atomic(run_dir / "final_population.npz", mod.final_arrays(state))
-    print(f"[{method}] done ({reason}): generation {gen}, {int(mod.evaluations(state))} "
-          f"evaluations; results in {run_dir}", flush=True)
-    return run_dir
+
+def _progress_line(method, mod, metrics, recs, batched, pick, budget, dt, eta) -> str:
+    """One line per generation: generation, evaluations of the budget, pairs, best fitness, ETA
+    (a batch: the least-advanced seed's evaluations, the range of pairs, the best over seeds)."""
+    gen = int(recs[0][1]["generation"])
+    evals = min(int(rec["evaluations"]) for _, rec in recs)
+    pairs = sorted({int(rec["active_pairs"]) for _, rec in recs})
+    best = max(float(rec["best_fitness"]) if rec["best_fitness"] is not None else -math.inf
+               for _, rec in recs) if batched else float(metrics["best_fitness"])
+    if batched:
+        head = f"gen {gen:5d} | seeds {len(recs)} running"
+        extra = ""
+        annecs = "-".join(str(v) for v in sorted({int(rec.get("annecs", 0)) for _, rec in recs}))
+    else:
+        head = f"gen {gen:5d}"
+        extra = mod.progress(metrics)
+        nonfinite = recs[0][1].get("nonfinite")
+        if nonfinite:
+            extra = f"{extra + ' | ' if extra else ''}non-finite episodes {nonfinite}"
+        annecs = str(int(metrics.get("annecs", 0)))
+    pairs_txt = str(pairs[0]) if len(pairs) == 1 else f"{pairs[0]}-{pairs[-1]}"
+    return (f"[{method}] {head} | evals {evals}/{budget} ({100.0 * evals / budget:5.1f}%) | pairs "
+            f"{pairs_txt} | best {_fmt(best)} | ANNECS {annecs}{' | ' + extra if extra else ''} "
+            f"| {dt:.2f} s | ETA {_fmt_duration(eta)}")
 
 
 if __name__ == "__main__":  # pragma: no cover

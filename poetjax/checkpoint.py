@@ -288,9 +288,14 @@ class Checkpointer:
         import orbax.checkpoint as ocp
 
         self._ocp = ocp
+        # In a multi-process run only this process (the runner's process 0) checkpoints: the state
+        # it saves is gathered to host numpy first, so orbax must not wait for the other processes.
+        me = jax.process_index()
+        multi = ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me})
         opts = ocp.CheckpointManagerOptions(max_to_keep=self.max_to_keep, create=True,
                                             enable_async_checkpointing=False,
-                                            cleanup_tmp_directories=self.cleanup_tmp)
+                                            cleanup_tmp_directories=self.cleanup_tmp,
+                                            multiprocessing_options=multi)
         self._mngr = ocp.CheckpointManager(
             self.directory, options=opts,
             item_handlers={"state": ocp.StandardCheckpointHandler(),

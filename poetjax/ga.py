@@ -367,8 +367,20 @@ def diversity(legs: jax.Array) -> jax.Array:
     p = legs.shape[0]
     if p < 2:
         return jnp.float32(0.0)
-    d = _l1(legs[:, None, :], legs[None, :, :])
-    return (d.sum() / (p * (p - 1))).astype(jnp.float32)
+    d = jnp.abs(legs[:, None, :] - legs[None, :, :])  # (P, P, 8)
+    return (_ordered_sum(d) / (p * (p - 1))).astype(jnp.float32)
+
+
+def _ordered_sum(x: jax.Array) -> jax.Array:
+    """Sum of every entry of x by pairwise halving (elementwise adds in a fixed order), so the value
+    does not depend on how XLA lays out the reduction: a seed batched with others (vmap) or sharded
+    logs the same bits as the seed run alone."""
+    x = x.reshape(-1)
+    while x.shape[0] > 1:
+        if x.shape[0] % 2:
+            x = jnp.concatenate([x, jnp.zeros((1,), x.dtype)])
+        x = x[0::2] + x[1::2]
+    return x[0]
 
 
 def stats(pop: Population, evaluations, nonfinite=0) -> GenStats:

@@ -12,7 +12,11 @@ import jax
 
 def init(method, keys: jax.Array, cfg):
     """Stacked initial states for keys (S, 2): ``method`` is poet, curricula.Static or RRI."""
-    states = [method.init(k, cfg) for k in keys]
+    return stack([method.init(k, cfg) for k in keys])
+
+
+def stack(states):
+    """States of one method and config (a list) stacked on a new leading seed axis."""
     return jax.tree.map(lambda *xs: jax.numpy.stack(xs), *states)
 
 

@@ -26,14 +26,15 @@ def _population_axis(state) -> int:
     return 1 if hasattr(state, "active") else 0
 
 
-def state_shardings(state, mesh: Mesh, pop_size: int):
+def state_shardings(state, mesh: Mesh, pop_size: int, batched: bool = False):
     """A pytree of NamedShardings matching ``state``: leaves of ``state.pop`` whose individual axis
-    has ``pop_size`` entries (divisible by the mesh size) are split over the mesh; the rest replicate."""
+    has ``pop_size`` entries (divisible by the mesh size) are split over the mesh; the rest replicate.
+    ``batched``: ``state`` has a leading seed axis (``poetjax.seeds``)."""
     n = mesh.devices.size
     if pop_size % n:
         raise ValueError(f"pop_size = {pop_size} must be divisible by the number of devices {n} "
                          "to shard individuals")
-    axis = _population_axis(state)
+    axis = _population_axis(state) + int(batched)
     rep = NamedSharding(mesh, PartitionSpec())
 
     def for_pop(leaf):
@@ -49,9 +50,9 @@ def state_shardings(state, mesh: Mesh, pop_size: int):
     return shardings
 
 
-def shard_state(state, mesh: Mesh, pop_size: int):
+def shard_state(state, mesh: Mesh, pop_size: int, batched: bool = False):
     """``state`` placed on ``mesh`` (see ``state_shardings``); values are unchanged."""
-    return jax.device_put(state, state_shardings(state, mesh, pop_size))
+    return jax.device_put(state, state_shardings(state, mesh, pop_size, batched))
 
 
 def shard_population(pop, mesh: Mesh, axis: int = 0):
