@@ -58,6 +58,7 @@ import optax
 
 from poetjax import morphology, policy
 from poetjax.ga import EvalFn, GenStats
+from poetjax.ordered import ordered_mean
 
 Schedule = Callable[[jax.Array], jax.Array]
 
@@ -273,7 +274,7 @@ def generation(key: jax.Array, state: ESState, env_params: Any, cfg: ESConfig,
     updates, opt_state = optimizer(cfg).update(-ascent[None, :], state.opt_state, state.weights)
     new = state.replace(weights=optax.apply_updates(state.weights, updates),
                         fitness=f_mean[None], opt_state=opt_state, step=state.step + 1)
-    stats = GenStats(best_fitness=f_mean, mean_fitness=f_pert.mean(),
+    stats = GenStats(best_fitness=f_mean, mean_fitness=ordered_mean(f_pert),
                      median_fitness=jnp.median(f_pert), diversity=jnp.float32(0.0),
                      evaluations=jnp.int32(2 * k + 1), best_legs=state.legs[0], best_weights=theta)
     return new, stats

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from poetjax import env, morphology, policy, terrain
+from poetjax.ordered import ordered_mean
 
 ROLLOUTS = 4
 
@@ -121,7 +122,8 @@ def rollout(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params,
 def evaluate(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params,
              rollouts: int = ROLLOUTS, max_steps: int = env.MAX_STEPS) -> jax.Array:
     """Fitness (P,) = mean return over ``rollouts`` episodes; costs P evaluations."""
-    return episodes(key, weights, legs, env_params, rollouts, max_steps).ret.mean(-1)
+    return ordered_mean(episodes(key, weights, legs, env_params, rollouts, max_steps).ret)
+
 
 
 def make_eval_fn(rollouts: int = ROLLOUTS, max_steps: int = env.MAX_STEPS):
@@ -138,7 +140,7 @@ def _eval_fn(rollouts_: int, max_steps: int):
     def with_nonfinite(key, weights, legs, env_params):
         """(fitness (P,), nonfinite (P,) int32: episodes whose physics went non-finite)."""
         st = episodes(key, weights, legs, env_params, rollouts_, max_steps)
-        return st.ret.mean(-1), st.nonfinite.sum(-1, dtype=jnp.int32)
+        return ordered_mean(st.ret), st.nonfinite.sum(-1, dtype=jnp.int32)
 
     eval_fn.__name__ = f"eval_fn_r{rollouts_}_t{max_steps}"
     eval_fn.with_nonfinite = with_nonfinite

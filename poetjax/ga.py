@@ -36,6 +36,7 @@ import numpy as np
 from poetjax.checks import field_error, is_int as _is_int, is_real as _is_real
 
 from poetjax import morphology, policy
+from poetjax.ordered import ordered_mean, ordered_sum
 
 EvalFn = Callable[[jax.Array, jax.Array, jax.Array, Any], jax.Array]
 """``eval_fn(key, weights (P, 2720), legs (P, 8), env_params) -> fitness (P,) float32``.
@@ -277,7 +278,7 @@ def mutate(key: jax.Array, weights: jax.Array, legs: jax.Array,
 
 
 def _l1(a: jax.Array, b: jax.Array) -> jax.Array:
-    return jnp.abs(a - b).sum(-1)
+    return ordered_sum(jnp.abs(a - b), -1)
 
 
 def _compete(pop: Population, targets: jax.Array, children: Population) -> Population:
@@ -368,19 +369,7 @@ def diversity(legs: jax.Array) -> jax.Array:
     if p < 2:
         return jnp.float32(0.0)
     d = jnp.abs(legs[:, None, :] - legs[None, :, :])  # (P, P, 8)
-    return (_ordered_sum(d) / (p * (p - 1))).astype(jnp.float32)
-
-
-def _ordered_sum(x: jax.Array) -> jax.Array:
-    """Sum of every entry of x by pairwise halving (elementwise adds in a fixed order), so the value
-    does not depend on how XLA lays out the reduction: a seed batched with others (vmap) or sharded
-    logs the same bits as the seed run alone."""
-    x = x.reshape(-1)
-    while x.shape[0] > 1:
-        if x.shape[0] % 2:
-            x = jnp.concatenate([x, jnp.zeros((1,), x.dtype)])
-        x = x[0::2] + x[1::2]
-    return x[0]
+    return (ordered_sum(d, axis=None) / (p * (p - 1))).astype(jnp.float32)
 
 
 def stats(pop: Population, evaluations, nonfinite=0) -> GenStats:
@@ -388,7 +377,7 @@ def stats(pop: Population, evaluations, nonfinite=0) -> GenStats:
     generation's ``nonfinite`` count."""
     f = _clean(pop.fitness)
     i = jnp.argmax(f)
-    return GenStats(best_fitness=f[i], mean_fitness=f.mean(), median_fitness=jnp.median(f),
+    return GenStats(best_fitness=f[i], mean_fitness=ordered_mean(f), median_fitness=jnp.median(f),
                     diversity=diversity(pop.legs), evaluations=jnp.asarray(evaluations, jnp.int32),
                     best_legs=pop.legs[i], best_weights=pop.weights[i],
                     nonfinite=jnp.asarray(nonfinite, jnp.int32))

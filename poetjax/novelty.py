@@ -10,6 +10,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from poetjax.ordered import ordered_sum
+
 DEFAULT_K = 5
 SAME_ATOL = 1e-4  # two environments are "identical" when every feature differs by at most this
 
@@ -17,7 +19,7 @@ SAME_ATOL = 1e-4  # two environments are "identical" when every feature differs 
 def distances(vec: jax.Array, archive: jax.Array) -> jax.Array:
     """Euclidean distances (C,) from ``vec`` (8,) to every archive row (C, 8)."""
     d = jnp.asarray(archive, jnp.float32) - jnp.asarray(vec, jnp.float32)
-    return jnp.sqrt(jnp.sum(d * d, axis=-1))
+    return jnp.sqrt(ordered_sum(d * d, -1))
 
 
 def novelty(vec: jax.Array, archive: jax.Array, mask: jax.Array, k: int = DEFAULT_K) -> jax.Array:
@@ -31,7 +33,7 @@ def novelty(vec: jax.Array, archive: jax.Array, mask: jax.Array, k: int = DEFAUL
     nearest = -jax.lax.top_k(-d, kk)[0]  # (kk,) ascending; +inf where masked
     present = jnp.isfinite(nearest)
     n = present.sum()
-    total = jnp.where(present, nearest, 0.0).sum()
+    total = ordered_sum(jnp.where(present, nearest, 0.0))
     return jnp.where(n > 0, total / jnp.maximum(n, 1), 0.0).astype(jnp.float32)
 
 

@@ -75,6 +75,7 @@ import numpy as np
 from poetjax.checks import field_error, is_int as _is_int, is_real as _is_real
 
 from poetjax import env_mutation, ga, novelty, optimizers, terrain
+from poetjax.ordered import ordered_sum
 from poetjax.es import ESConfig
 from poetjax.ga import EvalFn, GAConfig
 from poetjax.terrain import EnvParams
@@ -643,7 +644,7 @@ def _summary(state: POETState, stats: ga.GenStats, t_info: dict, c_info: dict, d
         "active_pairs": n,
         "best_fitness": jnp.max(jnp.where(act, stats.best_fitness, -jnp.inf)),
         "nonfinite": jnp.sum(jnp.where(act, ga.nonfinite_of(stats), 0), dtype=jnp.int32),
-        "mean_fitness": jnp.sum(jnp.where(act, stats.mean_fitness, 0.0)) / jnp.maximum(n, 1),
+        "mean_fitness": ordered_sum(jnp.where(act, stats.mean_fitness, 0.0)) / jnp.maximum(n, 1),
         "diversity": stats.diversity[oldest], "diversity_env_id": state.env_id[oldest],
         "best_score": jnp.max(jnp.where(act, state.score, -jnp.inf)),
         "annecs": state.annecs, "archive_size": state.archive_count,

@@ -56,5 +56,23 @@ for name, method in (("static", curricula.Static), ("poet", poet)):
         batch, _ = seeds.step(method, batch, c, fake_eval_fn)
         alone = [method.step(s, c, fake_eval_fn)[0] for s in alone]
     out[f"seeds_{name}_equal"] = all(same(seeds.unstack(batch, i), alone[i]) for i in range(2))
+
+# 4. the runner: --shard with batched seeds writes what a plain single-seed run writes
+import tempfile  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from experiments import runner  # noqa: E402
+from tests.runhelpers import records  # noqa: E402
+
+d = Path(tempfile.mkdtemp())
+flags = ["--preset", "smoke", "--fake-eval", "--generations", "6"]
+runner.main("poet", flags + ["--seed", "2", "--out", str(d / "plain")])
+runner.main("poet", flags + ["--seeds", "1-2", "--shard", "--out", str(d / "sharded")])
+a, b = d / "plain", d / "sharded" / "seed2"
+fa, fb = np.load(a / "final_population.npz"), np.load(b / "final_population.npz")
+out["runner_shard_equal"] = (records(a) == records(b)
+                             and all(np.array_equal(fa[k], fb[k]) for k in fa.files)
+                             and (a / "morphologies.bin").read_bytes()
+                             == (b / "morphologies.bin").read_bytes())
 print(json.dumps(out))
 sys.stdout.flush()
