@@ -30,6 +30,12 @@ Sections (each in one process, one after the other):
    (the evaluation loop stops when all of the batch are done), so this is the real cost of a
    generation of random controllers, not batch x steps.
 
+5. **Devices**: lockstep env-steps/s at ``--devices-batch`` (default 768) with the batch split over
+   the devices (``NamedSharding`` on the walker axis, ``poetjax.sharding``): on a CPU, in a
+   subprocess with ``--host-devices`` (default 4) forced host devices against the one-device
+   figure of section 1 (expected flat on 2 cores; it must not regress); on an accelerator, over
+   every local device, with the per-device throughput.
+
 ``--quick`` shrinks everything (steps 50, penetration horizon 100, gym 500 steps, reduced GA); the
 ``--pen-*``/``--gym-steps``/``--ga-*`` flags override single settings. A persistent compilation
 cache (``JAX_COMPILATION_CACHE_DIR``) makes compile times cache-load times; the JSON records it.
@@ -50,7 +56,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from poetjax import env, evaluate, ga, morphology, policy, terrain, walker
+from poetjax import env, evaluate, ga, morphology, policy, sharding, terrain, walker
 
 WEIGHT_SCALE = 0.3  # random controllers: policy.init x 0.3, so not every episode dies at once
 DEFAULT_BATCHES = (1, 64, 768)
@@ -320,6 +326,52 @@ def bench_ga(key: jax.Array, pop_size: int, rollouts: int, max_steps: int, label
 # --------------------------------------------------------------------------------------------------
 
 
+# --------------------------------------------------------------------------------------------------
+# 5. Devices
+# --------------------------------------------------------------------------------------------------
+
+
+def bench_sharded(key: jax.Array, batch: int, steps: int) -> dict:
+    """Lockstep throughput with the batch (B,) split over every local device (B divisible by it)."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    devices = jax.local_devices()
+    n = len(devices)
+    if batch % n:
+        raise SystemExit(f"--devices-batch = {batch} is invalid: must be a multiple of the "
+                         f"{n} devices")
+    mesh = sharding.make_mesh(devices)
+    states, weights = lockstep_levels(key, batch)
+
+    def put(x):
+        return jax.device_put(x, NamedSharding(mesh, PartitionSpec(sharding.AXIS,
+                                                                   *([None] * (x.ndim - 1)))))
+
+    states, weights = jax.tree.map(put, (states, weights))
+    r = bench_throughput(states, weights, steps)
+    r["devices"] = n
+    r["env_steps_per_s_per_device"] = r["env_steps_per_s"] / n
+    return r
+
+
+def bench_host_devices(n: int, batch: int, steps: int, seed: int) -> dict:
+    """``bench_sharded`` in a subprocess with ``n`` forced host (CPU) devices; its result dict."""
+    import subprocess
+
+    env_vars = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") +
+                                           f" --xla_force_host_platform_device_count={n}").strip(),
+                    JAX_PLATFORMS="cpu")
+    if jax.config.jax_compilation_cache_dir:
+        env_vars["JAX_COMPILATION_CACHE_DIR"] = jax.config.jax_compilation_cache_dir
+    cmd = [sys.executable, "-m", "experiments.bench", "--sharded-only", "--devices-batch",
+           str(batch), "--steps", str(steps), "--seed", str(seed)]
+    res = subprocess.run(cmd, env=env_vars, capture_output=True, text=True, timeout=3600,
+                         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    if res.returncode != 0:
+        raise RuntimeError(f"the {n}-device benchmark failed:\n{res.stderr[-3000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
 def _device_info() -> dict:
     d = jax.devices()[0]
     cpu_model = None
@@ -370,6 +422,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ga-pop", type=_positive, default=None, help="GA pop size (even; 192 / quick 16)")
     p.add_argument("--ga-rollouts", type=_positive, default=None, help="GA rollouts (default 4)")
     p.add_argument("--ga-steps", type=_positive, default=None, help="GA horizon (1000 / quick 100)")
+    p.add_argument("--devices-batch", type=_positive, default=None,
+                   help="batch of the device section (default 768; --quick: the largest batch)")
+    p.add_argument("--host-devices", type=int, default=4,
+                   help="forced host devices of the CPU device section (default 4; 0 skips it)")
+    p.add_argument("--sharded-only", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--seed", type=int, default=0)
     return p
 
@@ -443,9 +500,39 @@ def run(args: argparse.Namespace) -> dict:
         res["ga_settings"] = {k: gr[k] for k in ("label", "pop_size", "rollouts", "max_steps",
                                                  "terrain")}
         print(f"[bench] GA ({label}): {gr['seconds_per_generation']:.2f} s/generation", flush=True)
+    res["devices"] = bench_devices(args, k_tp, batches, steps, res)
     res["final_peak_mem_mb"] = peak_mem_mb()
     res["loadavg_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     return res
+
+
+def bench_devices(args, key, batches, steps, res) -> dict | None:
+    """Section 5: {"batch", "backend", "by_devices": {n: env-steps/s}, "per_device": {n: ...}}."""
+    batch = args.devices_batch or (max(batches) if args.quick else RATIO_BATCH)
+    backend = jax.default_backend()
+    by, per = {}, {}
+    if backend == "cpu":
+        if args.host_devices <= 0:
+            return None
+        if str(batch) in res["throughput"] and res["throughput"][str(batch)]["steps"] == steps:
+            one = res["throughput"][str(batch)]
+        else:
+            one = bench_throughput(*lockstep_levels(key, batch), steps)
+        by["1"], per["1"] = one["env_steps_per_s"], one["env_steps_per_s"]
+        batch_n = batch - batch % args.host_devices or args.host_devices
+        r = bench_host_devices(args.host_devices, batch_n, steps, args.seed)
+    else:
+        r = bench_sharded(key, batch - batch % jax.local_device_count() or
+                          jax.local_device_count(), steps)
+    by[str(r["devices"])], per[str(r["devices"])] = r["env_steps_per_s"], \
+        r["env_steps_per_s_per_device"]
+    out = {"batch": batch, "backend": backend, "host_devices_forced": backend == "cpu",
+           "by_devices": by, "per_device": per, "sharded": r}
+    if "1" in by:
+        out["ratio_sharded_vs_1"] = r["env_steps_per_s"] / by["1"]
+    print(f"[bench] devices: " + ", ".join(f"{n} -> {v:.0f} env-steps/s" for n, v in by.items())
+          + f" at batch {batch}", flush=True)
+    return out
 
 
 def _ms(v):
@@ -484,6 +571,12 @@ def table(res: dict) -> str:
         lines.append(f"GA generation [{ga_r['label']}] P={ga_r['pop_size']} x {ga_r['rollouts']} x "
                      f"{ga_r['max_steps']} steps, flat: {ga_r['seconds_per_generation']:.2f} s "
                      f"(compile {ga_r['compile_s']:.1f} s, 1st call {ga_r['first_call_s']:.2f} s)")
+    dv = res.get("devices")
+    if dv:
+        kind = "forced host devices" if dv["host_devices_forced"] else f"{dv['backend']} devices"
+        lines.append(f"devices ({kind}, batch {dv['batch']}): " + ", ".join(
+            f"{n}: {v:.0f} env-steps/s ({dv['per_device'][n]:.0f} per device)"
+            for n, v in dv["by_devices"].items()))
     la, lb = res["loadavg_at_start"], res["loadavg_at_end"]
     if la and lb:
         lines.append(f"(1-min load average {la[0]:.1f} at start, {lb[0]:.1f} at end)")
@@ -505,6 +598,11 @@ def _jsonable(v):
 
 def main(argv: list[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
+    if args.sharded_only:  # the subprocess of bench_host_devices: one JSON line
+        r = bench_sharded(jax.random.split(jax.random.PRNGKey(args.seed), 4)[0],
+                          args.devices_batch or RATIO_BATCH, args.steps or 200)
+        print(json.dumps(_jsonable(r)), flush=True)
+        return r
     res = run(args)
     print(table(res), flush=True)
     if args.json:

@@ -19,7 +19,8 @@ from poetjax import morphology, walker
 
 BATCHES = (1, 4)
 ARGS = ["--quick", "--batches", ",".join(map(str, BATCHES)), "--steps", "10", "--pen-batch", "8",
-        "--pen-steps", "40", "--gym-steps", "100", "--ga-pop", "8", "--ga-steps", "20"]
+        "--pen-steps", "40", "--gym-steps", "100", "--ga-pop", "8", "--ga-steps", "20",
+        "--host-devices", "2"]
 
 
 def _finite_pos(x):
@@ -114,3 +115,20 @@ def test_cli_rejects_bad_batches():
     with pytest.raises(SystemExit):
         bench.build_parser().parse_args(["--batches", "a"])
     assert bench.build_parser().parse_args(["--batches", "1,64,1"]).batches == [1, 64]
+
+
+def test_device_section_compares_one_and_forced_host_devices(result):
+    """Section 5 on the CPU: the batch split over 2 forced host devices (a subprocess) against
+    the one-device figure of section 1 at the same batch."""
+    res, stdout = result
+    dv = res["devices"]
+    assert dv["backend"] == "cpu" and dv["host_devices_forced"] and dv["batch"] == max(BATCHES)
+    assert set(dv["by_devices"]) == {"1", "2"}
+    assert dv["by_devices"]["1"] == res["env_steps_per_s"][str(max(BATCHES))]
+    sh = dv["sharded"]
+    assert sh["devices"] == 2 and sh["batch"] == max(BATCHES) and sh["steps"] == 10
+    assert sh["env_steps_per_s_per_device"] == pytest.approx(sh["env_steps_per_s"] / 2)
+    assert dv["per_device"]["2"] == sh["env_steps_per_s_per_device"]
+    assert dv["ratio_sharded_vs_1"] == pytest.approx(dv["by_devices"]["2"] / dv["by_devices"]["1"])
+    assert sh["frac_nonfinite"] == 0.0 and sh["all_obs_finite"]
+    assert "devices (forced host devices" in stdout
