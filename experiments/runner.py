@@ -190,6 +190,10 @@ def _parser(method: str) -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=str, default=None, metavar="LIST",
                    help="run several seeds in one program (e.g. 0-9 or 0,3,5): one run directory "
                         "per seed under --out, each identical to that seed run alone")
+    p.add_argument("--seed-batching", choices=("map", "vmap"), default="map",
+                   help="how --seeds share the program: map (default; each seed bit-identical to "
+                        "it run alone) or vmap (vectorised over seeds: faster on accelerators, "
+                        "equal to a lone run only to float32 round-off with the real physics)")
     p.add_argument("--shard", action="store_true",
                    help="split every population's individuals over all devices (same results); "
                         "always on with several processes")
@@ -882,7 +886,7 @@ def _main(method: str, argv, ctx: dict) -> Path:
         from poetjax import seeds
 
         state = seeds.stack([states[i] for i in live])
-        step = lambda s: seeds.step(mod, s, cfg, eval_fn)  # noqa: E731
+        step = lambda s: seeds.step(mod, s, cfg, eval_fn, args.seed_batching)  # noqa: E731
         views = lambda h: [seeds.unstack(h, i) for i in range(len(runs))]  # noqa: E731
         pick = lambda m, i: jax.tree.map(lambda x: x[i], m)  # noqa: E731
     else:

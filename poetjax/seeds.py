@@ -1,13 +1,27 @@
 """Several independent runs of one method in one program: states stacked on a leading seed axis.
 
 All seeds advance in lockstep, so their generation counters agree; the counter is kept unbatched
-(``in_axes``/``out_axes`` None) so POET's Python dispatch on the schedule (transfer every 5,
-create every 40) still runs each piece only when due, now vmapped over seeds.
+so POET's Python dispatch on the schedule (transfer every 5, create every 40) still runs each
+piece only when due, for every seed at once.
+
+Two ways to batch (``MODES``):
+
+* ``"map"`` (default): ``lax.map`` over seeds inside one program. Each seed runs the very program
+  it runs alone (same batch sizes), so it is bit-identical to that seed run alone, with the real
+  physics too. The seeds share one compilation and one dispatch per generation.
+* ``"vmap"``: the seed axis is vectorised, so the physics runs S x P x R walkers at once (better
+  accelerator utilisation). Exact for the search logic, but XLA emits the batched physics
+  differently for a different batch size (seen on CPU: 128 vs 256 walkers differ in the last bit
+  of the link inertias), so real-physics seeds agree with their lone runs only to float32 round-off,
+  which chaotic episodes then amplify. Use it for throughput, not for reproducing a lone run.
 """
 
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
+
+MODES = ("map", "vmap")
 
 
 def init(method, keys: jax.Array, cfg):
@@ -17,19 +31,29 @@ def init(method, keys: jax.Array, cfg):
 
 def stack(states):
     """States of one method and config (a list) stacked on a new leading seed axis."""
-    return jax.tree.map(lambda *xs: jax.numpy.stack(xs), *states)
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *states)
 
 
-def step(method, states, cfg, eval_fn):
+def step(method, states, cfg, eval_fn, mode: str = "map"):
     """One generation of every seed: states with a leading seed axis -> (states, metrics (S, ...))."""
+    if mode not in MODES:
+        raise ValueError(f"mode = {mode!r} is invalid: must be one of {MODES}")
     gen = states.generation
     if gen.ndim:  # stacked by ``init``: every seed is at the same generation
         gen = gen[0]
-    states = states.replace(generation=gen)
-    axes = jax.tree.map(lambda _: 0, states).replace(generation=None)
-    out_axes = (axes, 0)
-    return jax.vmap(lambda s: method.step(s, cfg, eval_fn), in_axes=(axes,),
-                    out_axes=out_axes)(states)
+    if mode == "vmap":
+        states = states.replace(generation=gen)
+        axes = jax.tree.map(lambda _: 0, states).replace(generation=None)
+        return jax.vmap(lambda s: method.step(s, cfg, eval_fn), in_axes=(axes,),
+                        out_axes=(axes, 0))(states)
+    g = int(gen)  # concrete: the schedule dispatch stays in Python
+
+    def one(s):
+        new, metrics = method.step(s.replace(generation=g), cfg, eval_fn)
+        return new.replace(generation=None), metrics
+
+    new, metrics = jax.lax.map(one, states.replace(generation=None))
+    return new.replace(generation=jnp.asarray(g + 1, jnp.asarray(gen).dtype)), metrics
 
 
 def unstack(states, i: int):

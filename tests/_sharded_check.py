@@ -50,12 +50,14 @@ out["poet_equal"] = same(a, b) and close(ma, mb)
 for name, method in (("static", curricula.Static), ("poet", poet)):
     c = build_config(name, "smoke")
     keys = jax.random.split(jax.random.PRNGKey(2), 2)
-    batch = seeds.init(method, keys, c)
     alone = [method.init(k, c) for k in keys]
+    batch = {mode: seeds.init(method, keys, c) for mode in seeds.MODES}
     for _ in range(5):
-        batch, _ = seeds.step(method, batch, c, fake_eval_fn)
+        batch = {mode: seeds.step(method, b, c, fake_eval_fn, mode)[0] for mode, b in batch.items()}
         alone = [method.step(s, c, fake_eval_fn)[0] for s in alone]
-    out[f"seeds_{name}_equal"] = all(same(seeds.unstack(batch, i), alone[i]) for i in range(2))
+    for mode, b in batch.items():
+        out[f"seeds_{name}_{mode}_equal"] = all(same(seeds.unstack(b, i), alone[i])
+                                                for i in range(2))
 
 # 4. the runner: --shard with batched seeds writes what a plain single-seed run writes
 import tempfile  # noqa: E402

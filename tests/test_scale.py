@@ -24,9 +24,36 @@ def test_sharded_and_batched_runs_equal_plain_runs():
     assert out["ga_sharded"] == 4  # the population really is spread over 4 devices
     assert out["ga_equal"], out
     assert out["poet_equal"], out
-    assert out["seeds_static_equal"], out
-    assert out["seeds_poet_equal"], out
+    for name in ("static", "poet"):
+        for mode in ("map", "vmap"):
+            assert out[f"seeds_{name}_{mode}_equal"], (name, mode, out)
     assert out["runner_shard_equal"], out
+
+
+def test_batched_seeds_with_the_physics_equal_each_seed_alone():
+    """With the real physics, ``seeds.step`` in its default ``map`` mode gives every seed the bits
+    of its lone run (``vmap`` would change the physics' batch size, hence XLA's code and the
+    round-off). Static curriculum, P = 8, 4 rollouts of 10 steps, 2 generations."""
+    import jax
+    import numpy as np
+
+    from experiments.runner import build_config
+    from poetjax import curricula, seeds
+    from poetjax.evaluate import make_eval_fn
+
+    cfg = build_config("static", "smoke")
+    ev = make_eval_fn(rollouts=cfg.ga.rollouts, max_steps=10)
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    batch = seeds.init(curricula.Static, keys, cfg)
+    alone = [curricula.Static.init(k, cfg) for k in keys]
+    for _ in range(2):
+        batch, _ = seeds.step(curricula.Static, batch, cfg, ev)
+        alone = [curricula.Static.step(s, cfg, ev)[0] for s in alone]
+    for i in range(2):
+        got = seeds.unstack(batch, i)
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(alone[i])):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not np.array_equal(np.asarray(alone[0].pop.fitness), np.asarray(alone[1].pop.fitness))
 
 
 def _free_port() -> int:
