@@ -11,6 +11,12 @@ Flags: ``--seed`` ``--budget`` (evaluations) ``--generations`` (stop after this 
 ``--optimizer {ga,es}`` (the agent optimiser: the paper's GA, default, or OpenAI-ES on the controller
 with a fixed body as in Wang et al.'s POET; ES perturbation pairs K per preset: ``ES_PAIRS``).
 
+Scale-out flags (README "Scaling out"): ``--seeds LIST`` (e.g. ``0-9``: S seeds in one program,
+one run directory ``OUT/seed<s>`` each plus ``OUT/seeds.json``; ``--resume OUT`` continues the
+batch; ``--seed-batching {map,vmap}``), ``--shard`` (individuals over every device),
+``--coordinator HOST:PORT --num-processes N --process-id I`` or ``--distributed`` (SLURM / Open MPI
+autodetection) for ``jax.distributed``: process 0 alone reads and writes the run directory.
+
 Presets (see ``build_config``):
 
 * ``paper``: the paper's values (P = 192, 4 rollouts, 1000-step episodes, 384 000 evaluations).
