@@ -668,20 +668,31 @@ def _is_traced(x) -> bool:
     return isinstance(x, jax.core.Tracer)
 
 
-def step(state: POETState, cfg: POETConfig, eval_fn: EvalFn) -> tuple[POETState, dict]:
+def schedule(generation: int, cfg: POETConfig) -> tuple[bool, bool]:
+    """(transfer, create): which of the periodic pieces run in the step from ``generation``."""
+    g = int(generation)
+    return (g > 0 and g % cfg.transfer_every == 0), (g > 0 and g % cfg.create_every == 0)
+
+
+def step(state: POETState, cfg: POETConfig, eval_fn: EvalFn,
+         dispatch: tuple[bool, bool] | None = None) -> tuple[POETState, dict]:
     """One POET generation (see the module docstring for the order); returns (state, metrics).
 
     Called with a concrete state it dispatches in Python on ``state.generation`` to separately
     jitted pieces (a creation compiles only when it first happens); under ``jax.jit`` it uses
-    ``lax.cond``. metrics: a dict of arrays (scalars and per-slot (M,) / (M, 8) arrays, plus the
-    transfer and creation info, zeros when they did not happen).
+    ``lax.cond``, unless ``dispatch`` (``schedule(generation, cfg)``, known outside the trace)
+    says which pieces run. metrics: a dict of arrays (scalars and per-slot (M,) / (M, 8) arrays,
+    plus the transfer and creation info, zeros when they did not happen).
     """
     g = state.generation
-    traced = _is_traced(g)
-    if not traced:
-        g = int(g)
-    do_t = (g > 0) & (g % cfg.transfer_every == 0)
-    do_c = (g > 0) & (g % cfg.create_every == 0)
+    traced = _is_traced(g) and dispatch is None
+    if dispatch is not None:
+        do_t, do_c = (bool(v) for v in dispatch)
+    else:
+        if not traced:
+            g = int(g)
+        do_t = (g > 0) & (g % cfg.transfer_every == 0)
+        do_c = (g > 0) & (g % cfg.create_every == 0)
 
     def branch(pred, fn, empty, st):
         if not traced:

@@ -6,9 +6,10 @@ piece only when due, for every seed at once.
 
 Two ways to batch (``MODES``):
 
-* ``"map"`` (default): ``lax.map`` over seeds inside one program. Each seed runs the very program
-  it runs alone (same batch sizes), so it is bit-identical to that seed run alone, with the real
-  physics too. The seeds share one compilation and one dispatch per generation.
+* ``"map"`` (default): ``lax.map`` over seeds inside one jitted program (one per POET schedule:
+  plain, transfer, creation), the generation traced. Each seed runs its lone computation at its
+  lone batch sizes, so it is bit-identical to that seed run alone (tested with the real physics
+  for the Static curriculum and with the stand-in evaluation for POET).
 * ``"vmap"``: the seed axis is vectorised, so the physics runs S x P x R walkers at once (better
   accelerator utilisation). Exact for the search logic, but XLA emits the batched physics
   differently for a different batch size (seen on CPU: 128 vs 256 walkers differ in the last bit
@@ -17,6 +18,8 @@ Two ways to batch (``MODES``):
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -46,14 +49,22 @@ def step(method, states, cfg, eval_fn, mode: str = "map"):
         axes = jax.tree.map(lambda _: 0, states).replace(generation=None)
         return jax.vmap(lambda s: method.step(s, cfg, eval_fn), in_axes=(axes,),
                         out_axes=(axes, 0))(states)
-    g = int(gen)  # concrete: the schedule dispatch stays in Python
+    fn = _mapped_step(method, cfg, eval_fn,
+                      method.schedule(gen, cfg) if hasattr(method, "schedule") else None)
+    n = jax.tree.leaves(states)[0].shape[0]
+    return fn(states.replace(generation=jnp.broadcast_to(gen, (n,))))
 
+
+@functools.lru_cache(maxsize=64)
+def _mapped_step(method, cfg, eval_fn, dispatch):
+    """The jitted ``lax.map`` of ``method.step`` over seeds for one schedule (POET: which periodic
+    pieces run), compiled once per run and schedule, with the generation traced."""
     def one(s):
-        new, metrics = method.step(s.replace(generation=g), cfg, eval_fn)
-        return new.replace(generation=None), metrics
+        if dispatch is None:
+            return method.step(s, cfg, eval_fn)
+        return method.step(s, cfg, eval_fn, dispatch=dispatch)
 
-    new, metrics = jax.lax.map(one, states.replace(generation=None))
-    return new.replace(generation=jnp.asarray(g + 1, jnp.asarray(gen).dtype)), metrics
+    return jax.jit(lambda states: jax.lax.map(one, states))
 
 
 def unstack(states, i: int):

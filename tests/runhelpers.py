@@ -26,6 +26,23 @@ def records(run_dir) -> list[dict]:
     return recs
 
 
+def assert_same_files(run, ref) -> None:
+    """Two run directories hold the same run: metrics records, lineage, final population and (when
+    the reference has them) the per-generation bodies in morphologies.bin, all exactly."""
+    import numpy as np
+
+    run, ref = Path(run), Path(ref)
+    assert records(run) == records(ref)
+    assert json.loads((run / "lineage.json").read_text()) == json.loads(
+        (ref / "lineage.json").read_text())
+    a, b = np.load(run / "final_population.npz"), np.load(ref / "final_population.npz")
+    assert sorted(a.files) == sorted(b.files)
+    for k in a.files:
+        np.testing.assert_array_equal(a[k], b[k])
+    if (ref / "morphologies.bin").exists():
+        assert (run / "morphologies.bin").read_bytes() == (ref / "morphologies.bin").read_bytes()
+
+
 def kill_at(cmd: list[str], marker: str, env: dict) -> int:
     """Start ``cmd``, SIGKILL it as soon as a line containing ``marker`` is printed; return its exit
     code (-SIGKILL when the kill landed)."""

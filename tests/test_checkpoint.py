@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from poetjax import checkpoint, curricula, ga, poet
-from runhelpers import kill_at, records, subprocess_env
+from runhelpers import assert_same_files, kill_at, records, subprocess_env
 
 ROOT = Path(__file__).resolve().parents[1]
 GCFG = ga.GAConfig(pop_size=8)
@@ -278,16 +278,8 @@ def reference(tmp_path_factory):
 
 
 def _assert_same_run(run, ref):
-    assert records(run) == records(ref)
+    assert_same_files(run, ref)
     assert [r["generation"] for r in records(run)] == list(range(1, GENS + 1))
-    assert json.loads((run / "lineage.json").read_text()) == json.loads(
-        (ref / "lineage.json").read_text())
-    a, b = np.load(run / "final_population.npz"), np.load(ref / "final_population.npz")
-    assert sorted(a.files) == sorted(b.files)
-    for k in a.files:
-        np.testing.assert_array_equal(a[k], b[k])
-    if (ref / "morphologies.bin").exists():
-        assert (run / "morphologies.bin").read_bytes() == (ref / "morphologies.bin").read_bytes()
     cfg = checkpoint.config_from_dict(poet.POETConfig, checkpoint.read_config(run)["config"])
     template = poet.init(jax.random.PRNGKey(0), cfg)
     s_run, g_run = checkpoint.restore(run, template)

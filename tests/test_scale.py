@@ -104,86 +104,25 @@ def test_two_processes_over_loopback_equal_one_process():
 # jax.distributed processes; fake evaluation so that each run takes seconds.
 # --------------------------------------------------------------------------------------------------
 
-import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from tests.runhelpers import records, subprocess_env  # noqa: E402
+from runhelpers import assert_same_files, records, subprocess_env  # noqa: E402
 
 SMOKE = ["--preset", "smoke", "--fake-eval", "--budget", "1200"]  # seeds 0 and 1 end at 14 and 13
 
 
-def _same_dirs(a: pathlib.Path, b: pathlib.Path) -> None:
-    """Two run directories hold the same run: records, bodies, lineage, final population and
-    checkpoint steps."""
-    assert records(a) == records(b)
-    assert (a / "morphologies.bin").read_bytes() == (b / "morphologies.bin").read_bytes()
-    assert json.loads((a / "lineage.json").read_text()) == json.loads(
-        (b / "lineage.json").read_text())
-    fa, fb = np.load(a / "final_population.npz"), np.load(b / "final_population.npz")
-    assert sorted(fa.files) == sorted(fb.files)
-    for k in fa.files:
-        np.testing.assert_array_equal(fa[k], fb[k])
-
-
-@pytest.fixture(scope="module")
-def alone(tmp_path_factory):
-    """Seeds 0 and 1 of the smoke POET run alone (reference)."""
-    from experiments import runner
-
-    base = tmp_path_factory.mktemp("alone")
-    for s in (0, 1):
-        runner.main("poet", SMOKE + ["--seed", str(s), "--out", str(base / f"seed{s}")])
-    return base
-
-
-def test_runner_seeds_batch_equals_each_seed_alone(tmp_path, alone, capsys):
-    from experiments import runner
-
-    top = runner.main("poet", SMOKE + ["--seeds", "0-1", "--out", str(tmp_path / "b")])
-    out = capsys.readouterr().out
-    assert "2 seeds [0, 1] in one program" in out
-    assert "seeds 2 running" in out and "seeds 1 running" in out  # seed 1 ends a generation early
-    assert json.loads((top / runner.SEEDS_FILE).read_text())["seeds"] == [0, 1]
-    gens = [records(top / f"seed{s}")[-1]["generation"] for s in (0, 1)]
-    assert gens == [14, 13]
-    for s in (0, 1):
-        _same_dirs(top / f"seed{s}", alone / f"seed{s}")
-        assert checkpoint_steps(top / f"seed{s}") == checkpoint_steps(alone / f"seed{s}")
-
-
-def checkpoint_steps(run_dir):
-    from experiments import runner
-
-    return runner._committed_steps(run_dir)
-
-
-def test_runner_seeds_batch_resumes_at_the_common_checkpoint(tmp_path, alone, capsys):
-    """A batch stopped early resumes as one program; a seed whose newest checkpoint is damaged
-    takes the whole batch back to the newest generation both seeds have; the result is unchanged.
-    Each seed directory is also an ordinary run directory that resumes on its own."""
-    from experiments import runner
-
-    top = tmp_path / "b"
-    runner.main("poet", SMOKE + ["--seeds", "0,1", "--out", str(top), "--generations", "8"])
-    assert checkpoint_steps(top / "seed0") == [4, 6, 8]
-    (next((top / "seed1" / "checkpoints" / "8").rglob("_METADATA"))).write_text("{")  # damaged
-    capsys.readouterr()
-    runner.main("poet", ["--resume", str(top), "--generations", "1000"])  # budget ends it
-    out = capsys.readouterr().out
-    assert "checkpoint 8 refused" in out
-    assert "resumed" in out and "at generation 6" in out
-    for s in (0, 1):
-        _same_dirs(top / f"seed{s}", alone / f"seed{s}")
-    # one seed of a batch on its own
-    single = tmp_path / "one"
-    runner.main("poet", SMOKE + ["--seeds", "1", "--out", str(single), "--generations", "5"])
-    runner.main("poet", ["--resume", str(single / "seed1"), "--generations", "1000"])
-    _same_dirs(single / "seed1", alone / "seed1")
-    # every seed finished: nothing to do, nothing changed
-    before = records(top / "seed0")
-    runner.main("poet", ["--resume", str(top)])
-    assert "had already finished" in capsys.readouterr().out
-    assert records(top / "seed0") == before
+def test_runner_seeds_batches_and_resumes_like_lone_runs(tmp_path, tmp_path_factory):
+    """``--seeds`` runs (batch == each seed alone, seeds ending at different generations; a batched
+    resume after a damaged newest checkpoint; one seed of a batch resumed alone), driven by
+    ``tests/_seeds_check.py`` in a fresh process: in this long-lived pytest process jaxlib has
+    crashed (SIGSEGV / abort) loading the lax.map program from the persistent compilation cache,
+    which a fresh process, as a user's run is, does not do."""
+    env = subprocess_env(tmp_path_factory)
+    env.pop("XLA_FLAGS", None)
+    res = subprocess.run([sys.executable, str(ROOT / "tests" / "_seeds_check.py"), str(tmp_path)],
+                         env=env, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, (res.stdout[-3000:], res.stderr[-5000:])
+    assert res.stdout.strip().splitlines()[-1] == "seeds checks passed"
 
 
 def test_runner_seeds_flags_are_validated(tmp_path):
@@ -206,7 +145,7 @@ def _runner_cmd(*flags):
     return [sys.executable, "-m", "experiments.poet", *SMOKE, *flags]
 
 
-def test_runner_two_processes_write_once_and_equal_one_process(tmp_path, tmp_path_factory, alone):
+def test_runner_two_processes_write_once_and_equal_one_process(tmp_path, tmp_path_factory):
     """Two jax.distributed CPU processes over loopback run one POET run (individuals split across
     them): process 0 alone writes the run directory, which equals the single-process run; the
     2-process run resumes from its checkpoint the same way."""
@@ -233,4 +172,9 @@ def test_runner_two_processes_write_once_and_equal_one_process(tmp_path, tmp_pat
     assert "2 process(es)" in outs[0] and "checkpoint saved: generation 6" in outs[0]
     assert "checkpoint saved" not in outs[1]  # only process 0 writes
     two("--resume", str(run), "--generations", "1000")
-    _same_dirs(run, alone / "seed1")
+    ref = tmp_path / "ref"
+    one = subprocess.run(_runner_cmd("--seed", "1", "--out", str(ref)), env=env, cwd=ROOT,
+                         capture_output=True, text=True, timeout=300)
+    assert one.returncode == 0, one.stderr[-3000:]
+    assert_same_files(run, ref)
+    assert (ref / "morphologies.bin").exists()
