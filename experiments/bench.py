@@ -333,21 +333,13 @@ def bench_ga(key: jax.Array, pop_size: int, rollouts: int, max_steps: int, label
 
 def bench_sharded(key: jax.Array, batch: int, steps: int) -> dict:
     """Lockstep throughput with the batch (B,) split over every local device (B divisible by it)."""
-    from jax.sharding import NamedSharding, PartitionSpec
-
     devices = jax.local_devices()
     n = len(devices)
     if batch % n:
         raise SystemExit(f"--devices-batch = {batch} is invalid: must be a multiple of the "
                          f"{n} devices")
-    mesh = sharding.make_mesh(devices)
-    states, weights = lockstep_levels(key, batch)
-
-    def put(x):
-        return jax.device_put(x, NamedSharding(mesh, PartitionSpec(sharding.AXIS,
-                                                                   *([None] * (x.ndim - 1)))))
-
-    states, weights = jax.tree.map(put, (states, weights))
+    states, weights = sharding.shard_population(lockstep_levels(key, batch),
+                                                sharding.make_mesh(devices))
     r = bench_throughput(states, weights, steps)
     r["devices"] = n
     r["env_steps_per_s_per_device"] = r["env_steps_per_s"] / n

@@ -201,7 +201,8 @@ def _parser(method: str) -> argparse.ArgumentParser:
                         "it run alone) or vmap (vectorised over seeds: faster on accelerators, "
                         "equal to a lone run only to float32 round-off with the real physics)")
     p.add_argument("--shard", action="store_true",
-                   help="split every population's individuals over all devices (same results); "
+                   help="split every population's individuals over all devices (the same search; "
+                        "with the real physics equal to one device up to float32 round-off); "
                         "always on with several processes")
     p.add_argument("--coordinator", type=str, default=None, metavar="HOST:PORT",
                    help="jax.distributed coordinator (process 0's address); with --num-processes "
@@ -524,19 +525,14 @@ def _place(state, args, cfg, batched: bool):
     every device (``--shard``, and always with several processes), else as it is."""
     if not (args.shard or _multi()):
         return state
-    from poetjax import sharding
+    from poetjax import distributed, sharding
 
-    mesh = sharding.make_mesh()
     try:
-        shardings = sharding.state_shardings(state, mesh, cfg.ga.pop_size, batched=batched)
+        shardings = sharding.state_shardings(state, sharding.make_mesh(), cfg.ga.pop_size,
+                                             batched=batched)
     except ValueError as e:
         raise SystemExit(f"--shard: {e}") from None
-
-    def put(leaf, s):
-        a = np.asarray(leaf)
-        return jax.make_array_from_callback(a.shape, s, lambda idx: a[idx])
-
-    return jax.tree.map(put, state, shardings)
+    return distributed.place(state, shardings)
 
 
 def _to_host(tree):
@@ -608,12 +604,11 @@ class _RunDir:
         self.ctx.setdefault("cks", []).append(self.ck)
 
     def restore_newest(self, template):
-        """(state, generation) of the newest checkpoint that passes every check (refused newer ones
-        are quarantined), or (template, None) for a fresh start."""
+        """The newest checkpoint that passes every check (refused newer ones are quarantined), or
+        ``template`` for a fresh start."""
         if not self.resume:
-            return template, None
-        state = _restore(self.method, self.ck, template, self.run_dir)
-        return state, int(state.generation)
+            return template
+        return _restore(self.method, self.ck, template, self.run_dir)
 
     def restore_at(self, template, generation: int):
         """The checkpoint of ``generation`` (a batched resume goes back to the seeds' common one)."""
@@ -840,6 +835,8 @@ def _main(method: str, argv, ctx: dict) -> Path:
 
     # the state of every run on process 0: restored (batched: at the newest generation all the
     # batch's unfinished seeds have), or initial; then the same on every process
+    templates = [mod.init(jax.random.PRNGKey(r.seed), r.cfg) for r in runs]
+
     def prepare():
         if write and batched and not top.exists():
             top.mkdir(parents=True)
@@ -848,16 +845,13 @@ def _main(method: str, argv, ctx: dict) -> Path:
             checkpoint.write_json_atomic(top / SEEDS_FILE, {
                 "method": method, "seeds": [r.seed for r in runs],
                 "runs": [r.run_dir.name for r in runs]})
-        for r in runs:
-            r.prepare(mod.init(jax.random.PRNGKey(r.seed), r.cfg))
+        for r, template in zip(runs, templates):
+            r.prepare(template)
         return [r.resume for r in runs]
 
     for r, resumed in zip(runs, _share(prepare)):
         r.resume = resumed
-    states = []
-    for r in runs:
-        template = mod.init(jax.random.PRNGKey(r.seed), r.cfg)
-        states.append(r.restore_newest(template)[0] if write else template)
+    states = [r.restore_newest(t) if write else t for r, t in zip(runs, templates)]
     if batched and write:
         finished = [int(mod.evaluations(s)) >= budget for s in states]
         gens = [int(s.generation) for s, f in zip(states, finished) if not f]
@@ -913,9 +907,9 @@ def _loop(method, args, runs, state, step, views, pick, budget, generations, opt
     host = _to_host(state)
     gen = int(host.generation if host.generation.ndim == 0 else host.generation[0])
     steps_here, t_first_done, evals_first_done, estimated = 0, None, None, False
+    per_run = views(host)
     try:
         while True:
-            per_run = views(host)
             for r, s in zip(runs, per_run):
                 if not r.done and int(mod.evaluations(s)) >= budget:
                     r.finish(s, "budget")
@@ -927,8 +921,7 @@ def _loop(method, args, runs, state, step, views, pick, budget, generations, opt
                 break
             t0 = time.perf_counter()
             state, metrics = step(state)
-            metrics = _to_host(metrics)
-            metrics = jax.device_get(metrics)
+            metrics = jax.device_get(_to_host(metrics))
             host = _to_host(state)
             dt = time.perf_counter() - t0
             per_run = views(host)
@@ -957,7 +950,7 @@ def _loop(method, args, runs, state, step, views, pick, budget, generations, opt
                         print(f"[{method}] this is a long run on a CPU; for a quick look use "
                               f"--preset quick (or --preset smoke)", flush=True)
             if runs[0].write:
-                print(_progress_line(method, mod, metrics, recs, batched, pick, budget, dt, eta),
+                print(_progress_line(method, mod, metrics, recs, batched, budget, dt, eta),
                       flush=True)
             if gen % int(options["checkpoint_every"]) == 0:
                 for r, s in zip(runs, per_run):
@@ -977,7 +970,7 @@ def _loop(method, args, runs, state, step, views, pick, budget, generations, opt
         r.close()
 
 
-def _progress_line(method, mod, metrics, recs, batched, pick, budget, dt, eta) -> str:
+def _progress_line(method, mod, metrics, recs, batched, budget, dt, eta) -> str:
     """One line per generation: generation, evaluations of the budget, pairs, best fitness, ETA
     (a batch: the least-advanced seed's evaluations, the range of pairs, the best over seeds)."""
     gen = int(recs[0][1]["generation"])

@@ -37,18 +37,26 @@ def is_main() -> bool:
     return jax.process_index() == 0
 
 
+def place(tree, shardings):
+    """``tree`` (host values identical on every process) as global arrays laid out by the matching
+    pytree of ``shardings``; each process fills only its own shards. Works with one process too."""
+    def put(leaf, s):
+        leaf = np.asarray(leaf)
+        return jax.make_array_from_callback(leaf.shape, s, lambda idx: leaf[idx])
+
+    return jax.tree.map(put, tree, shardings)
+
+
 def global_population(pop, mesh=None, axis: int = 0):
     """A globally sharded copy of ``pop`` (identical on every process), individuals on ``axis``."""
     mesh = sharding.make_mesh() if mesh is None else mesh
 
-    def put(leaf):
-        leaf = np.asarray(leaf)
-        spec = [None] * leaf.ndim
-        spec[axis] = sharding.AXIS
-        s = NamedSharding(mesh, PartitionSpec(*spec))
-        return jax.make_array_from_callback(leaf.shape, s, lambda idx: leaf[idx])
+    def spec(leaf):
+        dims = [None] * np.ndim(leaf)
+        dims[axis] = sharding.AXIS
+        return NamedSharding(mesh, PartitionSpec(*dims))
 
-    return jax.tree.map(put, pop)
+    return place(pop, jax.tree.map(spec, pop))
 
 
 def gather(tree):

@@ -668,10 +668,14 @@ def _is_traced(x) -> bool:
     return isinstance(x, jax.core.Tracer)
 
 
+def _due(g, cfg: POETConfig):
+    """(transfer, create) due in the step from generation g (a Python int or a traced array)."""
+    return (g > 0) & (g % cfg.transfer_every == 0), (g > 0) & (g % cfg.create_every == 0)
+
+
 def schedule(generation: int, cfg: POETConfig) -> tuple[bool, bool]:
     """(transfer, create): which of the periodic pieces run in the step from ``generation``."""
-    g = int(generation)
-    return (g > 0 and g % cfg.transfer_every == 0), (g > 0 and g % cfg.create_every == 0)
+    return tuple(bool(v) for v in _due(int(generation), cfg))
 
 
 def step(state: POETState, cfg: POETConfig, eval_fn: EvalFn,
@@ -685,14 +689,10 @@ def step(state: POETState, cfg: POETConfig, eval_fn: EvalFn,
     plus the transfer and creation info, zeros when they did not happen).
     """
     g = state.generation
-    traced = _is_traced(g) and dispatch is None
-    if dispatch is not None:
-        do_t, do_c = (bool(v) for v in dispatch)
-    else:
-        if not traced:
-            g = int(g)
-        do_t = (g > 0) & (g % cfg.transfer_every == 0)
-        do_c = (g > 0) & (g % cfg.create_every == 0)
+    if dispatch is None and not _is_traced(g):
+        dispatch = schedule(g, cfg)
+    traced = dispatch is None
+    do_t, do_c = _due(g, cfg) if traced else (bool(v) for v in dispatch)
 
     def branch(pred, fn, empty, st):
         if not traced:
