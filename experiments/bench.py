@@ -18,7 +18,8 @@ Sections (each in one process, one after the other):
    monotone high-water marks) and XLA's own temp-buffer size of the compiled function.
 2. **Penetration** from proper episodes (``evaluate.episodes``, 1 rollout, early exit, frozen done
    states) of random controllers, >= 256 walkers over the same terrain mix and bodies: p95 and worst
-   of the per-episode deepest leg penetration before any fall (``max_pen``), fraction past 5 / 20 cm.
+   of the per-episode deepest leg penetration before any fall (``max_pen``), fraction past 5 / 20 cm;
+   p95 and worst of the per-episode largest joint-limit overshoot (``max_limit``, rad).
 3. **gymnasium** ``BipedalWalkerHardcore-v3`` in this same process: the same 24-40-40-4 no-bias
    policy in numpy (weights from ``policy.init`` x 0.3), reset on termination or truncation
    (reset time included). ``ratio_vs_gymnasium_machine`` = poetjax env-steps/s at batch 768 (or
@@ -225,6 +226,7 @@ def bench_penetration(key: jax.Array, min_batch: int, horizon: int) -> dict:
     compiled, trace_s, xla_s = _aot(run, keys, weights, legs, params)
     stats, run_s = _timed(compiled, keys, weights, legs, params)
     pen = np.asarray(stats.max_pen)[..., 0]  # (g, per)
+    lim = np.asarray(stats.max_limit)[..., 0]
     length = np.asarray(stats.length)[..., 0]
     flat_pen = pen.reshape(-1)
     return {
@@ -242,6 +244,10 @@ def bench_penetration(key: jax.Array, min_batch: int, horizon: int) -> dict:
         "frac_past_20cm": float(np.mean(flat_pen > PAST_20CM)),
         "worst_by_terrain_m": {name: float(pen[i].max()) for i, (name, _) in enumerate(mix)},
         "worst_by_body_m": {b: float(pen[:, kind == j].max()) for j, b in enumerate(BODY_KINDS)},
+        "p95_limit_overshoot_rad": float(np.percentile(lim, 95)),
+        "worst_limit_overshoot_rad": float(lim.max()),
+        "worst_limit_overshoot_by_body_rad": {b: float(lim[:, kind == j].max())
+                                              for j, b in enumerate(BODY_KINDS)},
         "frac_past_5cm_by_body": {b: float(np.mean(pen[:, kind == j] > PAST_5CM))
                                   for j, b in enumerate(BODY_KINDS)},
     }
@@ -443,6 +449,7 @@ def run(args: argparse.Namespace) -> dict:
         "loadavg_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
         "compilation_cache_dir": jax.config.jax_compilation_cache_dir or None,
         "dt": walker.DT, "substeps": walker.SUBSTEPS, "sweeps": walker.SOLVER_SWEEPS,
+        "lock_sweeps": walker.LOCK_SWEEPS,
         "weight_scale": WEIGHT_SCALE, "terrains": [name for name, _ in terrain_mix()],
         "body_kinds": list(BODY_KINDS), "steps": steps, "batches": batches,
     }
@@ -461,10 +468,13 @@ def run(args: argparse.Namespace) -> dict:
 
     pen = bench_penetration(k_pen, args.pen_batch, pen_steps)
     res["penetration"] = pen
-    for k in ("p95_penetration_m", "worst_penetration_m", "frac_past_5cm", "frac_past_20cm"):
+    for k in ("p95_penetration_m", "worst_penetration_m", "frac_past_5cm", "frac_past_20cm",
+              "p95_limit_overshoot_rad", "worst_limit_overshoot_rad"):
         res[k] = pen[k]
     print(f"[bench] penetration: p95 {pen['p95_penetration_m']:.3f} m, worst "
-          f"{pen['worst_penetration_m']:.3f} m over {pen['episodes']} episodes", flush=True)
+          f"{pen['worst_penetration_m']:.3f} m over {pen['episodes']} episodes; joint-limit overshoot "
+          f"p95 {pen['p95_limit_overshoot_rad']:.3f} rad, worst {pen['worst_limit_overshoot_rad']:.3f} rad",
+          flush=True)
 
     ratio_batch = RATIO_BATCH if str(RATIO_BATCH) in tp else max(batches)
     res["ratio_batch"] = ratio_batch
@@ -535,7 +545,7 @@ def table(res: dict) -> str:
     d = res["device"]
     lines = [
         f"device {d['platform']} ({d['device_kind']}), {res['cores']} cores, jax {d['jax_version']}; "
-        f"dt {res['dt']} s x {res['substeps']} substeps, {res['sweeps']} PGS sweeps"
+        f"dt {res['dt']} s x {res['substeps']} substeps, {res['lock_sweeps']} welded + {res['sweeps']} PGS sweeps"
         + ("  [QUICK]" if res["quick"] else ""),
         "",
         "| batch | steps | env-steps/s | compile s | 1st call s | timed s | peak MiB | fell |",
@@ -550,7 +560,8 @@ def table(res: dict) -> str:
               f"penetration ({p['episodes']} random-controller episodes, horizon {p['horizon']}, "
               f"mean length {p['mean_length']:.0f}): p95 {p['p95_penetration_m']:.3f} m, worst "
               f"{p['worst_penetration_m']:.3f} m, past 5 cm {100 * p['frac_past_5cm']:.1f}%, past 20 cm "
-              f"{100 * p['frac_past_20cm']:.1f}%"]
+              f"{100 * p['frac_past_20cm']:.1f}%; joint-limit overshoot p95 "
+              f"{p['p95_limit_overshoot_rad']:.3f} rad, worst {p['worst_limit_overshoot_rad']:.3f} rad"]
     g = res["gym"]
     if g is not None:
         lines.append(f"gymnasium {g['env_id']}: {g['env_steps_per_s']:.0f} env-steps/s one process "

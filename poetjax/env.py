@@ -23,13 +23,15 @@ PUSH_FORCE = 5.0  # N: U(-5, 5) horizontal force on the hull during the first st
 FALL_REWARD = -100.0
 TORQUE_COST = 0.00035 * walker.MOTOR_TORQUE
 CONTACT_MARGIN = 0.005  # a lower leg counts as touching within 5 mm of the ground
+# the knees start at 0, outside [-1.6, -0.1]; limit overshoot counts from this step on
+LIMIT_GRACE = 5
 VIEW_W, VIEW_H = 600.0 / walker.SCALE, 400.0 / walker.SCALE
 
 
 @flax.struct.dataclass
 class WalkerState:
     """One episode's state. Shapes: obs (24,), legs (8,), tx/ty (N,) terrain polyline; scalars:
-    reward/ret/shaping/max_pen/push float32, t int32, done/fell/finished/nonfinite/started bool."""
+    reward/ret/shaping/max_pen/max_limit/push float32, t int32, done/fell/finished/nonfinite/started bool."""
 
     phys: Physics
     tx: jax.Array
@@ -45,6 +47,7 @@ class WalkerState:
     nonfinite: jax.Array
     t: jax.Array
     max_pen: jax.Array  # deepest leg penetration (m) before any fall
+    max_limit: jax.Array  # largest joint-limit overshoot (rad) before any fall, from LIMIT_GRACE on
     push: jax.Array  # hull x force (N) of the reset step
     started: jax.Array  # False until the reset step has been taken
 
@@ -114,9 +117,12 @@ def _advance(st: WalkerState, action: jax.Array, max_steps: int) -> WalkerState:
     reward = jnp.where(first, 0.0, reward)
     done = fell | finished | (nxt.t >= max_steps)
     pen = jnp.where(fell, st.max_pen, jnp.maximum(st.max_pen, -jnp.min(dmin)))
+    qh = q[walker.HINGE_DOFS]
+    over = jnp.max(jnp.maximum(qh - walker.LIMIT_HI, walker.LIMIT_LO - qh))
+    lim = jnp.where(fell | (nxt.t < LIMIT_GRACE), st.max_limit, jnp.maximum(st.max_limit, over))
     return nxt.replace(obs=obs, reward=reward, ret=st.ret + reward, shaping=shaping, done=done,
                        fell=fell, finished=finished, nonfinite=st.nonfinite | ~finite,
-                       max_pen=pen)
+                       max_pen=pen, max_limit=lim)
 
 
 def init(key: jax.Array, legs: jax.Array, env_params: terrain.EnvParams) -> WalkerState:
@@ -133,7 +139,7 @@ def init(key: jax.Array, legs: jax.Array, env_params: terrain.EnvParams) -> Walk
     return WalkerState(
         phys=phys, tx=tr.x, ty=tr.y, legs=legs, obs=jnp.zeros(24), reward=f32(0.0),
         ret=f32(0.0), shaping=_shaping(q0), done=no, fell=no, finished=no, nonfinite=no,
-        t=jnp.int32(0), max_pen=f32(0.0),
+        t=jnp.int32(0), max_pen=f32(0.0), max_limit=f32(0.0),
         push=jax.random.uniform(k_push, (), jnp.float32, -PUSH_FORCE, PUSH_FORCE), started=no)
 
 

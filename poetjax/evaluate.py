@@ -34,7 +34,8 @@ ROLLOUTS = 4
 @flax.struct.dataclass
 class EpisodeStats:
     """Per-episode results, each with the batch shape (P, R): return, length (env steps),
-    fell/finished/nonfinite flags, deepest leg penetration before any fall (m), final hull x."""
+    fell/finished/nonfinite flags, deepest leg penetration (m) and largest joint-limit overshoot
+    (rad, from env.LIMIT_GRACE on) before any fall, final hull x."""
 
     ret: jax.Array
     length: jax.Array
@@ -42,6 +43,7 @@ class EpisodeStats:
     finished: jax.Array
     nonfinite: jax.Array
     max_pen: jax.Array
+    max_limit: jax.Array
     final_x: jax.Array
 
 
@@ -109,7 +111,8 @@ def episodes(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params,
     states = states.replace(done=states.done | (max_steps <= 0))
     s = _run(states, weights, max_steps)
     return EpisodeStats(ret=s.ret, length=s.t, fell=s.fell, finished=s.finished,
-                        nonfinite=s.nonfinite, max_pen=s.max_pen, final_x=s.phys.q[..., 0])
+                        nonfinite=s.nonfinite, max_pen=s.max_pen,
+                        max_limit=s.max_limit, final_x=s.phys.q[..., 0])
 
 
 def rollout(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params,

@@ -50,25 +50,57 @@ def spd_inverse(m: jax.Array) -> jax.Array:
 
 
 def pgs(a: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array, x0: jax.Array,
-        active: jax.Array, sweeps: int, order=None) -> jax.Array:
+        active: jax.Array, sweeps: int, order=None, pairs=(), pair_sign=None) -> jax.Array:
     """Projected Gauss-Seidel for: find lo <= x <= hi with w = a x + b complementary to the bounds.
 
     a (R, R) symmetric PSD with positive diagonal on active rows, b/lo/hi/x0/active (R,).
     Inactive rows are held at 0. ``sweeps`` full passes over the rows (static), visiting rows in
     ``order`` (a static sequence; default 0..R-1): rows visited last are satisfied best.
+    ``pairs`` (static ((u, m), ...)) are colinear row pairs, row u = pair_sign (P,) * row m, with
+    u unilateral (lo 0, hi inf) and m boxed: a limit and a servo on one joint. Each pair is solved
+    exactly at m's place in ``order`` (u's place is skipped): Gauss-Seidel on two colinear rows
+    only creeps (both forces grow by the same step each sweep).
     """
     r = b.shape[0]
     order = range(r) if order is None else [int(i) for i in order]
+    by_m = {int(m): (k, int(u)) for k, (u, m) in enumerate(pairs)}
+    skip = {u for _, u in by_m.values()}
     diag = jnp.diagonal(a)
     inv_diag = jnp.where(active, 1.0 / jnp.maximum(diag, 1e-12), 0.0)
     x = jnp.where(active, jnp.clip(x0, lo, hi), 0.0)
 
     def sweep(x, _):
         for i in order:
+            if i in skip:
+                continue
             w = a[i] @ x + b[i]
+            if i in by_m:
+                k, u = by_m[i]
+                xm, xu = _pair(w, a[u] @ x + b[u], diag[i], lo[i], hi[i], x[i], x[u], active[i],
+                               active[u], inv_diag[i], pair_sign[k])
+                x = x.at[i].set(xm).at[u].set(xu)
+                continue
             xi = jnp.clip(x[i] - w * inv_diag[i], lo[i], hi[i])
             x = x.at[i].set(jnp.where(active[i], xi, 0.0))
         return x, None
 
     x, _ = jax.lax.scan(sweep, x, None, length=sweeps)
     return x
+
+
+def _pair(w_m, w_u, d, lo_m, hi_m, x_m, x_u, act_m, act_u, d_inv, s):
+    """Exact update of a colinear pair (u, m) with row u = s * row m and d = a_mm: both act
+    through one total force T = x_m + s x_u, so w_m = c_m + d T, w_u = c_u + s d T. The servo m
+    takes its clipped optimum; if that violates the unilateral row u, T is set by w_u = 0 and m
+    sits at the bound it pushes towards, u carrying the rest. Returns the new (x_m, x_u)."""
+    t_old = x_m + s * x_u
+    c_m = w_m - d * t_old
+    c_u = w_u - s * d * t_old
+    t_m = -c_m * d_inv  # the servo's unconstrained optimum
+    xm = jnp.clip(t_m, lo_m, hi_m)
+    binds = act_u & (c_u + s * d * xm < 0.0)
+    t_u = -s * c_u * d_inv  # total force that makes w_u = 0
+    xm = jnp.where(binds, jnp.where(t_m > t_u, hi_m, lo_m), xm)
+    xu = jnp.where(binds, jnp.maximum(s * (t_u - xm), 0.0), 0.0)
+    return jnp.where(act_m, xm, 0.0), xu
+

@@ -4,7 +4,8 @@ One MJCF template is parsed once (``template()``); ``with_morphology(sys, legs)`
 vmappable function that replaces only the fields the leg sizes change. ``substep`` advances one
 5 ms physics step: brax.generalized kinematics, bias forces, mass matrix and semi-implicit Euler
 integration, with our own terrain contacts, joint limits and Box2D-like motors solved together by
-projected Gauss-Seidel (see docs/design.md for why each piece deviates from stock brax).
+projected Gauss-Seidel, warm-started by a solve with the hinges at their limits welded
+(see docs/design.md for why each piece deviates from stock brax).
 
 Frames: world x forward, z up; the walker moves in the x-z plane. 2D terrain points are (x, z).
 """
@@ -32,7 +33,8 @@ from poetjax.morphology import DEFAULT_LEGS, SCALE
 FPS = 50
 DT = 0.01  # physics time step (Box2D original: one 20 ms step per frame)
 SUBSTEPS = 2  # physics steps per env step: 2 x 10 ms = 20 ms
-SOLVER_SWEEPS = 8  # projected Gauss-Seidel sweeps per substep
+SOLVER_SWEEPS = 8  # projected Gauss-Seidel sweeps per substep, from the welded warm start
+LOCK_SWEEPS = 8  # sweeps of the welded warm start (_locked_guess); 0 = warm start from lam only
 GRAVITY = 10.0
 HULL_POLY_PX = np.array([(-30, 9), (6, 9), (34, 1), (34, -8), (-30, -8)], np.float64)[::-1]
 HULL_POLY = (HULL_POLY_PX / SCALE).astype(np.float32)  # CCW in (x, z), metres
@@ -60,6 +62,9 @@ SPHERE_LINK = np.array([1, 1, 2, 2, 3, 3, 4, 4])
 NUM_SPHERES = 8
 NUM_ROWS = 2 * NUM_SPHERES + 4 + 4  # contact pyramid edges, joint limits, motors
 # Gauss-Seidel visiting order: motors, then limits, then contacts (the last visited hold best)
+# each hinge's limit row (16 + j) is colinear with its motor row (20 + j): solved as exact pairs
+LIMIT_ROWS = slice(2 * NUM_SPHERES, 2 * NUM_SPHERES + 4)
+PAIRS = tuple((2 * NUM_SPHERES + j, 2 * NUM_SPHERES + 4 + j) for j in range(4))
 ROW_ORDER = tuple(range(2 * NUM_SPHERES + 4, NUM_ROWS)) + tuple(range(2 * NUM_SPHERES, 2 * NUM_SPHERES + 4)) + tuple(range(2 * NUM_SPHERES))
 
 
@@ -329,11 +334,47 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     inf = jnp.full(rows_s.shape[0], jnp.inf)
     lo = jnp.concatenate([jnp.zeros(rows_s.shape[0]), -cap])
     hi = jnp.concatenate([inf, cap])
-    lam = solver.pgs(a, b, lo, hi, phys.lam, active, SOLVER_SWEEPS, ROW_ORDER)
+    x0 = phys.lam
+    if LOCK_SWEEPS:  # weld the hinges whose limit pushed in the last substep (or that are past
+        # it) unless their motor now pulls away from the limit
+        welded = act_l & ((phys.lam[LIMIT_ROWS] > 0) | (pos_l < 0)) & (side * target <= 0)
+        x0 = _locked_guess(mm, minv, qf, rows, reg, jnp.concatenate([aref_s, aref_m]), lo, hi,
+                           active, phys.lam, qd, side, target_l, welded)
+    lam = solver.pgs(a, b, lo, hi, x0, active, SOLVER_SWEEPS, ROW_ORDER, PAIRS, side)
 
     st = st.replace(qf_smooth=qf, qf_constraint=rows.T @ lam)
     st = integrator.integrate(sys, st)
     return Physics(q=st.q, qd=st.qd, lam=lam), dist
+
+
+def _locked_guess(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_l, locked):
+    """Warm start (NUM_ROWS,) for the PGS: the constraint forces with the hinges in ``locked``
+    (4,) welded at their limit velocity (side * target_l), solved by PGS in the reduced
+    coordinates (their dofs eliminated from minv (7, 7)); the welds' torques become the limit
+    forces. A leg welded to the hull moves with the hull's mass, which plain Gauss-Seidel at a
+    360:1 hull/leg mass ratio propagates only over many sweeps. A weld that should let go (its
+    force < 0) is clipped to 0 and released by the full PGS that follows, which needs its
+    SOLVER_SWEEPS = 8 for that (with 4, such wrong guesses occasionally flung a light leg)."""
+    nc = 2 * NUM_SPHERES
+    v_weld = side * target_l
+    a_l = jnp.zeros(NQ).at[HINGE_DOFS].set(jnp.where(locked, (v_weld - qd[HINGE_DOFS]) / DT, 0.0))
+    minv_r = minv
+    for j, dof in enumerate(HINGE_DOFS):  # eliminate each welded dof from the inverse (Schur)
+        u = minv_r[:, dof]
+        down = jnp.outer(u, u) / jnp.maximum(u[dof], 1e-12)
+        minv_r = jnp.where(locked[j], minv_r - down, minv_r)
+    f = qf - mm @ a_l
+    a1 = rows @ minv_r @ rows.T + jnp.diag(reg)
+    b1 = rows @ (minv_r @ f + a_l) - aref
+    # a welded hinge's limit and motor rows have no effect in the reduced coordinates
+    act1 = active & ~jnp.concatenate([jnp.zeros(nc, bool), locked, locked])
+    lam1 = solver.pgs(a1, b1, lo, hi, lam0, act1, LOCK_SWEEPS, ROW_ORDER, PAIRS, side)
+    qdd = minv_r @ (f + rows.T @ lam1) + a_l
+    tau = (mm @ qdd - qf - rows.T @ lam1)[HINGE_DOFS]  # torque the welds carry
+    m0 = jnp.clip(lam0[nc + 4:], lo[nc + 4:], hi[nc + 4:])
+    lim = side * (tau - m0)
+    return jnp.concatenate([lam1[:nc], jnp.where(locked, jnp.maximum(lim, 0.0), lam1[nc:nc + 4]),
+                            jnp.where(locked, m0, lam1[nc + 4:])])
 
 
 def sphere_distances(sys, legs, tx, ty, q):

@@ -44,8 +44,8 @@ def test_throughput_fields(result):
     res, stdout = result
     assert res["cores"] == os.cpu_count() and res["cores"] >= 1
     assert res["device"]["platform"] and res["device"]["device_kind"]
-    assert (res["dt"], res["substeps"], res["sweeps"]) == (walker.DT, walker.SUBSTEPS,
-                                                           walker.SOLVER_SWEEPS)
+    assert (res["dt"], res["substeps"], res["sweeps"], res["lock_sweeps"]) == (
+        walker.DT, walker.SUBSTEPS, walker.SOLVER_SWEEPS, walker.LOCK_SWEEPS)
     assert res["batches"] == list(BATCHES) and res["steps"] == 10
     for b in BATCHES:
         r = res["throughput"][str(b)]
@@ -81,6 +81,8 @@ def test_penetration(result):
     assert math.isfinite(res["worst_penetration_m"])
     assert 0.0 <= res["frac_past_5cm"] <= 1.0 and 0.0 <= res["frac_past_20cm"] <= res["frac_past_5cm"]
     assert res["worst_penetration_m"] == max(p["worst_by_terrain_m"].values())
+    assert 0.0 <= res["p95_limit_overshoot_rad"] <= res["worst_limit_overshoot_rad"] < 1.0
+    assert res["worst_limit_overshoot_rad"] == max(p["worst_limit_overshoot_by_body_rad"].values())
     assert 0 < p["env_steps"] <= p["episodes"] * p["horizon"]
 
 
