@@ -108,10 +108,28 @@ def test_joint_limits_hold_under_full_torque(sign):
             live = ~np.asarray(s.done)[:, None]
             over = np.maximum(qh - walker.LIMIT_HI, walker.LIMIT_LO - qh) * live
             worst = np.maximum(worst, over.max(1))
-    # default, largest and a random body hold their limits; the lightest legs (0.015 kg under a
-    # 5.4 kg hull) overshoot by up to ~0.3 rad in the steps before they fall (docs/design.md)
-    assert worst[[0, 2, 3]].max() < 0.1, worst
-    assert worst[1] < 0.3, worst
+    # every body holds its limits, the lightest legs (0.015 kg under a 5.4 kg hull) included:
+    # before the exact limit/motor pairs and the welded warm start they overshot by 0.28 rad
+    assert worst.max() < 0.05, worst
+    np.testing.assert_array_equal(s.max_limit >= worst - 1e-6, True)  # the episode stat sees it
+
+
+def test_lightest_legs_hold_limits_under_random_controllers():
+    """Random full-scale controllers on rough ground, the lightest legs, 100 steps: the recorded
+    overshoot stays small. Measured on these 12 episodes: worst 0.11 rad; the session-2 solver
+    0.55 rad (0.45-0.55 per seed), see docs/design.md."""
+    legs = jnp.broadcast_to(jnp.asarray(morphology.LOW), (B, 8))
+    worst = []
+    for seed in (2, 4, 5):
+        s = reset_b(jax.random.split(jax.random.PRNGKey(20 + seed), B), legs,
+                    terrain.make(roughness=2.0))
+        w = policy.init(jax.random.PRNGKey(seed), B)
+        for _ in range(100):
+            s = step_b(s, jax.vmap(policy.apply)(w, s.obs))
+        assert _finite(s.phys)
+        worst.append(np.asarray(s.max_limit))
+    worst = np.concatenate(worst)
+    assert worst.max() < 0.25, worst
 
 
 def test_extreme_bodies_on_hard_terrain_stay_finite():

@@ -138,3 +138,42 @@ def test_sphere_geometry_spans_each_segment(legs):
     h = np.asarray(legs)[1::2] / SCALE
     bottom = -np.asarray(local)[1::2, 2] + np.asarray(r)[1::2]
     assert np.all(bottom >= h - 1e-6)  # the bottom sphere reaches the segment's end
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_pgs_pair_solves_servo_against_limit_exactly(side):
+    """A motor (row m, |x| <= 80) driving a joint into its limit (row u = side * row m): the pair
+    update gives motor at its cap and the limit carrying the rest in one sweep; plain Gauss-Seidel
+    on the two colinear rows only creeps towards that (both grow by 4 per sweep)."""
+    d = 1.0
+    # rows (u, m); w = a x + b; the motor wants velocity side * -4 (into the limit), the limit
+    # allows velocity 0 at most in its direction
+    a = jnp.array([[d, side * d], [side * d, d]])
+    b = jnp.array([0.0, side * 4.0])  # w_m = v - target, target = -4 side; w_u = side v
+    lo, hi = jnp.array([0.0, -80.0]), jnp.array([jnp.inf, 80.0])
+    act = jnp.ones(2, bool)
+    x = solver.pgs(a, b, lo, hi, jnp.zeros(2), act, 1, (1, 0), ((0, 1),), jnp.array([side]))
+    np.testing.assert_allclose(np.asarray(x), [80.0, -80.0 * side], rtol=1e-6)
+    w = np.asarray(a @ x + b)
+    assert abs(w[0]) < 1e-4  # the limit holds velocity exactly 0
+    assert w[1] * side > 0  # the motor falls short of its target: it sits at its cap
+    plain = solver.pgs(a, b, lo, hi, jnp.zeros(2), act, 8, (1, 0))
+    np.testing.assert_allclose(np.asarray(plain), [32.0, -32.0 * side], rtol=1e-6)
+
+
+def test_pgs_pair_with_inactive_or_binding_limit():
+    """With its limit row inactive the pair is a plain motor row; when the limit binds, both rows
+    end complementary (limit velocity 0, motor at the bound it pushes towards) in one sweep."""
+    a = jnp.array([[2.0, -2.0], [-2.0, 2.0]])
+    b = jnp.array([-3.0, 1.0])  # rows (u, m), u = -m: alone the motor takes x_m = -0.5
+    lo, hi = jnp.array([0.0, -80.0]), jnp.array([jnp.inf, 80.0])
+    for act_u in (False, True):  # binding would need w_u < 0 at x_m = -0.5: w_u = -3 + 1 = -2
+        act = jnp.array([act_u, True])
+        x = np.asarray(solver.pgs(a, b, lo, hi, jnp.zeros(2), act, 1, (1, 0), ((0, 1),),
+                                  jnp.array([-1.0])))
+        w = np.asarray(a @ x + b)
+        if not act_u:
+            np.testing.assert_allclose(x, [0.0, -0.5], atol=1e-6)
+        else:  # at x_m = -0.5 the limit would see w_u = -2 < 0: it binds
+            np.testing.assert_allclose(x, [81.5, 80.0], rtol=1e-6)
+            assert abs(w[0]) < 1e-4 and w[1] < 0.0  # w_m < 0 at the upper bound: complementary
