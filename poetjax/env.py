@@ -31,7 +31,8 @@ VIEW_W, VIEW_H = 600.0 / walker.SCALE, 400.0 / walker.SCALE
 @flax.struct.dataclass
 class WalkerState:
     """One episode's state. Shapes: obs (24,), legs (8,), tx/ty (N,) terrain polyline; scalars:
-    reward/ret/shaping/max_pen/max_limit/push float32, t int32, done/fell/finished/nonfinite/started bool."""
+    reward/ret/shaping/max_pen/max_limit/push float32, t int32,
+    done/fell/finished/nonfinite/started bool."""
 
     phys: Physics
     tx: jax.Array

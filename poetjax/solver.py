@@ -103,4 +103,3 @@ def _pair(w_m, w_u, d, lo_m, hi_m, x_m, x_u, act_m, act_u, d_inv, s):
     xm = jnp.where(binds, jnp.where(t_m > t_u, hi_m, lo_m), xm)
     xu = jnp.where(binds, jnp.maximum(s * (t_u - xm), 0.0), 0.0)
     return jnp.where(act_m, xm, 0.0), xu
-

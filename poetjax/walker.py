@@ -2,7 +2,7 @@
 
 One MJCF template is parsed once (``template()``); ``with_morphology(sys, legs)`` is a pure,
 vmappable function that replaces only the fields the leg sizes change. ``substep`` advances one
-5 ms physics step: brax.generalized kinematics, bias forces, mass matrix and semi-implicit Euler
+10 ms physics step: brax.generalized kinematics, bias forces, mass matrix and semi-implicit Euler
 integration, with our own terrain contacts, joint limits and Box2D-like motors solved together by
 projected Gauss-Seidel, warm-started by a solve with the hinges at their limits welded
 (see docs/design.md for why each piece deviates from stock brax).
@@ -267,7 +267,7 @@ def hull_polygon(q: jax.Array) -> jax.Array:
 
 def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
             push: jax.Array):
-    """One 5 ms physics step. target/cap (4,): motor speed targets and torque caps; push (): hull
+    """One 10 ms physics step. target/cap (4,): motor speed targets and torque caps; push (): hull
     x force. Returns the new Physics and the signed sphere distances (8,) before the step."""
     q, qd = phys.q, phys.qd
     x, st = _kin(sys, q, qd)
@@ -357,7 +357,8 @@ def _locked_guess(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side,
     SOLVER_SWEEPS = 8 for that (with 4, such wrong guesses occasionally flung a light leg)."""
     nc = 2 * NUM_SPHERES
     v_weld = side * target_l
-    a_l = jnp.zeros(NQ).at[HINGE_DOFS].set(jnp.where(locked, (v_weld - qd[HINGE_DOFS]) / DT, 0.0))
+    acc = jnp.where(locked, (v_weld - qd[HINGE_DOFS]) / DT, 0.0)  # prescribed hinge accelerations
+    a_l = jnp.zeros(NQ).at[HINGE_DOFS].set(acc)
     minv_r = minv
     for j, dof in enumerate(HINGE_DOFS):  # eliminate each welded dof from the inverse (Schur)
         u = minv_r[:, dof]
