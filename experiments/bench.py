@@ -328,11 +328,6 @@ def bench_ga(key: jax.Array, pop_size: int, rollouts: int, max_steps: int, label
 
 
 # --------------------------------------------------------------------------------------------------
-# Driver
-# --------------------------------------------------------------------------------------------------
-
-
-# --------------------------------------------------------------------------------------------------
 # 5. Devices
 # --------------------------------------------------------------------------------------------------
 
@@ -368,6 +363,16 @@ def bench_host_devices(n: int, batch: int, steps: int, seed: int) -> dict:
     if res.returncode != 0:
         raise RuntimeError(f"the {n}-device benchmark failed:\n{res.stderr[-3000:]}")
     return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _per_devices(batch: int, n: int) -> int:
+    """``batch`` rounded down to a multiple of ``n`` devices (at least ``n``)."""
+    return batch - batch % n or n
+
+
+# --------------------------------------------------------------------------------------------------
+# Driver
+# --------------------------------------------------------------------------------------------------
 
 
 def _device_info() -> dict:
@@ -521,11 +526,10 @@ def bench_devices(args, key, batches, steps, res) -> dict | None:
         else:
             one = bench_throughput(*lockstep_levels(key, batch), steps)
         by["1"], per["1"] = one["env_steps_per_s"], one["env_steps_per_s"]
-        batch_n = batch - batch % args.host_devices or args.host_devices
-        r = bench_host_devices(args.host_devices, batch_n, steps, args.seed)
+        r = bench_host_devices(args.host_devices, _per_devices(batch, args.host_devices), steps,
+                               args.seed)
     else:
-        r = bench_sharded(key, batch - batch % jax.local_device_count() or
-                          jax.local_device_count(), steps)
+        r = bench_sharded(key, _per_devices(batch, jax.local_device_count()), steps)
     by[str(r["devices"])], per[str(r["devices"])] = r["env_steps_per_s"], \
         r["env_steps_per_s_per_device"]
     out = {"batch": batch, "backend": backend, "host_devices_forced": backend == "cpu",

@@ -128,7 +128,6 @@ def evaluate(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params,
     return ordered_mean(episodes(key, weights, legs, env_params, rollouts, max_steps).ret)
 
 
-
 def make_eval_fn(rollouts: int = ROLLOUTS, max_steps: int = env.MAX_STEPS):
     """An ``EvalFn`` (key, weights (P, 2720), legs (P, 8), env_params) -> fitness (P,) with the
     rollout count and horizon fixed; hashable and stable per arguments so jit caches reuse it."""

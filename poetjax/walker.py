@@ -61,11 +61,14 @@ MOTOR_SPEED = np.array([SPEED_HIP, SPEED_KNEE, SPEED_HIP, SPEED_KNEE], np.float3
 SPHERE_LINK = np.array([1, 1, 2, 2, 3, 3, 4, 4])
 NUM_SPHERES = 8
 NUM_ROWS = 2 * NUM_SPHERES + 4 + 4  # contact pyramid edges, joint limits, motors
-# Gauss-Seidel visiting order: motors, then limits, then contacts (the last visited hold best)
-# each hinge's limit row (16 + j) is colinear with its motor row (20 + j): solved as exact pairs
+CONTACT_ROWS = slice(0, 2 * NUM_SPHERES)
 LIMIT_ROWS = slice(2 * NUM_SPHERES, 2 * NUM_SPHERES + 4)
-PAIRS = tuple((2 * NUM_SPHERES + j, 2 * NUM_SPHERES + 4 + j) for j in range(4))
-ROW_ORDER = tuple(range(2 * NUM_SPHERES + 4, NUM_ROWS)) + tuple(range(2 * NUM_SPHERES, 2 * NUM_SPHERES + 4)) + tuple(range(2 * NUM_SPHERES))
+MOTOR_ROWS = slice(2 * NUM_SPHERES + 4, NUM_ROWS)
+_ROW = range(NUM_ROWS)
+# Gauss-Seidel visiting order: motors, then limits, then contacts (the last visited hold best)
+ROW_ORDER = tuple(_ROW[MOTOR_ROWS]) + tuple(_ROW[LIMIT_ROWS]) + tuple(_ROW[CONTACT_ROWS])
+# each hinge's limit row is colinear with its motor row: solved as exact pairs (solver._pair)
+PAIRS = tuple(zip(_ROW[LIMIT_ROWS], _ROW[MOTOR_ROWS]))
 
 
 def _polygon_mass(poly: np.ndarray, density: float):
@@ -355,7 +358,6 @@ def _locked_guess(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side,
     360:1 hull/leg mass ratio propagates only over many sweeps. A weld that should let go (its
     force < 0) is clipped to 0 and released by the full PGS that follows, which needs its
     SOLVER_SWEEPS = 8 for that (with 4, such wrong guesses occasionally flung a light leg)."""
-    nc = 2 * NUM_SPHERES
     v_weld = side * target_l
     acc = jnp.where(locked, (v_weld - qd[HINGE_DOFS]) / DT, 0.0)  # prescribed hinge accelerations
     a_l = jnp.zeros(NQ).at[HINGE_DOFS].set(acc)
@@ -368,14 +370,16 @@ def _locked_guess(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side,
     a1 = rows @ minv_r @ rows.T + jnp.diag(reg)
     b1 = rows @ (minv_r @ f + a_l) - aref
     # a welded hinge's limit and motor rows have no effect in the reduced coordinates
-    act1 = active & ~jnp.concatenate([jnp.zeros(nc, bool), locked, locked])
+    act1 = active & ~jnp.concatenate([jnp.zeros(2 * NUM_SPHERES, bool), locked, locked])
     lam1 = solver.pgs(a1, b1, lo, hi, lam0, act1, LOCK_SWEEPS, ROW_ORDER, PAIRS, side)
     qdd = minv_r @ (f + rows.T @ lam1) + a_l
     tau = (mm @ qdd - qf - rows.T @ lam1)[HINGE_DOFS]  # torque the welds carry
-    m0 = jnp.clip(lam0[nc + 4:], lo[nc + 4:], hi[nc + 4:])
+    mr = MOTOR_ROWS
+    m0 = jnp.clip(lam0[mr], lo[mr], hi[mr])
     lim = side * (tau - m0)
-    return jnp.concatenate([lam1[:nc], jnp.where(locked, jnp.maximum(lim, 0.0), lam1[nc:nc + 4]),
-                            jnp.where(locked, m0, lam1[nc + 4:])])
+    return jnp.concatenate([lam1[CONTACT_ROWS],
+                            jnp.where(locked, jnp.maximum(lim, 0.0), lam1[LIMIT_ROWS]),
+                            jnp.where(locked, m0, lam1[mr])])
 
 
 def sphere_distances(sys, legs, tx, ty, q):
