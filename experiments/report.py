@@ -19,6 +19,7 @@ import sys
 import time
 from pathlib import Path
 
+from poetjax import devices
 from poetjax.analysis import report, suites
 
 
@@ -28,7 +29,10 @@ def eval_fn_for(run):
         from experiments.runner import fake_eval_fn
         return fake_eval_fn
     from poetjax.evaluate import make_eval_fn  # lazy: the physics stack
-    return make_eval_fn(rollouts=run.rollouts, max_steps=run.max_steps)
+    import jax
+
+    return make_eval_fn(rollouts=run.rollouts, max_steps=run.max_steps,
+                        devices=jax.device_count())
 
 
 def expand(paths) -> list[Path]:
@@ -59,7 +63,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--env-batch", type=int, default=None,
                     help="environments per vmapped chunk when scoring (default: all at once)")
     ap.add_argument("--eval-seed", type=int, default=0, help="rollout keys of the suites")
+    ap.add_argument("--devices", type=int, default=None, metavar="N",
+                    help="devices the scoring is split over (default: on a CPU one per core)")
     args = ap.parse_args(argv)
+    if args.devices is not None and args.devices < 1:
+        raise SystemExit(f"--devices = {args.devices} is invalid: must be an int >= 1")
+    devices.use_all_cores(args.devices)
     cfg = report.ReportConfig(suite=suites.SuiteConfig(per_category=args.per_category),
                               local_per_class=args.local_per_class, grid_bins=args.grid,
                               strip_every=args.strip_every, env_batch=args.env_batch,

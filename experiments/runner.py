@@ -72,7 +72,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from poetjax import checkpoint, curricula, es, ga, morphology, optimizers, poet, terrain
+from poetjax import (checkpoint, compile_cache, curricula, devices, es, ga, morphology, optimizers,
+                     poet, programs, terrain)
 from poetjax.analysis import history as _history
 
 PRESETS = ("paper", "quick", "smoke")
@@ -200,6 +201,13 @@ def _parser(method: str) -> argparse.ArgumentParser:
                    help="how --seeds share the program: map (default; each seed bit-identical to "
                         "it run alone) or vmap (vectorised over seeds: faster on accelerators, "
                         "equal to a lone run only to float32 round-off with the real physics)")
+    p.add_argument("--devices", type=int, default=None, metavar="N",
+                   help="devices every evaluation's walkers are split over (default: on a CPU one "
+                        "host device per core, elsewhere every device; a resume uses the run's "
+                        "recorded count)")
+    p.add_argument("--allow-device-change", action="store_true",
+                   help="resume on another --devices count than the run was made with (the "
+                        "continued run then differs from an uninterrupted one by float32 round-off)")
     p.add_argument("--shard", action="store_true",
                    help="split every population's individuals over all devices (the same search; "
                         "with the real physics equal to one device up to float32 round-off); "
@@ -224,7 +232,7 @@ def _run_config(method: str, args) -> dict:
            "max_steps": int(args.max_steps or HORIZON[preset]), "fake_eval": bool(args.fake_eval)}
     options = {"generations": args.generations,
                "checkpoint_every": int(args.checkpoint_every or CHECKPOINT_EVERY[preset]),
-               "keep": int(args.keep or 3)}
+               "keep": int(args.keep or 3), "devices": int(getattr(args, "devices", None) or 1)}
     return checkpoint.make_run_config(method, run, cfg, options)
 
 
@@ -240,7 +248,7 @@ def _is_int(x) -> bool:
 
 
 SEED_MAX = 2**63 - 1
-OPTION_NAMES = ("generations", "checkpoint_every", "keep")
+OPTION_NAMES = ("generations", "checkpoint_every", "keep", "devices")
 
 
 def _invalid(field: str, value, allowed: str, where: str = "") -> SystemExit:
@@ -256,6 +264,7 @@ def _check_options(options: dict, where: str = "", style: str = "flag") -> None:
     for key, allowed, ok in (
             ("checkpoint_every", "an int >= 1", lambda v: _is_int(v) and v >= 1),
             ("keep", "an int >= 1", lambda v: _is_int(v) and v >= 1),
+            ("devices", "an int >= 1", lambda v: _is_int(v) and v >= 1),
             ("generations", "None or an int >= 0", lambda v: v is None or (_is_int(v) and v >= 0))):
         if not ok(options.get(key)):
             raise _invalid(name(key), options.get(key), allowed, where)
@@ -274,7 +283,8 @@ def _validate_args(method: str, args) -> None:
         raise _invalid("--step-delay", args.step_delay, "a finite number of seconds >= 0")
     _check_options({"generations": args.generations,
                     "checkpoint_every": 1 if args.checkpoint_every is None else args.checkpoint_every,
-                    "keep": 1 if args.keep is None else args.keep})
+                    "keep": 1 if args.keep is None else args.keep,
+                    "devices": 1 if args.devices is None else args.devices})
     if args.resume is not None and args.out is not None and (
             Path(args.out).absolute() != Path(args.resume).absolute()):
         raise _invalid("--out", args.out, f"omitted with --resume (the run stays in {args.resume})")
@@ -323,7 +333,8 @@ def _read_saved(method: str, run_dir: Path) -> dict:
         if key not in OPTION_NAMES:
             raise SystemExit(f"{where}unknown field options.{key} (known fields: "
                              f"{list(OPTION_NAMES)})")
-    _check_options({"checkpoint_every": 1, "keep": 1, "generations": None, **options}, where,
+    _check_options({"checkpoint_every": 1, "keep": 1, "generations": None, "devices": 1,
+                    **options}, where,
                    style="config")
     try:
         config_from_saved(method, saved)
@@ -489,6 +500,55 @@ def _join_processes(args) -> None:
         distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     except (RuntimeError, ValueError) as e:
         raise SystemExit(f"cannot join the distributed run: {e}") from None
+
+
+def _recorded_devices(args) -> int | None:
+    """The device count the ``--resume`` run was made with (options.devices of its config.json, of
+    a batch's first run; 1 when not recorded), or None for a new run or an unreadable directory
+    (``_plan`` then reports what is wrong). Plain JSON: jax must not start before the devices are
+    configured."""
+    if args.resume is None:
+        return None
+    top = Path(args.resume)
+    try:
+        if (top / SEEDS_FILE).is_file():
+            top = top / json.loads((top / SEEDS_FILE).read_text())["runs"][0]
+        saved = json.loads((top / checkpoint.CONFIG_FILE).read_text())
+        n = saved.get("options", {}).get("devices", 1)
+    except (OSError, ValueError, KeyError, IndexError, TypeError, AttributeError):
+        return None
+    return n if _is_int(n) and n >= 1 else None
+
+
+def _configure_devices(args) -> int | None:
+    """Before jax starts: one host device per core unless told otherwise (``--devices``, the
+    resumed run's recorded count, ``$POETJAX_DEVICES`` or the user's XLA_FLAGS). A resume under
+    another count than recorded is refused unless ``--allow-device-change``. Returns the count
+    asked for (None: every device)."""
+    recorded = _recorded_devices(args)
+    if (recorded is not None and args.devices is not None and args.devices != recorded
+            and not args.allow_device_change):
+        raise SystemExit(
+            f"--devices = {args.devices} differs from the {recorded} device(s) {args.resume} was "
+            f"run with: a run is a pure function of its config, seed and device count (the split "
+            f"evaluation's float32 round-off depends on it); resume with --devices {recorded}, or "
+            f"pass --allow-device-change to continue on {args.devices} device(s) anyway")
+    want = args.devices if args.devices is not None else recorded
+    devices.use_all_cores(want)
+    return want
+
+
+def _devices_in_force(want: int | None) -> int:
+    """Devices the evaluations are split over, once jax has started: every device of the run with
+    several processes, else ``want`` (checked against what this process sees) or every device."""
+    have = jax.device_count()
+    if _multi() or want is None:
+        return have
+    if want > have:
+        raise SystemExit(f"--devices = {want} is invalid: this process sees {have} "
+                         f"{jax.default_backend()} device(s) (on a CPU, XLA_FLAGS="
+                         f"{os.environ.get('XLA_FLAGS', '')!r} fixes the host device count)")
+    return want
 
 
 def _multi() -> bool:
@@ -751,6 +811,7 @@ def _resume_config(method: str, args, run_dir: Path) -> dict:
     options.setdefault("checkpoint_every", CHECKPOINT_EVERY[saved["run"]["preset"]])
     options.setdefault("keep", 3)
     options.setdefault("generations", None)
+    options.setdefault("devices", 1)  # config.json written before the device count was recorded
     _check_options(options)
     return dict(saved, options=options)
 
@@ -817,7 +878,10 @@ def _plan(method: str, args) -> dict:
 def _main(method: str, argv, ctx: dict) -> Path:
     args = _parser(method).parse_args(argv)
     _validate_args(method, args)
+    want = _configure_devices(args)
+    compile_cache.enable()
     _join_processes(args)
+    args.devices = _devices_in_force(want)
     write = jax.process_index() == 0
     mod = METHODS[method]
     plan = _share(lambda: _plan(method, args))
@@ -831,7 +895,8 @@ def _main(method: str, argv, ctx: dict) -> Path:
         eval_fn = fake_eval_fn
     else:
         from poetjax.evaluate import make_eval_fn  # lazy: needs the physics stack
-        eval_fn = make_eval_fn(rollouts=cfg.ga.rollouts, max_steps=int(run0["max_steps"]))
+        eval_fn = make_eval_fn(rollouts=cfg.ga.rollouts, max_steps=int(run0["max_steps"]),
+                               devices=args.devices)
 
     # the state of every run on process 0: restored (batched: at the newest generation all the
     # batch's unfinished seeds have), or initial; then the same on every process
@@ -889,11 +954,22 @@ def _main(method: str, argv, ctx: dict) -> Path:
         step = lambda s: seeds.step(mod, s, cfg, eval_fn, args.seed_batching)  # noqa: E731
         views = lambda h: [seeds.unstack(h, i) for i in range(len(runs))]  # noqa: E731
         pick = lambda m, i: jax.tree.map(lambda x: x[i], m)  # noqa: E731
-    else:
+    elif args.shard or _multi():  # sharded states: the traced step follows their layout
         state = states[live[0]]
         step = lambda s: mod.step(s, cfg, eval_fn)  # noqa: E731
         views = lambda h: [h]  # noqa: E731
         pick = lambda m, i: m  # noqa: E731
+    else:  # one run, one process: stored programs (a second start loads instead of tracing)
+        state = states[live[0]]
+        key = method + "|" + json.dumps(runs[0].config["config"], sort_keys=True)
+        step = programs.generation_step(mod, cfg, eval_fn, key)
+        views = lambda h: [h]  # noqa: E731
+        pick = lambda m, i: m  # noqa: E731
+        if write:
+            print(f"[{method}] generation program: "
+                  + ("loading it from the cache" if step.stored(state) else
+                     "tracing and compiling it (a first start takes 30-90 s on a CPU; later "
+                     "starts load it)") + f" ({compile_cache.directory()})", flush=True)
     state = _place(state, args, cfg, batched)
     _loop(method, args, runs, state, step, views, pick, budget, generations, options, batched)
     return top

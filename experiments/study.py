@@ -32,7 +32,7 @@ from pathlib import Path
 import jax
 
 from experiments import runner
-from poetjax import optimizers
+from poetjax import devices, optimizers
 
 METHODS = ("static", "rri", "poet")
 
@@ -91,8 +91,14 @@ def main(argv=None) -> list[Path]:
     ap.add_argument("--generations", type=int, default=None)
     ap.add_argument("--out", type=str, default="runs/study")
     ap.add_argument("--report", action="store_true", help="write OUT/report at the end")
+    ap.add_argument("--devices", type=int, default=None, metavar="N",
+                    help="devices each run's evaluations are split over (default: on a CPU one "
+                         "host device per core; resumed runs keep their recorded count)")
     ap.add_argument("--fake-eval", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.devices is not None and args.devices < 1:
+        raise SystemExit(f"--devices = {args.devices} is invalid: must be an int >= 1")
+    devices.use_all_cores(args.devices)  # before jax starts: every run of the study shares it
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     for m in methods:
         base, opt = variant(m)
@@ -123,6 +129,8 @@ def main(argv=None) -> list[Path]:
                     argv_run += ["--budget", str(args.budget)]
                 if args.fake_eval:
                     argv_run += ["--fake-eval"]
+                if args.devices is not None:
+                    argv_run += ["--devices", str(args.devices)]
                 if variant(m)[1] is not None:
                     argv_run += ["--optimizer", variant(m)[1]]
             else:

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from poetjax import devices as devices_
 from poetjax import env, morphology, policy, terrain
 from poetjax.ordered import ordered_mean
 
@@ -99,13 +100,8 @@ def check_inputs(weights, legs, env_params, rollouts=ROLLOUTS, max_steps=env.MAX
     terrain.validate(env_params)
 
 
-def episodes(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params,
-             rollouts: int = ROLLOUTS, max_steps: int = env.MAX_STEPS) -> EpisodeStats:
-    """Episodes of every individual: weights (P, 2720), legs (P, 8), one env_params (unbatched)
-    -> EpisodeStats with shape (P, rollouts). Concrete inputs are validated (``check_inputs``)."""
-    check_inputs(weights, legs, env_params, rollouts, max_steps)
-    p = weights.shape[0]
-    keys = jax.random.split(key, p * rollouts).reshape(p, rollouts, -1)
+def _episodes(keys, weights, legs, env_params, max_steps: int) -> EpisodeStats:
+    """Episodes from per-episode keys (P, R, 2): the unvalidated core of ``episodes``."""
     init = jax.vmap(jax.vmap(env.init, (0, None, None)), (0, 0, None))
     states = init(keys, legs, env_params)  # the reset step is the loop's first iteration
     states = states.replace(done=states.done | (max_steps <= 0))
@@ -113,6 +109,20 @@ def episodes(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params,
     return EpisodeStats(ret=s.ret, length=s.t, fell=s.fell, finished=s.finished,
                         nonfinite=s.nonfinite, max_pen=s.max_pen,
                         max_limit=s.max_limit, final_x=s.phys.q[..., 0])
+
+
+def episodes(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params,
+             rollouts: int = ROLLOUTS, max_steps: int = env.MAX_STEPS,
+             devices: int = 1) -> EpisodeStats:
+    """Episodes of every individual: weights (P, 2720), legs (P, 8), one env_params (unbatched)
+    -> EpisodeStats with shape (P, rollouts). Concrete inputs are validated (``check_inputs``).
+    ``devices`` > 1 splits the individuals over that many devices (``devices.split_rows``): the
+    same keys and episodes, compiled per share (float32 round-off may differ from one device)."""
+    check_inputs(weights, legs, env_params, rollouts, max_steps)
+    p = weights.shape[0]
+    keys = jax.random.split(key, p * rollouts).reshape(p, rollouts, -1)
+    run = devices_.split_rows(functools.partial(_episodes, max_steps=max_steps), devices, 3)
+    return run(keys, weights, legs, env_params)
 
 
 def rollout(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params,
@@ -123,27 +133,31 @@ def rollout(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params,
 
 
 def evaluate(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params,
-             rollouts: int = ROLLOUTS, max_steps: int = env.MAX_STEPS) -> jax.Array:
+             rollouts: int = ROLLOUTS, max_steps: int = env.MAX_STEPS,
+             devices: int = 1) -> jax.Array:
     """Fitness (P,) = mean return over ``rollouts`` episodes; costs P evaluations."""
-    return ordered_mean(episodes(key, weights, legs, env_params, rollouts, max_steps).ret)
+    return ordered_mean(episodes(key, weights, legs, env_params, rollouts, max_steps, devices).ret)
 
 
-def make_eval_fn(rollouts: int = ROLLOUTS, max_steps: int = env.MAX_STEPS):
+def make_eval_fn(rollouts: int = ROLLOUTS, max_steps: int = env.MAX_STEPS, devices: int = 1):
     """An ``EvalFn`` (key, weights (P, 2720), legs (P, 8), env_params) -> fitness (P,) with the
-    rollout count and horizon fixed; hashable and stable per arguments so jit caches reuse it."""
-    return _eval_fn(int(rollouts), int(max_steps))
+    rollout count, horizon and device split fixed; hashable and stable per arguments so jit caches
+    reuse it. ``devices`` > 1: every call's individuals are split over that many devices."""
+    if not isinstance(devices, (int, np.integer)) or isinstance(devices, bool) or devices < 1:
+        raise ValueError(f"devices = {devices!r} is invalid: must be an int >= 1")
+    return _eval_fn(int(rollouts), int(max_steps), int(devices))
 
 
 @functools.lru_cache(maxsize=None)
-def _eval_fn(rollouts_: int, max_steps: int):
+def _eval_fn(rollouts_: int, max_steps: int, devices: int = 1):
     def eval_fn(key, weights, legs, env_params):
-        return evaluate(key, weights, legs, env_params, rollouts_, max_steps)
+        return evaluate(key, weights, legs, env_params, rollouts_, max_steps, devices)
 
     def with_nonfinite(key, weights, legs, env_params):
         """(fitness (P,), nonfinite (P,) int32: episodes whose physics went non-finite)."""
-        st = episodes(key, weights, legs, env_params, rollouts_, max_steps)
+        st = episodes(key, weights, legs, env_params, rollouts_, max_steps, devices)
         return ordered_mean(st.ret), st.nonfinite.sum(-1, dtype=jnp.int32)
 
-    eval_fn.__name__ = f"eval_fn_r{rollouts_}_t{max_steps}"
+    eval_fn.__name__ = f"eval_fn_r{rollouts_}_t{max_steps}" + (f"_d{devices}" if devices > 1 else "")
     eval_fn.with_nonfinite = with_nonfinite
     return eval_fn

@@ -15,7 +15,8 @@ def subprocess_env(tmp_path_factory) -> dict:
     env.setdefault("JAX_COMPILATION_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "jax_cache"))
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     env.setdefault("JAX_PLATFORMS", "cpu")
-    return env
+    env.setdefault("POETJAX_DEVICES", "1")  # the suite's one-device programs; tests of the
+    return env  # device split set their own count
 
 
 def records(run_dir) -> list[dict]:
