@@ -1,0 +1,234 @@
+"""The reference side of the parity and learning programs: gymnasium's Box2D BipedalWalker in numpy.
+
+No JAX here, so worker processes (one per core, ``multiprocessing`` spawn) start fast.
+
+* ``ParityWalker(flat=...)``: gymnasium's ``BipedalWalker`` (non-hardcore) with two additions:
+  ``flat=True`` replaces the terrain generator by exactly flat ground at ``TERRAIN_HEIGHT`` (the
+  same 200 grid points and edge fixtures as gymnasium's, every height equal; ``flat=False`` is
+  gymnasium's own roughness-1 grass); and the reset push is known and settable: ``env.push`` is the
+  horizontal force (N) gymnasium applied to the hull in the reset step, and
+  ``reset(seed=..., options={"push": f})`` makes it ``f`` instead (Box2D sums forces until the
+  world step, so a correcting force is added before the reset step). ``terrain_x`` / ``terrain_y``
+  (200,) are gymnasium's ground polyline.
+* ``policy_apply(weights (2720,), obs (24,))``: poetjax's 24-40-40-4 controller (``poetjax.policy``:
+  no biases, identity activations, row-major (24,40), (40,40), (40,4) blocks) in float32 numpy.
+* ``episode(...)``: one episode capped at ``max_steps`` policy steps (1000), from a controller or a
+  fixed action sequence; returns return, length, fell, finished, final x and, on request, the hull
+  trajectory (x, y, angle, ground height under the hull) per step.
+* ``episodes(tasks, processes)``: many episodes in a process pool (one process per core).
+"""
+
+from __future__ import annotations
+
+import copy
+import multiprocessing
+import os
+from typing import Iterable, Sequence
+
+import numpy as np
+from gymnasium.envs.box2d import bipedal_walker as bw
+
+OBS_DIM, HIDDEN, ACT_DIM = 24, (40, 40), 4
+SHAPES = ((OBS_DIM, HIDDEN[0]), (HIDDEN[0], HIDDEN[1]), (HIDDEN[1], ACT_DIM))
+NUM_WEIGHTS = sum(a * b for a, b in SHAPES)  # 2720
+MAX_STEPS = 1000
+TERRAINS = ("flat", "grass")
+FINISH_X = (bw.TERRAIN_LENGTH - bw.TERRAIN_GRASS) * bw.TERRAIN_STEP
+
+
+def unflatten(weights: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Flat weights (2720,) -> float32 matrices (24,40), (40,40), (40,4) (poetjax's layout)."""
+    w = np.asarray(weights, np.float32)
+    if w.shape != (NUM_WEIGHTS,):
+        raise ValueError(f"weights: shape {w.shape} is invalid: must be ({NUM_WEIGHTS},)")
+    mats, off = [], 0
+    for a, b in SHAPES:
+        mats.append(w[off:off + a * b].reshape(a, b))
+        off += a * b
+    return tuple(mats)
+
+
+def policy_apply(weights: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    """Action (4,) float32 for observation (24,) (or a batch (..., 24)): obs @ W1 @ W2 @ W3."""
+    h = np.asarray(obs, np.float32)
+    for m in unflatten(weights):
+        h = h @ m
+    return h
+
+
+class ParityWalker(bw.BipedalWalker):
+    """gymnasium's BipedalWalker (non-hardcore) with optional exactly-flat ground and a known,
+    settable reset push (see the module docstring)."""
+
+    def __init__(self, flat: bool = True):
+        super().__init__(render_mode=None, hardcore=False)
+        self.flat = bool(flat)
+        self.push = 0.0
+        self._forced_push: float | None = None
+        self._correction: float | None = None
+
+    def _generate_terrain(self, hardcore):
+        if not self.flat:
+            return super()._generate_terrain(hardcore)
+        self.terrain = []
+        self.terrain_x = [i * bw.TERRAIN_STEP for i in range(bw.TERRAIN_LENGTH)]
+        self.terrain_y = [bw.TERRAIN_HEIGHT] * bw.TERRAIN_LENGTH
+        self.terrain_poly = []
+        for i in range(bw.TERRAIN_LENGTH - 1):
+            poly = [(self.terrain_x[i], self.terrain_y[i]),
+                    (self.terrain_x[i + 1], self.terrain_y[i + 1])]
+            self.fd_edge.shape.vertices = poly
+            t = self.world.CreateStaticBody(fixtures=self.fd_edge)
+            t.color1 = t.color2 = (76, 255 if i % 2 == 0 else 204, 76)
+            self.terrain.append(t)
+            self.terrain_poly.append((poly + [(poly[1][0], 0), (poly[0][0], 0)], (102, 153, 76)))
+        self.terrain.reverse()
+
+    def _generate_clouds(self):
+        super()._generate_clouds()
+        # gymnasium draws the push right after the clouds: read it from a copy of the generator
+        drawn = float(copy.deepcopy(self.np_random).uniform(-bw.INITIAL_RANDOM, bw.INITIAL_RANDOM))
+        if self._forced_push is None:
+            self.push, self._correction = drawn, None
+        else:
+            self.push, self._correction = self._forced_push, self._forced_push - drawn
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        push = None if not options else options.get("push")
+        if push is not None and not (np.isfinite(push) and abs(push) <= 1e3):
+            raise ValueError(f"options['push'] = {push!r} is invalid: must be a finite force in "
+                             f"[-1000, 1000] N")
+        self._forced_push = None if push is None else float(push)
+        return super().reset(seed=seed, options=options)
+
+    def step(self, action):
+        if self._correction is not None:  # the reset step: make the summed push the forced one
+            self.hull.ApplyForceToCenter((self._correction, 0.0), True)
+            self._correction = None
+        return super().step(action)
+
+    def ground_height(self, x: float) -> float:
+        """Ground height (m) at x on gymnasium's polyline."""
+        return float(np.interp(x, self.terrain_x, self.terrain_y))
+
+    def hull_pose(self) -> tuple[float, float, float, float]:
+        """(hull x, hull y, hull angle, ground height under the hull), metres / radians."""
+        p = self.hull.position
+        return float(p.x), float(p.y), float(self.hull.angle), self.ground_height(float(p.x))
+
+
+def _check_terrain(terrain: str) -> None:
+    if terrain not in TERRAINS:
+        raise ValueError(f"terrain = {terrain!r} is invalid: must be one of {TERRAINS}")
+
+
+def terrain_and_push(seed: int, terrain: str) -> dict:
+    """gymnasium's ground (terrain_y (200,) float64; x is i * TERRAIN_STEP) and reset push (N) of
+    the episode with this seed; the poetjax side of the parity harness replays both."""
+    _check_terrain(terrain)
+    env = ParityWalker(flat=terrain == "flat")
+    env.reset(seed=int(seed))
+    out = {"terrain_y": np.asarray(env.terrain_y, np.float64), "push": env.push}
+    env.close()
+    return out
+
+
+def episode(seed: int, terrain: str = "flat", weights: np.ndarray | None = None,
+            actions: np.ndarray | None = None, controller=None, push: float | None = None,
+            max_steps: int = MAX_STEPS, trajectory: bool = False, env: ParityWalker | None = None
+            ) -> dict:
+    """One episode on ``terrain`` ("flat" or "grass") with gymnasium's seed ``seed``.
+
+    Exactly one of ``weights`` (2720,) (the network acts on each observation), ``actions`` (T, 4)
+    (played in order; the episode stops after T steps or at ``max_steps``) or ``controller`` (a
+    function obs (24,) -> action (4,)) is given. ``push``
+    overrides the reset push (N). Returns ret, length (policy steps), fell (hull touched the ground
+    or x < 0: the -100 ending), finished (passed the flag), final_x, push; with ``trajectory``
+    also ``pose`` (length + 1, 4): hull x, y, angle, ground height under the hull after the reset
+    step and after every step.
+
+    Each episode gets a fresh environment unless ``env`` is given: a reused Box2D world keeps its
+    broad-phase history, and the same seed and actions then give a different episode (measured:
+    a 200-step gait that falls at step 41 in a fresh world walked 200 steps in a reused one).
+    """
+    _check_terrain(terrain)
+    if sum(x is not None for x in (weights, actions, controller)) != 1:
+        raise ValueError("episode: give exactly one of weights, actions or controller")
+    if not isinstance(max_steps, (int, np.integer)) or max_steps < 0:
+        raise ValueError(f"max_steps = {max_steps!r} is invalid: must be an int >= 0")
+    mats = None if weights is None else unflatten(weights)
+    acts = None if actions is None else np.asarray(actions, np.float32).reshape(-1, ACT_DIM)
+    horizon = max_steps if acts is None else min(max_steps, len(acts))
+    own = env is None
+    if own:
+        env = ParityWalker(flat=terrain == "flat")
+    elif env.flat != (terrain == "flat"):
+        raise ValueError(f"env: flat={env.flat} does not match terrain = {terrain!r}")
+    obs, _ = env.reset(seed=int(seed), options=None if push is None else {"push": push})
+    poses = [env.hull_pose()] if trajectory else None
+    ret, length, fell, finished = 0.0, 0, False, False
+    while length < horizon:
+        if controller is not None:
+            a = np.asarray(controller(obs), np.float32)
+        elif mats is None:
+            a = acts[length]
+        else:
+            a = np.asarray(obs, np.float32)
+            for m in mats:
+                a = a @ m
+        obs, r, terminated, _, _ = env.step(a)
+        ret += float(r)
+        length += 1
+        if trajectory:
+            poses.append(env.hull_pose())
+        if terminated:
+            fell = bool(env.game_over or env.hull.position.x < 0)
+            finished = not fell
+            break
+    out = {"ret": ret, "length": length, "fell": fell, "finished": finished,
+           "final_x": float(env.hull.position.x), "push": env.push}
+    if trajectory:
+        out["pose"] = np.asarray(poses, np.float64)
+    if own:
+        env.close()
+    return out
+
+
+# ---- a process pool of episodes ------------------------------------------------------------------
+
+def _task(args: dict) -> dict:
+    return episode(**args)
+
+
+def default_processes() -> int:
+    """One worker process per core."""
+    return max(1, os.cpu_count() or 1)
+
+
+def episodes(tasks: Sequence[dict], processes: int | None = None, pool=None) -> list[dict]:
+    """Run ``episode(**task)`` for every task (dicts of its keyword arguments), in order, in a
+    spawn-context process pool of ``processes`` workers (default one per core; 1 runs in this
+    process). A caller running many batches passes its own ``pool`` (see ``make_pool``)."""
+    tasks = list(tasks)
+    if pool is not None:
+        return pool.map(_task, tasks, chunksize=max(1, len(tasks) // (8 * pool._processes)))
+    n = default_processes() if processes is None else int(processes)
+    if n < 1:
+        raise ValueError(f"processes = {processes!r} is invalid: must be an int >= 1")
+    if n == 1 or len(tasks) <= 1:
+        return [_task(t) for t in tasks]
+    with make_pool(n) as p:
+        return episodes(tasks, pool=p)
+
+
+def make_pool(processes: int | None = None):
+    """A spawn-context pool (fork is unsafe once JAX's threads run in the parent)."""
+    n = default_processes() if processes is None else int(processes)
+    return multiprocessing.get_context("spawn").Pool(n)
+
+
+def controller_tasks(weights: Iterable[np.ndarray], seeds: Iterable[int], terrain: str,
+                     max_steps: int = MAX_STEPS) -> list[dict]:
+    """Tasks for ``episodes``: controller i on gymnasium's episode seed i."""
+    return [{"seed": int(s), "terrain": terrain, "weights": np.asarray(w, np.float32),
+             "max_steps": int(max_steps)} for w, s in zip(weights, seeds)]

@@ -1,0 +1,374 @@
+"""`python -m experiments.parity`: poetjax's walker against gymnasium's Box2D walker, same episodes.
+
+Usage::
+
+    python -m experiments.parity --json /tmp/parity.json                 # 300 controllers
+    python -m experiments.parity --controllers 32 --json /tmp/p.json     # a quick look
+
+Both simulators play the *same episodes*: poetjax gets gymnasium's ground polyline (flat from
+``box2d_walker.ParityWalker(flat=True)``, or gymnasium's own roughness-1 grass) and gymnasium's
+reset push for the same seed, the default body (``morphology.DEFAULT_LEGS`` = gymnasium's legs),
+the same action sequences or the same 24-40-40-4 controllers, and the 1000-step cap. Comparisons:
+
+1. **Settled stance** (flat, push 0): hull height above the ground under it and hull angle after 60
+   zero-action steps, each simulator's own reporting (gymnasium: ``hull.position.y`` minus the
+   terrain height at the hull's x; poetjax: hull origin z minus the ground height). With zero
+   torque Box2D's walker does not stand: it folds and falls within ~120 steps, so step 60 is
+   mid-fall; the harness also reports the **held stance**, the same figures after 60 steps of an
+   affine joint-holding controller (``hold_action``: hips to 0 with hull-angle feedback, knees to
+   -0.1 rad: standing on straight legs; Box2D's walker stands on it indefinitely) and the
+   first-rest height (step 25 of the zero-action run, the landed walker before it tips).
+2. **Scripted gait** (flat, push 0): ``gait_actions`` (sinusoidal hips and knees, period 40 steps,
+   legs in antiphase; it keeps Box2D's walker up and moves it ~1.8 m) for 200 steps; RMS difference of hull x, y and angle over the steps both
+   simulators are still running, and each side's fall step.
+3. **Random controllers**: ``--controllers`` weight vectors U(-1, 1) (``poetjax.policy.init``), one
+   episode each on flat ground and on grass (gymnasium seed = index + ``--seed``): fall rate,
+   episode length and return (median, quartiles, two-sample KS statistic), and per-episode
+   agreement (both fall / both survive). The gymnasium side runs one process per core.
+
+The JSON has a section per comparison and ``"physics"``: the poetjax commit the figures belong to.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import math
+import subprocess
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments import box2d_walker as b2
+from poetjax import contacts, env, morphology, policy, terrain
+
+STANCE_STEPS = 60
+REST_STEP = 25
+GAIT_STEPS = 200
+GAIT_PERIOD = 40  # env steps (0.8 s)
+
+
+# ---- controllers and action sequences shared by both sides ---------------------------------------
+
+# The held stance: an affine joint-holding controller a = obs @ HOLD_M + HOLD_C (hips PD to 0 plus
+# 3 x hull angle, which keeps Box2D's walker upright; knees PD to -0.1 rad, their upper limit,
+# i.e. standing on straight legs). Box2D's walker stands on it indefinitely (2.556 m, angle < 0.06).
+HOLD_KP, HOLD_KD, HOLD_KH, HOLD_KNEE = 4.0, 0.5, 3.0, -0.1
+
+
+def _hold() -> tuple[np.ndarray, np.ndarray]:
+    m, c = np.zeros((24, 4), np.float32), np.zeros(4, np.float32)
+    for j, (q, qd, knee) in enumerate(((4, 5, False), (6, 7, True), (9, 10, False),
+                                       (11, 12, True))):
+        m[q, j], m[qd, j] = -HOLD_KP, -HOLD_KD
+        if knee:  # the knee observation is angle + 1
+            c[j] = HOLD_KP * (HOLD_KNEE + 1.0)
+        else:
+            m[0, j] = HOLD_KH
+    return m, c
+
+
+HOLD_M, HOLD_C = _hold()
+
+
+def hold_action(obs: np.ndarray) -> np.ndarray:
+    """The held-stance controller's action (4,) for obs (24,) (numpy; poetjax runs the same
+    formula in jax)."""
+    return np.asarray(obs, np.float32) @ HOLD_M + HOLD_C
+
+
+def gait_actions(steps: int = GAIT_STEPS, period: int = GAIT_PERIOD) -> np.ndarray:
+    """A fixed periodic action sequence (steps, 4) float32: hips 0.3 sin(wt), knees
+    0.6 sin(wt - pi/2), the right leg half a period behind the left. Chosen from a grid of 243
+    (amplitudes, knee offsets, periods, phases) as the one that keeps Box2D's walker up for 200
+    steps under pushes of 0 and +-1 N (fresh worlds) and moves it furthest (~1.8 m)."""
+    t = np.arange(steps, dtype=np.float64)
+    w = 2.0 * np.pi / period
+    leg = lambda ph: (0.3 * np.sin(w * t + ph), 0.6 * np.sin(w * t + ph - np.pi / 2))
+    (hl, kl), (hr, kr) = leg(0.0), leg(np.pi)
+    return np.stack([hl, kl, hr, kr], -1).astype(np.float32)
+
+
+# ---- poetjax side -----------------------------------------------------------------------------
+
+def gym_polyline(terrain_y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """gymnasium's ground (terrain_y (200,) at x = i * TERRAIN_STEP) as poetjax's polyline
+    (tx, ty) (800,) float32: each grid point repeated POINTS_PER_STEP times, as poetjax's grass."""
+    y = np.asarray(terrain_y, np.float32)
+    if y.shape != (terrain.TERRAIN_LENGTH,):
+        raise ValueError(f"terrain_y: shape {y.shape} is invalid: must be "
+                         f"({terrain.TERRAIN_LENGTH},)")
+    k = terrain.POINTS_PER_STEP
+    return np.repeat(terrain.GRID_X, k), np.repeat(y, k)
+
+
+def initial_states(terrain_ys: np.ndarray, pushes: np.ndarray,
+                   legs: np.ndarray | None = None) -> env.WalkerState:
+    """Batched poetjax episodes (N,) before their reset step on gymnasium's ground
+    (terrain_ys (N, 200)) with gymnasium's reset pushes (N,) N; legs (8,) default body."""
+    terrain_ys = np.asarray(terrain_ys)
+    n = terrain_ys.shape[0]
+    polys = [gym_polyline(y) for y in terrain_ys]
+    tx = jnp.asarray(np.stack([p[0] for p in polys]))
+    ty = jnp.asarray(np.stack([p[1] for p in polys]))
+    legs = jnp.asarray(morphology.DEFAULT_LEGS if legs is None else legs, jnp.float32)
+    st = jax.vmap(env.init, (0, None, None))(jax.random.split(jax.random.PRNGKey(0), n), legs,
+                                             terrain.flat())
+    return st.replace(tx=tx, ty=ty, push=jnp.asarray(pushes, jnp.float32).reshape(n))
+
+
+def _pose(s: env.WalkerState) -> jax.Array:
+    q = s.phys.q
+    return jnp.stack([q[0], q[1], q[2], contacts.surface_height(s.tx, s.ty, q[0])])
+
+
+@jax.jit
+def _play(states: env.WalkerState, actions: jax.Array):
+    """Reset step, then actions (N, T, 4) in order: poses (N, T + 1, 4), done (N, T + 1)."""
+    stp = jax.vmap(env.step)
+    s0 = stp(states, jnp.zeros((states.t.shape[0], 4)))
+
+    def body(s, a):
+        s = stp(s, a)
+        return s, (jax.vmap(_pose)(s), s.done)
+
+    s, (poses, done) = jax.lax.scan(body, s0, jnp.swapaxes(actions, 0, 1))
+    poses = jnp.concatenate([jax.vmap(_pose)(s0)[None], poses], 0)
+    done = jnp.concatenate([s0.done[None], done], 0)
+    return jnp.swapaxes(poses, 0, 1), jnp.swapaxes(done, 0, 1), s
+
+
+@functools.partial(jax.jit, static_argnames="max_steps")
+def _run_controllers(states: env.WalkerState, weights: jax.Array, max_steps: int):
+    act = jax.vmap(policy.apply)
+    stp = jax.vmap(functools.partial(env.step, max_steps=max_steps))
+    s = stp(states, jnp.zeros((weights.shape[0], 4)))  # the reset step
+    return jax.lax.while_loop(lambda s: jnp.any(~s.done), lambda s: stp(s, act(weights, s.obs)), s)
+
+
+def poetjax_play(terrain_ys, pushes, actions) -> dict:
+    """Action sequences (N, T, 4) on gymnasium's ground and pushes in poetjax: pose (N, T + 1, 4)
+    hull x, z, angle, ground height; done (N, T + 1); length (N,); fell (N,)."""
+    poses, done, s = _play(initial_states(terrain_ys, pushes), jnp.asarray(actions, jnp.float32))
+    return {"pose": np.asarray(poses, np.float64), "done": np.asarray(done),
+            "length": np.asarray(s.t), "fell": np.asarray(s.fell)}
+
+
+def poetjax_controllers(terrain_ys, pushes, weights, max_steps: int = env.MAX_STEPS) -> dict:
+    """Controllers (N, 2720), one episode each on gymnasium's ground and push: ret, length, fell,
+    finished, final_x (N,) numpy."""
+    s = _run_controllers(initial_states(terrain_ys, pushes), jnp.asarray(weights, jnp.float32),
+                         int(max_steps))
+    return {"ret": np.asarray(s.ret, np.float64), "length": np.asarray(s.t),
+            "fell": np.asarray(s.fell), "finished": np.asarray(s.finished),
+            "final_x": np.asarray(s.phys.q[:, 0], np.float64)}
+
+
+# ---- comparisons ---------------------------------------------------------------------------------
+
+def _flat_y() -> np.ndarray:
+    return np.full(terrain.TERRAIN_LENGTH, b2.bw.TERRAIN_HEIGHT)
+
+
+def _stance_figures(pose: np.ndarray, step: int) -> dict:
+    p = pose[min(step, len(pose) - 1)]
+    return {"height": float(p[1] - p[3]), "angle": float(p[2])}
+
+
+def settled_stance(gym_env: b2.ParityWalker | None = None) -> dict:
+    """Stance figures on flat ground, push 0, default body: per simulator ``zero`` (after 60
+    zero-action steps), ``rest`` (zero action, step 25) and ``held`` (after 60 steps of ``hold_action``),
+    each {height (m), angle (rad)}; ``gap`` = poetjax - gymnasium of each."""
+    zeros = np.zeros((GAIT_STEPS, 4), np.float32)
+    g_zero = b2.episode(0, "flat", actions=zeros, push=0.0, trajectory=True, env=gym_env)["pose"]
+    g_hold = b2.episode(0, "flat", controller=hold_action, push=0.0, max_steps=STANCE_STEPS,
+                        trajectory=True, env=gym_env)["pose"]
+    y = _flat_y()[None]
+    p_zero = poetjax_play(y, [0.0], zeros[None])["pose"][0]
+    p_hold = _poetjax_hold_pose(y, STANCE_STEPS)
+    out = {}
+    for name, g, p, step in (("zero", g_zero, p_zero, STANCE_STEPS),
+                             ("rest", g_zero, p_zero, REST_STEP),
+                             ("held", g_hold, p_hold, STANCE_STEPS)):
+        gs, ps = _stance_figures(g, step), _stance_figures(p, step)
+        out[name] = {"gymnasium": gs, "poetjax": ps,
+                     "gap": {k: ps[k] - gs[k] for k in gs}}
+    out["gym_zero_action_fall_step"] = int(len(g_zero) - 1) if len(g_zero) - 1 < GAIT_STEPS else None
+    return out
+
+
+@functools.partial(jax.jit, static_argnames="steps")
+def _hold_scan(states, steps: int):
+    stp = jax.vmap(env.step)
+    s0 = stp(states, jnp.zeros((states.t.shape[0], 4)))
+    m, c = jnp.asarray(HOLD_M), jnp.asarray(HOLD_C)
+
+    def body(s, _):
+        s = stp(s, s.obs @ m + c)
+        return s, jax.vmap(_pose)(s)
+
+    _, poses = jax.lax.scan(body, s0, None, length=steps)
+    return jnp.concatenate([jax.vmap(_pose)(s0)[None], poses], 0)[:, 0]
+
+
+def _poetjax_hold_pose(terrain_ys, steps):
+    return np.asarray(_hold_scan(initial_states(terrain_ys, [0.0]), steps), np.float64)
+
+
+def _rms(a, b):
+    return float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2))) if len(a) else math.nan
+
+
+def scripted_gait(gym_env: b2.ParityWalker | None = None, steps: int = GAIT_STEPS) -> dict:
+    """``gait_actions`` on flat ground, push 0: RMS differences (m, m, rad) of hull x, y, angle over
+    the steps both are running, the final x of each, and each side's fall step (None: no fall)."""
+    acts = gait_actions(steps)
+    g = b2.episode(0, "flat", actions=acts, push=0.0, trajectory=True, env=gym_env)
+    p = poetjax_play(_flat_y()[None], [0.0], acts[None])
+    n = min(len(g["pose"]), int(p["length"][0]) + 1)
+    gp, pp = g["pose"][:n], p["pose"][0, :n]
+    return {"steps": steps, "compared_steps": n - 1,
+            "rms": {"x": _rms(gp[:, 0], pp[:, 0]), "y": _rms(gp[:, 1] - gp[:, 3], pp[:, 1] - pp[:, 3]),
+                    "angle": _rms(gp[:, 2], pp[:, 2])},
+            "final_x": {"gymnasium": float(g["pose"][-1, 0]), "poetjax": float(p["pose"][0, -1, 0])},
+            "fall_step": {"gymnasium": g["length"] if g["fell"] else None,
+                          "poetjax": int(p["length"][0]) if bool(p["fell"][0]) else None}}
+
+
+def ks_statistic(a, b) -> float:
+    """Two-sample Kolmogorov-Smirnov statistic: the largest gap between the empirical CDFs."""
+    a, b = np.sort(np.asarray(a, np.float64)), np.sort(np.asarray(b, np.float64))
+    if len(a) == 0 or len(b) == 0:
+        raise ValueError("ks_statistic: both samples must be non-empty")
+    grid = np.concatenate([a, b])
+    fa = np.searchsorted(a, grid, side="right") / len(a)
+    fb = np.searchsorted(b, grid, side="right") / len(b)
+    return float(np.max(np.abs(fa - fb)))
+
+
+def _dist(x) -> dict:
+    q1, med, q3 = np.percentile(np.asarray(x, np.float64), [25, 50, 75])
+    return {"q1": float(q1), "median": float(med), "q3": float(q3)}
+
+
+def random_controllers(n: int, seed: int = 0, processes: int | None = None,
+                       max_steps: int = env.MAX_STEPS, terrains=b2.TERRAINS) -> dict:
+    """n random controllers (``policy.init(PRNGKey(seed), n)``), one episode each per terrain on
+    gymnasium's episode seeds seed + i: per terrain the fall rate, length and return distributions
+    of both sides, KS statistics, per-episode agreement and the seconds each side took."""
+    weights = np.asarray(policy.init(jax.random.PRNGKey(seed), n))
+    seeds = [seed + i for i in range(n)]
+    out = {"controllers": n, "seed": seed, "max_steps": max_steps}
+    with b2.make_pool(processes) as pool:
+        for kind in terrains:
+            t0 = time.perf_counter()
+            g = b2.episodes(b2.controller_tasks(weights, seeds, kind, max_steps), pool=pool)
+            t_gym = time.perf_counter() - t0
+            ground = [b2.terrain_and_push(s, kind) for s in seeds]
+            t0 = time.perf_counter()
+            p = poetjax_controllers(np.stack([x["terrain_y"] for x in ground]),
+                                    np.array([x["push"] for x in ground]), weights, max_steps)
+            t_pj = time.perf_counter() - t0
+            pushes = np.array([x["push"] for x in ground])
+            if not np.allclose(pushes, [r["push"] for r in g]):
+                raise RuntimeError("gymnasium's push differs between replays of the same seed")
+            side = {"gymnasium": {k: np.array([r[k] for r in g]) for k in ("ret", "length", "fell")},
+                    "poetjax": {k: p[k] for k in ("ret", "length", "fell")}}
+            res = {}
+            for name, s in side.items():
+                res[name] = {"fall_rate": float(np.mean(s["fell"])), "length": _dist(s["length"]),
+                             "return": _dist(s["ret"])}
+            gf, pf = side["gymnasium"]["fell"].astype(bool), side["poetjax"]["fell"].astype(bool)
+            res["ks"] = {"length": ks_statistic(side["gymnasium"]["length"], side["poetjax"]["length"]),
+                         "return": ks_statistic(side["gymnasium"]["ret"], side["poetjax"]["ret"])}
+            res["agreement"] = {"both_fall": float(np.mean(gf & pf)),
+                                "both_survive": float(np.mean(~gf & ~pf)),
+                                "return_correlation": float(np.corrcoef(side["gymnasium"]["ret"],
+                                                                        side["poetjax"]["ret"])[0, 1])}
+            res["fall_rate_gap_points"] = 100.0 * (res["poetjax"]["fall_rate"]
+                                                   - res["gymnasium"]["fall_rate"])
+            gm = res["gymnasium"]["length"]["median"]
+            res["median_length_ratio"] = res["poetjax"]["length"]["median"] / gm if gm else math.nan
+            res["seconds"] = {"gymnasium": t_gym, "poetjax": t_pj}
+            out[kind] = res
+    return out
+
+
+def _commit() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def table(res: dict) -> str:
+    """The short printed table of a result dict."""
+    lines = ["measure                         gymnasium   poetjax     gap"]
+    st = res.get("stance")
+    if st:
+        for name, label in (("zero", "zero action, step 60"), ("rest", "zero action, step 25"),
+                            ("held", "held stance, step 60")):
+            g, p = st[name]["gymnasium"], st[name]["poetjax"]
+            lines.append(f"hull height (m), {label:14s} {g['height']:9.3f} {p['height']:9.3f} "
+                         f"{p['height'] - g['height']:+8.3f}")
+            lines.append(f"hull angle (rad), {label:13s} {g['angle']:9.3f} {p['angle']:9.3f} "
+                         f"{p['angle'] - g['angle']:+8.3f}")
+    ga = res.get("gait")
+    if ga:
+        r = ga["rms"]
+        lines.append(f"gait {ga['compared_steps']} steps RMS: x {r['x']:.3f} m, y {r['y']:.3f} m, "
+                     f"angle {r['angle']:.3f} rad; final x {ga['final_x']['gymnasium']:.2f} / "
+                     f"{ga['final_x']['poetjax']:.2f}; falls {ga['fall_step']['gymnasium']} / "
+                     f"{ga['fall_step']['poetjax']}")
+    rc = res.get("random")
+    if rc:
+        for kind in b2.TERRAINS:
+            if kind not in rc:
+                continue
+            r = rc[kind]
+            g, p = r["gymnasium"], r["poetjax"]
+            lines.append(f"{kind}: fall rate {100 * g['fall_rate']:9.1f}% {100 * p['fall_rate']:8.1f}% "
+                         f"{r['fall_rate_gap_points']:+7.1f} pts")
+            for k in ("length", "return"):
+                lines.append(f"{kind}: {k} median [q1, q3] {g[k]['median']:8.1f} "
+                             f"[{g[k]['q1']:.1f}, {g[k]['q3']:.1f}]  {p[k]['median']:8.1f} "
+                             f"[{p[k]['q1']:.1f}, {p[k]['q3']:.1f}]  KS {r['ks'][k]:.2f}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--json", help="write the results here")
+    ap.add_argument("--controllers", type=int, default=300, help="random controllers (default 300)")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="weights key PRNGKey(seed); gymnasium episode seeds seed + i")
+    ap.add_argument("--processes", type=int, default=None,
+                    help="gymnasium worker processes (default: one per core)")
+    ap.add_argument("--max-steps", type=int, default=env.MAX_STEPS)
+    ap.add_argument("--skip-random", action="store_true", help="stance and gait only")
+    a = ap.parse_args(argv)
+    if a.controllers < 2:
+        ap.error(f"--controllers = {a.controllers} is invalid: must be >= 2")
+    if a.max_steps < 1:
+        ap.error(f"--max-steps = {a.max_steps} is invalid: must be >= 1")
+    res = {"physics": {"poetjax_commit": _commit(), "legs": "sphere-ended leg segments",
+                       "gymnasium": __import__("gymnasium").__version__}}
+    t0 = time.perf_counter()
+    res["stance"] = settled_stance()
+    res["gait"] = scripted_gait()
+    if not a.skip_random:
+        res["random"] = random_controllers(a.controllers, a.seed, a.processes, a.max_steps)
+    res["seconds"] = time.perf_counter() - t0
+    print(table(res), flush=True)
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(res, f, indent=1)
+    return res
+
+
+if __name__ == "__main__":
+    main()
