@@ -1,0 +1,114 @@
+"""The parity harness against gymnasium's Box2D walker (experiments.parity, experiments.box2d_walker):
+the numpy controller, the flat subclass, the replayed push and ground, and the settled stance."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+from experiments import box2d_walker as b2
+from experiments import parity
+from poetjax import contacts, policy, terrain
+
+
+def test_numpy_policy_equals_poetjax_policy():
+    # small integers: every product and sum is exact in float32, so any layout or order slip shows
+    rng = np.random.default_rng(0)
+    w = rng.integers(-2, 3, policy.NUM_WEIGHTS).astype(np.float32)
+    obs = rng.integers(-2, 3, (16, 24)).astype(np.float32)
+    expect = np.asarray(jax.vmap(policy.apply, (None, 0))(jnp.asarray(w), jnp.asarray(obs)))
+    np.testing.assert_array_equal(b2.policy_apply(w, obs), expect)
+    # U(-1, 1) weights as policy.init draws them: equal up to float32 summation order
+    w = np.asarray(policy.init(jax.random.PRNGKey(3)))
+    obs = rng.uniform(-1, 1, (16, 24)).astype(np.float32)
+    expect = np.asarray(jax.vmap(policy.apply, (None, 0))(jnp.asarray(w), jnp.asarray(obs)))
+    np.testing.assert_allclose(b2.policy_apply(w, obs), expect, rtol=1e-5, atol=1e-4)
+    with pytest.raises(ValueError, match="weights"):
+        b2.policy_apply(w[:-1], obs[0])
+
+
+def test_flat_subclass_is_flat_and_grass_is_gymnasiums():
+    flat = b2.terrain_and_push(4, "flat")["terrain_y"]
+    np.testing.assert_array_equal(flat, b2.bw.TERRAIN_HEIGHT)
+    assert flat.shape == (b2.bw.TERRAIN_LENGTH,)
+    grass = b2.terrain_and_push(4, "grass")["terrain_y"]
+    assert np.ptp(grass) > 0.1  # gymnasium's roughness-1 grass
+    np.testing.assert_allclose(grass[:b2.bw.TERRAIN_STARTPAD], b2.bw.TERRAIN_HEIGHT, atol=0.05)
+    # push 0 on flat ground: the seed no longer matters, the episodes are identical
+    acts = parity.gait_actions(40)
+    a = b2.episode(1, "flat", actions=acts, push=0.0, trajectory=True)["pose"]
+    b = b2.episode(9, "flat", actions=acts, push=0.0, trajectory=True)["pose"]
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(a[:, 3], b2.bw.TERRAIN_HEIGHT)
+    with pytest.raises(ValueError, match="terrain"):
+        b2.episode(0, "hardcore", actions=acts)
+
+
+def test_recorded_push_is_the_push_gymnasium_applied():
+    acts = parity.gait_actions(30)
+    got = b2.terrain_and_push(3, "flat")
+    assert 0.0 < abs(got["push"]) <= b2.bw.INITIAL_RANDOM
+    # grass draws its heights from the same generator first, so its push differs
+    assert b2.terrain_and_push(3, "grass")["push"] != got["push"]
+    own = b2.episode(3, "flat", actions=acts, trajectory=True)
+    assert own["push"] == got["push"]
+    # seed 7 forced to seed 3's push replays seed 3's episode exactly (flat ground is seedless)
+    replay = b2.episode(7, "flat", actions=acts, push=got["push"], trajectory=True)
+    np.testing.assert_array_equal(replay["pose"], own["pose"])
+    other = b2.episode(7, "flat", actions=acts, trajectory=True)
+    assert np.abs(other["pose"] - own["pose"]).max() > 1e-4
+    with pytest.raises(ValueError, match="push"):
+        b2.episode(0, "flat", actions=acts, push=float("nan"))
+
+
+def test_gymnasium_ground_replays_in_poetjax():
+    y = b2.terrain_and_push(5, "grass")["terrain_y"]
+    tx, ty = parity.gym_polyline(y)
+    xs = np.linspace(0.0, terrain.TERRAIN_END, 997).astype(np.float32)
+    got = np.asarray(jax.vmap(contacts.surface_height, (None, None, 0))(
+        jnp.asarray(tx), jnp.asarray(ty), jnp.asarray(xs)))
+    gx = np.arange(b2.bw.TERRAIN_LENGTH) * b2.bw.TERRAIN_STEP
+    np.testing.assert_allclose(got, np.interp(xs, gx, y), atol=1e-5)
+    with pytest.raises(ValueError, match="terrain_y"):
+        parity.gym_polyline(y[:-1])
+
+
+def test_ks_statistic_matches_scipy():
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=50), rng.normal(0.5, 1.0, size=70)
+    assert np.isclose(parity.ks_statistic(a, b), stats.ks_2samp(a, b).statistic)
+    assert parity.ks_statistic(a, a) == 0.0
+
+
+@pytest.fixture(scope="module")
+def stance():
+    return parity.settled_stance()
+
+
+def test_settled_stance_runs_and_box2d_stands_on_the_hold(stance):
+    for name in ("zero", "rest", "held"):
+        for side in ("gymnasium", "poetjax"):
+            v = stance[name][side]
+            assert np.isfinite(v["height"]) and np.isfinite(v["angle"]), (name, side, v)
+    # Box2D's walker stands on straight legs under the holding controller: 2.559 m measured
+    # (hip anchor 8/30 m + thigh 34/30 m + shin 34/30 m at knee -0.1 rad, + the box foot's depth)
+    g = stance["held"]["gymnasium"]
+    assert abs(g["height"] - 2.559) < 0.005 and abs(g["angle"]) < 0.05, g
+    # with zero torque it does not stand: it folds and falls on its hull (step 118 measured)
+    assert stance["gym_zero_action_fall_step"] is not None
+    assert 60 < stance["gym_zero_action_fall_step"] < 200
+    # poetjax's walker comes to rest on its legs after landing (step 25), hull above ground
+    p = stance["rest"]["poetjax"]
+    assert 1.0 < p["height"] < 2.6 and abs(p["angle"]) < 0.3, p
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "issue 14 parity target not met by the sphere-ended legs: on round feet the held stance tips "
+    "backwards and the hull lands (measured poetjax 0.86 m, -0.77 rad vs Box2D 2.559 m, -0.007 rad "
+    "at step 60). Box-shaped legs should make this pass: then remove this marker."))
+def test_held_stance_height_within_1cm_of_box2d(stance):
+    assert abs(stance["held"]["gap"]["height"]) < 0.01, stance["held"]
+    assert abs(stance["held"]["gap"]["angle"]) < 0.05, stance["held"]
