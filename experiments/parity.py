@@ -26,7 +26,8 @@ the same action sequences or the same 24-40-40-4 controllers, and the 1000-step 
    episode length and return (median, quartiles, two-sample KS statistic), and per-episode
    agreement (both fall / both survive). The gymnasium side runs one process per core.
 
-The JSON has a section per comparison and ``"physics"``: the poetjax commit the figures belong to.
+The JSON has a section per comparison and ``"physics"``: the poetjax commit and the hashes of the
+physics sources the figures belong to.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ import json
 import math
 import subprocess
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -305,6 +307,16 @@ def _commit() -> str | None:
         return None
 
 
+def physics_fingerprint() -> dict:
+    """sha256 (first 12 hex digits) of the physics sources the figures depend on, so a JSON
+    names the physics it measured even from an uncommitted tree."""
+    import hashlib
+    import poetjax
+    root = Path(poetjax.__file__).parent
+    return {name: hashlib.sha256((root / name).read_bytes()).hexdigest()[:12]
+            for name in ("walker.py", "contacts.py", "solver.py", "env.py")}
+
+
 def table(res: dict) -> str:
     """The short printed table of a result dict."""
     lines = ["measure                         gymnasium   poetjax     gap"]
@@ -355,7 +367,7 @@ def main(argv=None) -> dict:
         ap.error(f"--controllers = {a.controllers} is invalid: must be >= 2")
     if a.max_steps < 1:
         ap.error(f"--max-steps = {a.max_steps} is invalid: must be >= 1")
-    res = {"physics": {"poetjax_commit": _commit(), "legs": "sphere-ended leg segments",
+    res = {"physics": {"poetjax_commit": _commit(), "sources_sha256": physics_fingerprint(),
                        "gymnasium": __import__("gymnasium").__version__}}
     t0 = time.perf_counter()
     res["stance"] = settled_stance()
