@@ -211,7 +211,7 @@ def episodes(tasks: Sequence[dict], processes: int | None = None, pool=None) -> 
     process). A caller running many batches passes its own ``pool`` (see ``make_pool``)."""
     tasks = list(tasks)
     if pool is not None:
-        return pool.map(_task, tasks, chunksize=max(1, len(tasks) // (8 * pool._processes)))
+        return pool.map(_task, tasks, chunksize=max(1, len(tasks) // (8 * default_processes())))
     n = default_processes() if processes is None else int(processes)
     if n < 1:
         raise ValueError(f"processes = {processes!r} is invalid: must be an int >= 1")

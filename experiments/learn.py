@@ -20,9 +20,9 @@ evaluation and horizon, hence the same number of episodes per generation (2K + 1
 Per generation both record the mean controller's return (the theta the perturbations were drawn
 around: ``es.generation``'s ``best_fitness``), the best, mean and median perturbation fitness,
 episodes, env-steps (summed episode lengths) and wall time (cumulative; poetjax's compile time,
-ahead of time on the first generation of each process, is kept apart in ``compile_s``). State is saved after every generation
-(``OUT/state/<side>_seed<s>.npz``), so ``--resume`` continues an interrupted run, or extends a
-finished one to a larger ``--generations``. Outputs: ``OUT/learn.json`` (config, per-seed
+ahead of time on the first generation of each process, is kept apart in ``compile_s``). State is
+saved after every generation (``OUT/state/<side>_seed<s>.npz``), so ``--resume`` continues an
+interrupted run, or extends a finished one to a larger ``--generations``. Outputs: ``OUT/learn.json`` (config, per-seed
 histories and summaries, the parity check of issue 18) and ``OUT/learn.png`` (mean-controller and
 best-perturbation fitness against episodes and against wall time, both sides).
 """
@@ -129,7 +129,8 @@ class GymnasiumSide:
         self.cfg, self.rollouts, self.horizon, self.pool = cfg, rollouts, horizon, pool
 
     def init(self, seed: int):
-        return es_numpy.NumpyES.from_weights(np.asarray(es.init(jax.random.PRNGKey(seed), self.cfg).weights[0]))
+        theta = es.init(jax.random.PRNGKey(seed), self.cfg).weights[0]  # the poetjax side's start
+        return es_numpy.NumpyES.from_weights(np.asarray(theta))
 
     def step(self, state, seed: int, gen: int):
         k = self.cfg.antithetic_pairs

@@ -19,8 +19,9 @@ the same action sequences or the same 24-40-40-4 controllers, and the 1000-step 
    -0.1 rad: standing on straight legs; Box2D's walker stands on it indefinitely) and the
    first-rest height (step 25 of the zero-action run, the landed walker before it tips).
 2. **Scripted gait** (flat, push 0): ``gait_actions`` (sinusoidal hips and knees, period 40 steps,
-   legs in antiphase; it keeps Box2D's walker up and moves it ~1.8 m) for 200 steps; RMS difference of hull x, y and angle over the steps both
-   simulators are still running, and each side's fall step.
+   legs in antiphase; it keeps Box2D's walker up and moves it ~1.8 m) for 200 steps; RMS
+   difference of hull x, y and angle over the steps both simulators are still running, and each
+   side's fall step.
 3. **Random controllers**: ``--controllers`` weight vectors U(-1, 1) (``poetjax.policy.init``), one
    episode each on flat ground and on grass (gymnasium seed = index + ``--seed``): fall rate,
    episode length and return (median, quartiles, two-sample KS statistic), and per-episode
@@ -233,7 +234,8 @@ def scripted_gait(gym_env: b2.ParityWalker | None = None, steps: int = GAIT_STEP
     n = min(len(g["pose"]), int(p["length"][0]) + 1)
     gp, pp = g["pose"][:n], p["pose"][0, :n]
     return {"steps": steps, "compared_steps": n - 1,
-            "rms": {"x": _rms(gp[:, 0], pp[:, 0]), "y": _rms(gp[:, 1] - gp[:, 3], pp[:, 1] - pp[:, 3]),
+            "rms": {"x": _rms(gp[:, 0], pp[:, 0]),
+                    "y": _rms(gp[:, 1] - gp[:, 3], pp[:, 1] - pp[:, 3]),
                     "angle": _rms(gp[:, 2], pp[:, 2])},
             "final_x": {"gymnasium": float(g["pose"][-1, 0]), "poetjax": float(p["pose"][0, -1, 0])},
             "fall_step": {"gymnasium": g["length"] if g["fell"] else None,
