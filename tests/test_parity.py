@@ -72,6 +72,11 @@ def test_gymnasium_ground_replays_in_poetjax():
         jnp.asarray(tx), jnp.asarray(ty), jnp.asarray(xs)))
     gx = np.arange(b2.bw.TERRAIN_LENGTH) * b2.bw.TERRAIN_STEP
     np.testing.assert_allclose(got, np.interp(xs, gx, y), atol=1e-5)
+    # gymnasium's flat ground replays as exactly poetjax's own flat polyline
+    fx, fy = parity.gym_polyline(b2.terrain_and_push(0, "flat")["terrain_y"])
+    own = terrain.generate(jax.random.PRNGKey(0), terrain.flat())
+    np.testing.assert_array_equal(fx, np.asarray(own.x))
+    np.testing.assert_allclose(fy, np.asarray(own.y), rtol=0, atol=1e-6)
     with pytest.raises(ValueError, match="terrain_y"):
         parity.gym_polyline(y[:-1])
 
