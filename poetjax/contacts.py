@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 
 _EPS = 1e-9
+FAR = 1e3  # the distance of a candidate that is switched off
 
 
 def _window(tx: jax.Array, x_lo: jax.Array, size: int, back: int = 1) -> jax.Array:
@@ -65,6 +66,43 @@ def sphere_contact(tx: jax.Array, ty: jax.Array, centre: jax.Array, radius: jax.
     n = jnp.where(d > 1e-6, sign * (centre - c[k]) / d, seg_n)
     dist = sign * d - radius
     return dist, n, centre - radius * n
+
+
+def box_vertex_contact(tx: jax.Array, ty: jax.Array, origin: jax.Array, ex: jax.Array,
+                       ez: jax.Array, half_w: jax.Array, h: jax.Array, window: int = 10,
+                       sides_only: bool = False):
+    """The terrain vertex deepest in (or nearest to) a leg segment's box.
+
+    The box is ``[-half_w, half_w] x [-h, 0]`` in the frame (origin (2,), unit axes ex, ez (2,)):
+    a segment hangs from its joint at ``origin`` along ``-ez``. A terrain corner (a stump's edge, a
+    stair's nose, a pit's rim) can poke into a segment's side with every box corner above ground;
+    this finds it. Returns ``(dist, normal, point)`` like ``sphere_contact``: dist < 0 is the depth
+    to the nearest face, normal (2,) the direction that moves the box off the vertex, point (2,)
+    the contact point on the box.
+    """
+    x_lo = jnp.min(origin[0] + jnp.array([-1.0, 1.0, -1.0, 1.0]) * half_w * ex[0]
+                   - jnp.array([0.0, 0.0, 1.0, 1.0]) * h * ez[0])
+    idx = _window(tx, x_lo, window, back=1)
+    v = jnp.stack([tx[idx], ty[idx]], -1)  # (window, 2)
+    rel = v - origin
+    u, t = rel @ ex, rel @ ez
+    cu, ct = jnp.clip(u, -half_w, half_w), jnp.clip(t, -h, 0.0)
+    out = jnp.sqrt((cu - u) ** 2 + (ct - t) ** 2 + 1e-12)
+    d_side, d_bot, d_top = half_w - jnp.abs(u), t + h, -t
+    depth = jnp.minimum(d_side, jnp.minimum(d_bot, d_top))
+    inside = (d_side > 0) & (d_bot > 0) & (d_top > 0)
+    dist = jnp.where(inside, -depth, out)
+    if sides_only:  # a vertex nearest the bottom or top face is left to the corner contacts
+        through_end = inside & (d_side > jnp.minimum(d_bot, d_top))
+        dist = jnp.where(through_end, FAR, dist)
+    k = jnp.argmin(dist)
+    # leaving through the nearest face: side -> -sign(u) ex, bottom -> +ez, top -> -ez
+    n_side = -jnp.sign(u[k]) * ex
+    n_in = jnp.where(d_side[k] <= jnp.minimum(d_bot[k], d_top[k]), n_side,
+                     jnp.where(d_bot[k] <= d_top[k], ez, -ez))
+    n_out = ((cu[k] - u[k]) * ex + (ct[k] - t[k]) * ez) / out[k]
+    point = jnp.where(inside[k], v[k], origin + cu[k] * ex + ct[k] * ez)
+    return dist[k], jnp.where(inside[k], n_in, n_out), point
 
 
 def point_inside_polygon(p: jax.Array, poly: jax.Array) -> jax.Array:

@@ -2,7 +2,8 @@
 
 gymnax-style and pure: ``reset(key, legs, env_params)`` builds a fresh terrain and body and takes
 the zero-action first step (with the random push); ``step(state, action)`` advances one 20 ms env
-step (4 physics substeps). The level (terrain parameters + legs) is data, never structure.
+step (``walker.SUBSTEPS`` physics substeps of 10 ms). The level (terrain parameters + legs) is
+data, never structure.
 """
 
 from __future__ import annotations
@@ -79,16 +80,15 @@ def _observe(st: WalkerState, touch: jax.Array) -> jax.Array:
 
 
 def _physics(st: WalkerState, target, cap, push):
-    """Run the substeps; returns new Physics, min sphere distance per sphere over the step (8,)."""
+    """Run the substeps; returns new Physics and each contact candidate's smallest ground
+    distance over the step (NUM_CAND,), the end of the last substep included (linearised)."""
     sys = walker.body_system(st.legs)
 
     def body(ph, _):
         return walker.substep(sys, st.legs, st.tx, st.ty, ph, target, cap, push)
 
     ph, dists = jax.lax.scan(body, st.phys, None, length=walker.SUBSTEPS)
-    # distances after the final substep complete the picture of this step
-    final = walker.sphere_distances(sys, st.legs, st.tx, st.ty, ph.q)
-    return ph, jnp.minimum(dists.min(0), final)
+    return ph, dists.min(0)
 
 
 def _advance(st: WalkerState, action: jax.Array, max_steps: int) -> WalkerState:
@@ -103,8 +103,7 @@ def _advance(st: WalkerState, action: jax.Array, max_steps: int) -> WalkerState:
     finite = jnp.all(jnp.isfinite(ph.q)) & jnp.all(jnp.isfinite(ph.qd)) & jnp.all(
         jnp.isfinite(ph.lam))
     ph = jax.tree.map(lambda new, old: jnp.where(finite, new, old), ph, st.phys)
-    # lower-leg spheres are 2, 3 (left shin) and 6, 7 (right shin)
-    touch = jnp.stack([jnp.min(dmin[2:4]), jnp.min(dmin[6:8])]) < CONTACT_MARGIN
+    touch = jnp.min(dmin[jnp.asarray(walker.SHIN_CANDS)], -1) < CONTACT_MARGIN  # (2,) shins
     nxt = st.replace(phys=ph, t=st.t + jnp.where(first, 0, 1).astype(jnp.int32),
                      started=jnp.ones((), bool))
     obs = _observe(nxt, touch)
@@ -134,7 +133,7 @@ def init(key: jax.Array, legs: jax.Array, env_params: terrain.EnvParams) -> Walk
     tr = terrain.generate(k_terrain, env_params)
     legs = jnp.asarray(legs, jnp.float32)
     q0 = walker.initial_q(legs, jnp.float32(terrain.TERRAIN_HEIGHT), terrain.START_X)
-    phys = Physics(q=q0, qd=jnp.zeros(walker.NQ), lam=jnp.zeros(walker.NUM_ROWS))
+    phys = Physics(q=q0, qd=jnp.zeros(walker.NQ), lam=jnp.zeros(walker.NUM_LAM))
     f32 = lambda v: jnp.asarray(v, jnp.float32)
     no = jnp.zeros((), bool)
     return WalkerState(

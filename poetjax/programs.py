@@ -70,6 +70,7 @@ class Program:
         self.status: str | None = None
         self._call = None
         self._out_tree = None
+        self._replicated = None
 
     def path(self, leaves, tree) -> Path:
         base = self.directory or compile_cache.directory() / SUBDIR
@@ -81,6 +82,8 @@ class Program:
             self._prepare(leaves, tree)
         if self._out_tree is None:  # plain jit
             return self._call(*args)
+        if self._replicated is not None:  # committed like the outputs: one compile, not two
+            leaves = jax.device_put(leaves, self._replicated)
         return jax.tree.unflatten(self._out_tree, self._call(*leaves))
 
     def _prepare(self, leaves, tree) -> None:
@@ -102,7 +105,15 @@ class Program:
             self.status = "plain"
             self._call = jax.jit(self.fn)
             return
-        self._call = jax.jit(exp.call)
+        n = exp.nr_devices
+        if n > 1:  # split over devices (shard_map inside): run on the first n, state replicated
+            from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+            rep = NamedSharding(Mesh(jax.devices()[:n], ("d",)), PartitionSpec())
+            self._call = jax.jit(exp.call, in_shardings=rep, out_shardings=rep)
+            self._replicated = rep
+        else:
+            self._call = jax.jit(exp.call)
         self._out_tree = out_tree
 
     def _export(self, leaves, tree):

@@ -49,6 +49,9 @@ FRICTION = float(np.sqrt(2.5 * 0.2))  # Box2D mixes frictions by geometric mean:
 SOLREF = (2 * DT, 1.0)  # time constant >= 2 dt is the stable minimum of soft constraints
 SOLIMP = (0.99, 0.99, 0.001, 0.5, 2.0)  # near-hard contacts: light legs carry a 5.4 kg hull
 SPECULATIVE_MARGIN = 0.25  # m
+CONTACT_BAUMGARTE = 0.2  # 0: MuJoCo soft contacts (SOLREF / SOLIMP) instead of hard rows
+VERTEX_CONTACTS = False  # terrain vertices against the segment boxes' sides: off, see docs/design.md
+CONTACT_SLOP = 0.002  # m of penetration left uncorrected (Box2D: 0.005)
 LIMIT_MARGIN = 0.1  # rad
 LIMIT_BAUMGARTE = 0.2
 
@@ -57,13 +60,24 @@ HINGE_DOFS = np.array([3, 4, 5, 6])
 LIMIT_LO = np.array([HIP_LIMIT[0], KNEE_LIMIT[0], HIP_LIMIT[0], KNEE_LIMIT[0]], np.float32)
 LIMIT_HI = np.array([HIP_LIMIT[1], KNEE_LIMIT[1], HIP_LIMIT[1], KNEE_LIMIT[1]], np.float32)
 MOTOR_SPEED = np.array([SPEED_HIP, SPEED_KNEE, SPEED_HIP, SPEED_KNEE], np.float32)
-# contact spheres: two per leg segment (top, bottom); links 1..4 = thigh_l, shin_l, thigh_r, shin_r
-SPHERE_LINK = np.array([1, 1, 2, 2, 3, 3, 4, 4])
-NUM_SPHERES = 8
-NUM_ROWS = 2 * NUM_SPHERES + 4 + 4  # contact pyramid edges, joint limits, motors
-CONTACT_ROWS = slice(0, 2 * NUM_SPHERES)
-LIMIT_ROWS = slice(2 * NUM_SPHERES, 2 * NUM_SPHERES + 4)
-MOTOR_ROWS = slice(2 * NUM_SPHERES + 4, NUM_ROWS)
+# Each leg segment (links 1..4 = thigh_l, shin_l, thigh_r, shin_r) collides as its Box2D box w x h:
+# its contact candidates are the box's four corners (top -w/2, top +w/2, bottom -w/2, bottom +w/2)
+# against the terrain polyline and the terrain vertex deepest in the box (a stump's edge against a
+# shin's side). The NUM_SLOTS deepest of the NUM_CAND candidates get constraint rows each substep.
+SEG_LINK = np.array([1, 2, 3, 4])
+CAND_PER_SEG = 5
+NUM_CAND = 4 * CAND_PER_SEG
+CAND_LINK = np.repeat(SEG_LINK, CAND_PER_SEG)
+CORNER_U = np.array([-0.5, 0.5, -0.5, 0.5], np.float32)  # times w, along the segment's x axis
+CORNER_T = np.array([0.0, 0.0, -1.0, -1.0], np.float32)  # times h, along its z axis (joint at 0)
+SHIN_CANDS = np.concatenate([np.arange(5, 10), np.arange(15, 20)]).reshape(2, CAND_PER_SEG)
+NUM_SLOTS = 8
+NUM_ROWS = 2 * NUM_SLOTS + 4 + 4  # contact pyramid edges, joint limits, motors
+CONTACT_ROWS = slice(0, 2 * NUM_SLOTS)
+LIMIT_ROWS = slice(2 * NUM_SLOTS, 2 * NUM_SLOTS + 4)
+MOTOR_ROWS = slice(2 * NUM_SLOTS + 4, NUM_ROWS)
+# stored forces (warm start): two pyramid rows per candidate, then the limit and motor rows
+NUM_LAM = 2 * NUM_CAND + 8
 _ROW = range(NUM_ROWS)
 # Gauss-Seidel visiting order: motors, then limits, then contacts (the last visited hold best)
 ROW_ORDER = tuple(_ROW[MOTOR_ROWS]) + tuple(_ROW[LIMIT_ROWS]) + tuple(_ROW[CONTACT_ROWS])
@@ -213,21 +227,50 @@ def body_system(legs: jax.Array) -> brax_base.System:
     return template().tree_replace(_morph_fields(legs))
 
 
-def sphere_geometry(legs: jax.Array):
-    """Contact spheres of the legs: local positions (8, 3) in their link frames and radii (8,)."""
-    w = legs[0::2] / SCALE
-    h = legs[1::2] / SCALE
-    r = w / 2
-    top = jnp.minimum(r, h / 2)
-    bot = jnp.maximum(h - r, h / 2)
-    z = jnp.stack([top, bot], -1).reshape(-1)  # (8,) depth along -z
-    local = jnp.stack([jnp.zeros(8), jnp.zeros(8), -z], -1)
-    return local, jnp.repeat(r, 2)
+def segment_sizes(legs: jax.Array):
+    """Widths and heights (4,) in metres of thigh_l, shin_l, thigh_r, shin_r."""
+    legs = jnp.asarray(legs, jnp.float32)
+    return legs[0::2] / SCALE, legs[1::2] / SCALE
+
+
+def segment_frames(x: brax_base.Transform):
+    """World (x, z) joint origins and unit axes ex, ez (4, 2 each) of the four segments."""
+    rot = x.rot[SEG_LINK]
+    pick = jnp.array([0, 2])
+    ex = jax.vmap(bmath.rotate, (None, 0))(jnp.array([1.0, 0.0, 0.0]), rot)[:, pick]
+    ez = jax.vmap(bmath.rotate, (None, 0))(jnp.array([0.0, 0.0, 1.0]), rot)[:, pick]
+    return x.pos[SEG_LINK][:, pick], ex, ez
+
+
+def box_corners(legs: jax.Array, x: brax_base.Transform) -> jax.Array:
+    """World (x, z) corners (4 segments, 4 corners, 2) of the leg boxes, in CORNER_U/T order."""
+    w, h = segment_sizes(legs)
+    o, ex, ez = segment_frames(x)
+    u = CORNER_U[None, :] * w[:, None]
+    t = CORNER_T[None, :] * h[:, None]
+    return o[:, None] + u[..., None] * ex[:, None] + t[..., None] * ez[:, None]
+
+
+def candidates(tx, ty, legs, x: brax_base.Transform):
+    """Contact candidates of the leg boxes: (dist (NUM_CAND,), normal (NUM_CAND, 2), point
+    (NUM_CAND, 2)), per segment its 4 corners then its deepest terrain vertex; dist < 0 is depth."""
+    w, h = segment_sizes(legs)
+    corners = box_corners(legs, x).reshape(-1, 2)
+    dc, nc, pc = jax.vmap(contacts.sphere_contact, in_axes=(None, None, 0, None))(
+        tx, ty, corners, jnp.float32(0.0))
+    o, ex, ez = segment_frames(x)
+    vertex = functools.partial(contacts.box_vertex_contact, sides_only=True)
+    dv, nv, pv = jax.vmap(vertex, in_axes=(None, None, 0, 0, 0, 0, 0))(tx, ty, o, ex, ez, w / 2, h)
+    dv = jnp.where(VERTEX_CONTACTS, dv, contacts.FAR)  # switched off: never among the deepest
+    cat = lambda c, v: jnp.concatenate([c.reshape((4, 4) + c.shape[1:]), v[:, None]], 1).reshape(
+        (NUM_CAND,) + c.shape[1:])
+    return cat(dc, dv), cat(nc, nv), cat(pc, pv)
 
 
 @flax.struct.dataclass
 class Physics:
-    """Physics state of one walker: q, qd (7,) and the previous constraint forces (NUM_ROWS,)."""
+    """Physics state of one walker: q, qd (7,) and the previous constraint forces (NUM_LAM,):
+    two pyramid rows per contact candidate, then the limit and motor rows."""
 
     q: jax.Array
     qd: jax.Array
@@ -235,10 +278,9 @@ class Physics:
 
 
 def initial_q(legs: jax.Array, ground_z: jax.Array, x0: float, clearance: float = 0.01):
-    """Generalised position (7,) with legs straight down and the lowest foot ``clearance`` above
-    ``ground_z``: hull origin at x0, all joint angles 0."""
-    local, r = sphere_geometry(legs)
-    h = legs[1::2] / SCALE
+    """Generalised position (7,) with legs straight down and the lowest box corner ``clearance``
+    above ``ground_z``: hull origin at x0, all joint angles 0."""
+    _, h = segment_sizes(legs)
     depth_l = -HIP_ANCHOR_Z + h[0] + h[1]
     depth_r = -HIP_ANCHOR_Z + h[2] + h[3]
     z0 = ground_z + jnp.maximum(depth_l, depth_r) + clearance
@@ -255,12 +297,6 @@ def _kin(sys, q, qd):
     return x, st
 
 
-def sphere_centres(x: brax_base.Transform, local: jax.Array) -> jax.Array:
-    """World (x, z) centres (8, 2) of the contact spheres given link transforms."""
-    pos = x.pos[SPHERE_LINK] + jax.vmap(bmath.rotate)(local, x.rot[SPHERE_LINK])
-    return pos[:, jnp.array([0, 2])]
-
-
 def hull_polygon(q: jax.Array) -> jax.Array:
     """World (x, z) vertices (5, 2) of the hull for generalised position q (7,)."""
     c, s = jnp.cos(q[2]), jnp.sin(q[2])
@@ -271,7 +307,9 @@ def hull_polygon(q: jax.Array) -> jax.Array:
 def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
             push: jax.Array):
     """One 10 ms physics step. target/cap (4,): motor speed targets and torque caps; push (): hull
-    x force. Returns the new Physics and the signed sphere distances (8,) before the step."""
+    x force. Returns the new Physics and the candidates' signed distances (NUM_CAND,): before the
+    step, and for the candidates that had rows the smaller of that and the distance after it
+    (linearised: dist + DT * normal velocity), so no extra geometry pass is needed."""
     q, qd = phys.q, phys.qd
     x, st = _kin(sys, q, qd)
     mm = mass.matrix(sys, st)
@@ -280,15 +318,17 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     tau = jnp.zeros(NQ).at[0].set(push)
     qf = dynamics.forward(sys, st, tau)
 
-    # --- terrain contacts: two pyramid edges (n +- mu t) per touching sphere; a sphere within
-    # SPECULATIVE_MARGIN above the ground gets one frictionless speculative row that forbids
-    # closing the gap by more than dist in this step (stops fast impacts at the surface).
-    local, radius = sphere_geometry(legs)
-    centres = sphere_centres(x, local)
-    dist, normal, point = jax.vmap(contacts.sphere_contact, in_axes=(None, None, 0, 0))(
-        tx, ty, centres, radius)
+    # --- terrain contacts: the NUM_SLOTS deepest candidates; two pyramid edges (n +- mu t) per
+    # touching one; one within SPECULATIVE_MARGIN above the ground gets one frictionless
+    # speculative row that forbids closing the gap by more than dist in this step (stops fast
+    # impacts at the surface). Warm start: each candidate's own forces of the last substep.
+    dist_all, normal_all, point_all = candidates(tx, ty, legs, x)
+    sel = jnp.sort(jax.lax.top_k(-dist_all, NUM_SLOTS)[1])
+    dist, normal, point = dist_all[sel], normal_all[sel], point_all[sel]
+    lam_c = phys.lam[: 2 * NUM_CAND].reshape(NUM_CAND, 2)
+    lam_prev = jnp.concatenate([lam_c[sel].reshape(-1), phys.lam[2 * NUM_CAND:]])
     jac = jax.vmap(point_jacobian, in_axes=(None, None, None, 0, 0))(
-        sys, st.root_com, st.cdof, jax.vmap(_to3)(point), jnp.asarray(SPHERE_LINK))
+        sys, st.root_com, st.cdof, jax.vmap(_to3)(point), jnp.asarray(CAND_LINK)[sel])
     n3 = jax.vmap(_to3)(normal)
     t3 = jax.vmap(_to3)(jnp.stack([normal[:, 1], -normal[:, 0]], -1))
     row_n = jnp.einsum("sia,sa->si", jac.vel, n3)
@@ -318,6 +358,11 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     # --- soft contact reference accelerations (MuJoCo solref/solimp) -----------------------
     params = jnp.array(SOLREF + SOLIMP)
     imp, aref_c = jax.vmap(_imp_aref, in_axes=(None, 0, 0))(params, pos_c, rows_c @ qd)
+    if CONTACT_BAUMGARTE:  # hard rows: a penetration past CONTACT_SLOP is pushed out at
+        # CONTACT_BAUMGARTE of its depth per step (Box2D's slop and position correction)
+        v_out = -CONTACT_BAUMGARTE * jnp.minimum(pos_c + CONTACT_SLOP, 0.0) / DT
+        aref_c = (v_out - rows_c @ qd) / DT
+        imp = jnp.ones_like(imp)  # unregularised (measured better than keeping imp's 1 %)
     aref_c = jnp.where(spec_r, aref_spec, aref_c)
     reg_c = jnp.where(spec_r, 0.0, (1.0 - imp) / imp)  # times diag(A) below
     rows_s = jnp.concatenate([rows_c, rows_l])
@@ -337,17 +382,21 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     inf = jnp.full(rows_s.shape[0], jnp.inf)
     lo = jnp.concatenate([jnp.zeros(rows_s.shape[0]), -cap])
     hi = jnp.concatenate([inf, cap])
-    x0 = phys.lam
+    x0 = lam_prev
     if LOCK_SWEEPS:  # weld the hinges whose limit pushed in the last substep (or that are past
         # it) unless their motor now pulls away from the limit
-        welded = act_l & ((phys.lam[LIMIT_ROWS] > 0) | (pos_l < 0)) & (side * target <= 0)
+        welded = act_l & ((lam_prev[LIMIT_ROWS] > 0) | (pos_l < 0)) & (side * target <= 0)
         x0 = _locked_guess(mm, minv, qf, rows, reg, jnp.concatenate([aref_s, aref_m]), lo, hi,
-                           active, phys.lam, qd, side, target_l, welded)
+                           active, lam_prev, qd, side, target_l, welded)
     lam = solver.pgs(a, b, lo, hi, x0, active, SOLVER_SWEEPS, ROW_ORDER, PAIRS, side)
 
     st = st.replace(qf_smooth=qf, qf_constraint=rows.T @ lam)
     st = integrator.integrate(sys, st)
-    return Physics(q=st.q, qd=st.qd, lam=lam), dist
+    stored = jnp.zeros((NUM_CAND, 2)).at[sel].set(lam[CONTACT_ROWS].reshape(NUM_SLOTS, 2))
+    after = dist + DT * (row_n @ st.qd)
+    dist_out = dist_all.at[sel].set(jnp.minimum(dist, after))
+    return Physics(q=st.q, qd=st.qd, lam=jnp.concatenate([stored.reshape(-1), lam[NUM_ROWS - 8:]])
+                   ), dist_out
 
 
 def _locked_guess(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_l, locked):
@@ -370,7 +419,7 @@ def _locked_guess(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side,
     a1 = rows @ minv_r @ rows.T + jnp.diag(reg)
     b1 = rows @ (minv_r @ f + a_l) - aref
     # a welded hinge's limit and motor rows have no effect in the reduced coordinates
-    act1 = active & ~jnp.concatenate([jnp.zeros(2 * NUM_SPHERES, bool), locked, locked])
+    act1 = active & ~jnp.concatenate([jnp.zeros(2 * NUM_SLOTS, bool), locked, locked])
     lam1 = solver.pgs(a1, b1, lo, hi, lam0, act1, LOCK_SWEEPS, ROW_ORDER, PAIRS, side)
     qdd = minv_r @ (f + rows.T @ lam1) + a_l
     tau = (mm @ qdd - qf - rows.T @ lam1)[HINGE_DOFS]  # torque the welds carry
@@ -382,10 +431,7 @@ def _locked_guess(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side,
                             jnp.where(locked, m0, lam1[mr])])
 
 
-def sphere_distances(sys, legs, tx, ty, q):
-    """Signed ground distances (8,) of the leg contact spheres at position q (7,)."""
+def leg_distances(sys, legs, tx, ty, q):
+    """Signed ground distances (NUM_CAND,) of the leg boxes' contact candidates at position q."""
     x, _ = kinematics.forward(sys, q, jnp.zeros(NQ))
-    local, radius = sphere_geometry(legs)
-    dist, _, _ = jax.vmap(contacts.sphere_contact, in_axes=(None, None, 0, 0))(
-        tx, ty, sphere_centres(x, local), radius)
-    return dist
+    return candidates(tx, ty, legs, x)[0]

@@ -127,17 +127,86 @@ def test_initial_pose_puts_the_lowest_foot_just_above_ground():
     legs = jnp.asarray(morphology.HIGH).at[3].set(20.0)  # left lower leg shorter
     q = walker.initial_q(legs, jnp.float32(3.0), 4.0, clearance=0.01)
     tx, ty = _flat(200, 3.0)
-    d = walker.sphere_distances(walker.body_system(legs), legs, tx, ty, q)
+    d = walker.leg_distances(walker.body_system(legs), legs, tx, ty, q)
     np.testing.assert_allclose(jnp.min(d), 0.01, atol=1e-5)
     assert np.all(np.asarray(d) > 0)
 
 
-@pytest.mark.parametrize("legs", [morphology.DEFAULT_LEGS, morphology.LOW])
-def test_sphere_geometry_spans_each_segment(legs):
-    local, r = walker.sphere_geometry(jnp.asarray(legs))
-    h = np.asarray(legs)[1::2] / SCALE
-    bottom = -np.asarray(local)[1::2, 2] + np.asarray(r)[1::2]
-    assert np.all(bottom >= h - 1e-6)  # the bottom sphere reaches the segment's end
+def _corner_bodies() -> np.ndarray:
+    """Bodies at the corners of the morphology bounds: all 16 symmetric (thigh w, thigh h, shin w,
+    shin h) low/high combinations, then 16 asymmetric corners drawn with a fixed key."""
+    lo, hi = np.asarray(morphology.LOW), np.asarray(morphology.HIGH)
+    sym = [np.where(np.tile(np.array(bits, bool), 2), hi, lo)
+           for bits in np.ndindex(2, 2, 2, 2)]
+    bits = np.asarray(jax.random.bernoulli(jax.random.PRNGKey(3), 0.5, (16, 8)))
+    return np.concatenate([np.stack(sym), np.where(bits, hi, lo)]).astype(np.float32)
+
+
+@pytest.mark.parametrize("legs", [DEFAULT_LEGS, morphology.LOW, morphology.HIGH,
+                                  np.array([14.0, 8.5, 11.2, 8.5] * 2, np.float32)])
+def test_boxes_are_the_segments_w_by_h_and_the_start_pose_is_flat_footed(legs):
+    """Each segment collides as its Box2D box: the corners span w x h, and at the start pose the
+    two bottom corners of each shin are the lowest points, 1 cm above the ground (the widest and
+    shortest segments included: no end sphere reaches past a segment's end)."""
+    legs = jnp.asarray(legs)
+    q = walker.initial_q(legs, jnp.float32(1.0), 3.0, clearance=0.01)
+    x, _ = walker._kin(walker.body_system(legs), q, jnp.zeros(walker.NQ))
+    c = np.asarray(walker.box_corners(legs, x))  # (4 segments, 4 corners, 2)
+    w, h = np.asarray(legs)[0::2] / SCALE, np.asarray(legs)[1::2] / SCALE
+    np.testing.assert_allclose(np.linalg.norm(c[:, 1] - c[:, 0], axis=-1), w, rtol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(c[:, 2] - c[:, 0], axis=-1), h, rtol=1e-5)
+    tx, ty = _flat(200, 1.0)
+    d = np.asarray(walker.leg_distances(walker.body_system(legs), legs, tx, ty, q)).reshape(4, 5)
+    feet = d[[1, 3]][:, 2:4]  # bottom corners of both shins
+    np.testing.assert_allclose(feet, 0.01, atol=1e-5)
+    assert d.min() >= 0.01 - 1e-5
+
+
+def test_no_body_at_the_bounds_corners_sinks_into_flat_ground():
+    """32 bodies at the corners of the morphology bounds, their first 5 zero-action steps on flat
+    ground (the landing from the 1 cm start clearance): no box corner gets deeper than 5 mm, and
+    the widest-shortest body stands on the box corners of its feet (both bottom corners of each
+    shin touching). Later, a long-legged body balancing on one foot's corner sinks up to ~2 cm
+    before it falls (docs/design.md, "Box legs")."""
+    from poetjax import env, terrain
+
+    legs = jnp.asarray(np.concatenate([_corner_bodies(),
+                                       np.array([[14.0, 8.5, 11.2, 8.5] * 2], np.float32)]))
+    n = legs.shape[0]
+    s = jax.vmap(env.init, (0, 0, None))(jax.random.split(jax.random.PRNGKey(0), n), legs,
+                                          terrain.flat())
+    s = s.replace(push=jnp.zeros(n))
+    step = jax.jit(jax.vmap(env.step))
+    for _ in range(5):
+        s = step(s, jnp.zeros((n, 4)))
+    assert float(jnp.max(s.max_pen)) < 0.005, np.asarray(s.max_pen)
+    wide = jax.tree.map(lambda a: a[-1], s)
+    d = np.asarray(walker.leg_distances(walker.body_system(wide.legs), wide.legs, wide.tx,
+                                        wide.ty, wide.phys.q)).reshape(4, 5)
+    assert np.all(np.abs(d[[1, 3]][:, 2:4]) < 0.005), d  # flat feet: both corners on the ground
+
+
+def test_terrain_corner_against_a_segment_side():
+    """A stump's top corner poking into a vertical shin's side, every box corner above ground:
+    the box-vertex contact sees it, with the depth to the side and a horizontal normal."""
+    tx = jnp.array([0, 2, 2, 2.5, 2.5, 10] + [10] * 10, jnp.float32)
+    ty = jnp.array([0, 0, 0.5, 0.5, 0, 0] + [0] * 10, jnp.float32)
+    # a 0.2 m wide box hanging from (2.05, 1.0) down to z = 0.45 (its bottom beside the stump's
+    # top at 0.5, its left part over the gap left of x = 2): the corner (2, 0.5) is 0.05 m in
+    origin, ex, ez = jnp.array([2.05, 1.0]), jnp.array([1.0, 0.0]), jnp.array([0.0, 1.0])
+    d, n, p = contacts.box_vertex_contact(tx, ty, origin, ex, ez, jnp.float32(0.1),
+                                          jnp.float32(0.55))
+    np.testing.assert_allclose(d, -0.05, atol=1e-5)  # the bottom face is 0.05 m below the corner
+    np.testing.assert_allclose(n, [0.0, 1.0], atol=1e-5)  # leaves upwards, through the bottom
+    # the same box higher, its side against the stump's corner from the left: pushed left
+    d, n, _ = contacts.box_vertex_contact(tx, ty, jnp.array([1.93, 1.2]), ex, ez,
+                                          jnp.float32(0.1), jnp.float32(1.0))
+    np.testing.assert_allclose(d, -0.03, atol=1e-5)
+    np.testing.assert_allclose(n, [-1.0, 0.0], atol=1e-5)
+    # clear of the stump: a positive distance to the nearest vertex
+    d, _, _ = contacts.box_vertex_contact(tx, ty, jnp.array([1.5, 2.0]), ex, ez,
+                                          jnp.float32(0.1), jnp.float32(1.0))
+    assert float(d) > 0.3
 
 
 @pytest.mark.parametrize("side", [1.0, -1.0])
