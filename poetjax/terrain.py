@@ -214,6 +214,8 @@ def _step(params: EnvParams, carry, inp):
     y0 = jnp.where(start, y, y0)
     b = jnp.where(start & (mode == PIT), x + (pit_lo + (pit_hi - pit_lo) * u[2]) * ts, b)
     hgt = jnp.where(start & (mode == STUMP), (st_lo + (st_hi - st_lo) * u[3]) * ts, hgt)
+    # one riser height per staircase, drawn at its first slot (as the original's stairs)
+    hgt = jnp.where(start & (mode == STAIR), (sr_lo + (sr_hi - sr_lo) * u[5]) * ts, hgt)
     sdir = jnp.where(start & (mode == STAIR), jnp.where(u[4] < 0.5, 1.0, -1.0), sdir)
     n_stair_slots = STAIR_WIDTH * params.stair_steps
     rem = jnp.where(start & (mode == STUMP), 2, rem)
@@ -233,10 +235,9 @@ def _step(params: EnvParams, carry, inp):
     close = (b < x_next) & (~last | (b <= x))
     # Stump: slot 1 rises to the top at x_i, slot 2 drops back at x_{i+1}.
     top = y0 + hgt
-    # Stairs: a riser at the start of every 4-slot step.
+    # Stairs: a riser of the staircase's height (hgt) at the start of every 4-slot step.
     riser = jnp.mod(n_stair_slots - rem, STAIR_WIDTH) == 0
-    h_step = (sr_lo + (sr_hi - sr_lo) * u[5]) * ts
-    y_stair = y + jnp.where(riser, sdir * h_step, 0.0)
+    y_stair = y + jnp.where(riser, sdir * hgt, 0.0)
 
     is_pit, is_stump, is_stair = mode == PIT, mode == STUMP, mode == STAIR
     ya = jnp.select([is_pit, is_stump, is_stair],
@@ -275,6 +276,12 @@ def generate(key: jax.Array, params: EnvParams) -> Terrain:
     inputs = (jnp.arange(TERRAIN_LENGTH, dtype=jnp.int32), jax.random.split(key, TERRAIN_LENGTH),
               jnp.asarray(_GRID_X[:-1]), jnp.asarray(_GRID_X[1:]))
     _, (px, py, slot_kind, m) = jax.lax.scan(lambda c, i: _step(params, c, i), carry, inputs)
+    # Points of a slot meant to share a level are copies of one emitted value: XLA may compute a
+    # level in two fusions that differ by an ulp (float contraction), which would leave a spurious
+    # wall. Every slot's points 1-2 are yb; point 3 too except in a pit (far wall); grass: all 4.
+    yb = py[:, 1]
+    py = jnp.stack([jnp.where(slot_kind == GRASS, yb, py[:, 0]), yb, yb,
+                    jnp.where(slot_kind == PIT, py[:, 3], yb)], axis=1)
 
     idx = jnp.cumsum(m["start"].astype(jnp.int32)) - 1
     drop = MAX_OBSTACLES  # out-of-range index: scatter drops it

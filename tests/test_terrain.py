@@ -162,7 +162,7 @@ def test_stairs_count_riser_height_step_width_and_direction():
     lo, hi = 0.2, 0.8
     steps = [2, 3, 5, 9, 2, 3, 5, 9]
     t = gen([T.make(roughness=1.0, stair_height=(lo, hi), stair_steps=n) for n in steps])
-    directions = set()
+    directions, staircase_heights = set(), []
     for b, n in enumerate(steps):
         tb = one(t, b)
         assert set(np.unique(tb.obs_kind[tb.obs_mask])) == {T.STAIR}
@@ -174,10 +174,13 @@ def test_stairs_count_riser_height_step_width_and_direction():
             rx, rdy = wx[sel], dy[sel]
             assert rx[0] == x0 and len(set(np.sign(rdy))) == 1
             directions.add(np.sign(rdy[0]))
+            # one riser height per staircase (the original draws it once per staircase); the
+            # heights are float32 differences of accumulated levels, hence the tolerance
+            np.testing.assert_allclose(np.abs(rdy), abs(rdy[0]), rtol=0, atol=2e-5)
+            staircase_heights.append(abs(float(rdy[0])) / TS)
             np.testing.assert_allclose(np.diff(rx), 4 * TS, atol=1e-5)
             if tb.obs_complete[k]:
                 assert len(rx) == n
-                assert len(np.unique(rdy)) == n  # each step's height drawn separately
                 np.testing.assert_allclose(x1 - x0, 4 * n * TS, atol=1e-4)
                 np.testing.assert_allclose(tb.obs_dy[k], rdy.sum(), atol=1e-5)
                 # the ground continues at the new height over the last tread
@@ -187,6 +190,10 @@ def test_stairs_count_riser_height_step_width_and_direction():
                 assert len(rx) <= n
         assert tb.obs_complete.sum() >= 1
     assert directions == {-1.0, 1.0}
+    # a fresh height for every staircase, spread over [lo, hi]
+    assert len(staircase_heights) >= 20
+    assert len(np.unique(np.round(staircase_heights, 4))) == len(staircase_heights)
+    assert min(staircase_heights) < lo + 0.15 and max(staircase_heights) > hi - 0.15
 
 
 def test_only_enabled_obstacles_and_uniform_choice():
