@@ -5,7 +5,9 @@ Usage::
     python -m experiments.poet --preset quick --seed 1 --out runs/poet-quick-1
     python -m experiments.poet --resume runs/poet-quick-1          # continue after a crash / kill
 
-Flags: ``--seed`` ``--budget`` (evaluations) ``--generations`` (stop after this many in total)
+Flags: ``--seed`` ``--budget`` (an optional cap on the total evaluations) ``--generations`` (stop
+after this many in total; default: the preset's, ``GENERATIONS``; may be raised on ``--resume`` to
+extend a run)
 ``--out RUN_DIR`` ``--resume RUN_DIR`` ``--preset {paper,quick,smoke}`` ``--checkpoint-every N``
 ``--keep K`` (checkpoints kept) ``--max-steps`` (episode horizon of the real evaluation)
 ``--optimizer {ga,es}`` (the agent optimiser: the paper's GA, default, or OpenAI-ES on the controller
@@ -17,14 +19,24 @@ batch; ``--seed-batching {map,vmap}``), ``--shard`` (individuals over every devi
 ``--coordinator HOST:PORT --num-processes N --process-id I`` or ``--distributed`` (SLURM / Open MPI
 autodetection) for ``jax.distributed``: process 0 alone reads and writes the run directory.
 
-Presets (see ``build_config``):
+Presets (see ``build_config``). Every method of a preset runs the same number of generations
+(``GENERATIONS``), so a study compares populations of equal age; no preset caps the total
+evaluations (``--budget`` adds such a cap; a run stops at whichever limit comes first, and
+config.json's ``run.limit`` says which govern: ``"generations"`` or ``"generations or budget"``).
+Every evaluation is still counted and logged by kind (training / transfer / minimal criterion):
 
-* ``paper``: the paper's values (P = 192, 4 rollouts, 1000-step episodes, 384 000 evaluations).
+* ``paper``: the paper's values (P = 192, 4 rollouts, 1000-step episodes, 1000 generations: a
+  Static run's 384 000 evaluations, and POET's root pair trains as long with up to 20 pairs).
 * ``quick``: for a CPU: P = 32, 400-step episodes, fewer POET pairs/children, thresholds scaled by
-  the horizon (400/1000), a 40 000-evaluation budget (POET; 32 000 for Static/RRI).
+  the horizon (400/1000), 150 generations (a quick POET run is about an hour on a 2-core CPU;
+  README "Run time" says how that was estimated).
 * ``smoke``: tiny (P = 8, 100-step episodes, <= 4 pairs, creation every 4 generations, thresholds
-  lowered so that environments get created and RRI hardens), ending after a few hundred to ~1 500
-  evaluations: a whole run in under ~3 minutes on 2 CPU cores including compilation.
+  lowered so that environments get created and RRI hardens), 16 generations: a whole run in under
+  ~3 minutes on 2 CPU cores including compilation.
+
+Methods are independent: a run's key is ``method_key(method, seed)`` = ``fold_in(PRNGKey(seed),
+METHOD_IDS[method])``, so no two methods of one seed share random draws (initial population
+included; docs/design.md "Independent methods").
 
 A run directory holds ``config.json`` (``poetjax.checkpoint``), ``metrics.jsonl`` (one JSON object
 per generation), ``checkpoints/`` (orbax, every ``--checkpoint-every`` generations, at generation 0
@@ -77,6 +89,9 @@ from poetjax.analysis import history as _history
 
 PRESETS = ("paper", "quick", "smoke")
 METHODS = {"poet": poet, "static": curricula.Static, "rri": curricula.RRI}
+METHOD_IDS = {"static": 0, "rri": 1, "poet": 2}  # fold_in data of each method's key
+GENERATIONS = {"paper": 1000, "quick": 150, "smoke": 16}  # the run length of every method
+LIMITS = ("generations", "generations or budget")  # config.json run.limit
 HORIZON = {"paper": 1000, "quick": 400, "smoke": 100}
 CHECKPOINT_EVERY = {"paper": 10, "quick": 5, "smoke": 2}
 LONG_RUN_S = 15 * 60
@@ -85,6 +100,18 @@ LONG_RUN_S = 15 * 60
 # --------------------------------------------------------------------------------------------------
 # Fake evaluation (tests only)
 # --------------------------------------------------------------------------------------------------
+
+
+def method_key(method: str, seed: int) -> jax.Array:
+    """The root key of a run of ``method``: ``fold_in(PRNGKey(seed), METHOD_IDS[method])``, so two
+    methods of one seed draw independent streams (partitionable threefry would otherwise make
+    ``split(k, 2)[:2] == split(k, 4)[:2]``, pairing Static's and RRI's draws)."""
+    return jax.random.fold_in(jax.random.PRNGKey(seed), METHOD_IDS[method])
+
+
+def run_limit(budget) -> str:
+    """config.json ``run.limit``: which limits end a run (the preset's generations always do)."""
+    return LIMITS[0] if budget is None else LIMITS[1]
 
 
 def fake_eval_fn(key, weights, legs, env_params):
@@ -114,7 +141,8 @@ ES_PAIRS = {"paper": 256, "quick": 32, "smoke": 8}  # K: 2K + 1 evaluations per 
 
 def build_config(method: str, preset: str, budget: int | None = None,
                  optimizer: str | None = None):
-    """The method's config dataclass for a preset (``budget`` overrides the preset's).
+    """The method's config dataclass for a preset; ``budget``: an optional evaluation cap (no
+    preset has one: runs are as long as ``GENERATIONS[preset]``).
 
     ``optimizer="es"``: the same config with ``optimizer="es"`` and ``es.antithetic_pairs =
     ES_PAIRS[preset]`` (paper: 256, i.e. Wang et al.'s 512 perturbations; quick / smoke: 2K + 1 close
@@ -144,20 +172,13 @@ def build_config(method: str, preset: str, budget: int | None = None,
             kw = {}
         elif preset == "quick":
             kw = dict(max_pairs=8, num_children=8, create_every=20, repro_threshold=200.0 * scale,
-                      mc_low=50.0 * scale, mc_high=300.0 * scale, archive_capacity=256,
-                      budget=40_000)
+                      mc_low=50.0 * scale, mc_high=300.0 * scale, archive_capacity=256)
         else:
             kw = dict(max_pairs=4, transfer_every=2, create_every=4, num_children=4,
-                      repro_threshold=-90.0, mc_low=-200.0, mc_high=400.0, archive_capacity=64,
-                      budget=1_500)
+                      repro_threshold=-90.0, mc_low=-200.0, mc_high=400.0, archive_capacity=64)
         kw.update(extra)
         return poet.POETConfig(ga=gcfg, **kw)
-    if preset == "paper":
-        kw = {}
-    elif preset == "quick":
-        kw = dict(budget=32_000)
-    else:
-        kw = dict(budget=16 * 15)
+    kw = {}
     if method == "rri":
         if preset == "quick":
             kw["harden_threshold"] = 150.0 * scale
@@ -178,9 +199,12 @@ def _parser(method: str) -> argparse.ArgumentParser:
                                 description=f"Run {method.upper()} (poetjax).")
     p.add_argument("--seed", type=int, default=None, help="PRNG seed (default 0)")
     p.add_argument("--budget", type=int, default=None,
-                   help="evaluation budget (default: the preset's; paper 384000)")
+                   help="optional cap on the total evaluations (default: none; the run stops at "
+                        "whichever of --generations / --budget comes first)")
     p.add_argument("--generations", type=int, default=None,
-                   help="stop after this many generations in total (default: budget only)")
+                   help="stop after this many generations in total (default: the preset's, paper "
+                        f"{GENERATIONS['paper']}, quick {GENERATIONS['quick']}, smoke "
+                        f"{GENERATIONS['smoke']}; may be raised on --resume)")
     p.add_argument("--out", type=str, default=None, help="run directory (default runs/<name>)")
     p.add_argument("--resume", type=str, default=None, metavar="RUN_DIR",
                    help="continue the run in RUN_DIR from its latest checkpoint")
@@ -221,8 +245,10 @@ def _run_config(method: str, args) -> dict:
     preset = args.preset or "paper"
     cfg = build_config(method, preset, args.budget, getattr(args, "optimizer", None))
     run = {"seed": 0 if args.seed is None else int(args.seed), "preset": preset,
-           "max_steps": int(args.max_steps or HORIZON[preset]), "fake_eval": bool(args.fake_eval)}
-    options = {"generations": args.generations,
+           "max_steps": int(args.max_steps or HORIZON[preset]), "fake_eval": bool(args.fake_eval),
+           "limit": run_limit(cfg.budget)}
+    options = {"generations": int(GENERATIONS[preset] if args.generations is None
+                                  else args.generations),
                "checkpoint_every": int(args.checkpoint_every or CHECKPOINT_EVERY[preset]),
                "keep": int(args.keep or 3)}
     return checkpoint.make_run_config(method, run, cfg, options)
@@ -311,7 +337,8 @@ def _read_saved(method: str, run_dir: Path) -> dict:
             ("seed", f"an int in [0, {SEED_MAX}]", lambda v: _is_int(v) and 0 <= v <= SEED_MAX),
             ("preset", f"one of {PRESETS}", lambda v: v in PRESETS),
             ("max_steps", "an int >= 1", lambda v: _is_int(v) and v >= 1),
-            ("fake_eval", "a bool", lambda v: isinstance(v, bool))):
+            ("fake_eval", "a bool", lambda v: isinstance(v, bool)),
+            ("limit", f"one of {LIMITS}", lambda v: v in LIMITS)):
         if key not in run:
             raise SystemExit(f"{where}missing field run.{key} ({allowed})")
         if not ok(run[key]):
@@ -326,9 +353,15 @@ def _read_saved(method: str, run_dir: Path) -> dict:
     _check_options({"checkpoint_every": 1, "keep": 1, "generations": None, **options}, where,
                    style="config")
     try:
-        config_from_saved(method, saved)
+        cfg = config_from_saved(method, saved)
     except (checkpoint.CheckpointError, ValueError, TypeError) as e:
         raise SystemExit(f"{where}config: {e}") from None
+    if run["limit"] != run_limit(cfg.budget):
+        raise _invalid("run.limit", run["limit"], f"{run_limit(cfg.budget)!r} (config.budget is "
+                       f"{cfg.budget})", where)
+    if cfg.budget is None and options.get("generations") is None:
+        raise _invalid("options.generations", None, "an int >= 0 (config.budget is None: the "
+                       "generations are the run's only limit)", where)
     return saved
 
 
@@ -825,8 +858,11 @@ def _main(method: str, argv, ctx: dict) -> Path:
     runs = [_RunDir(method, Path(r["dir"]), r["config"], r["resume"], args, ctx, write)
             for r in plan["runs"]]
     cfg, run0 = runs[0].cfg, runs[0].config["run"]
-    budget, options = int(cfg.budget), runs[0].options
+    budget, options = cfg.budget, runs[0].options
     generations = options["generations"]
+    if budget is None and generations is None:
+        raise SystemExit(f"[{method}] the run has no limit: give --generations N")
+    reached = lambda s: _reached(mod, s, budget, generations)  # noqa: E731
     if run0["fake_eval"]:
         eval_fn = fake_eval_fn
     else:
@@ -835,7 +871,7 @@ def _main(method: str, argv, ctx: dict) -> Path:
 
     # the state of every run on process 0: restored (batched: at the newest generation all the
     # batch's unfinished seeds have), or initial; then the same on every process
-    templates = [mod.init(jax.random.PRNGKey(r.seed), r.cfg) for r in runs]
+    templates = [mod.init(method_key(method, r.seed), r.cfg) for r in runs]
 
     def prepare():
         if write and batched and not top.exists():
@@ -853,7 +889,7 @@ def _main(method: str, argv, ctx: dict) -> Path:
         r.resume = resumed
     states = [r.restore_newest(t) if write else t for r, t in zip(runs, templates)]
     if batched and write:
-        finished = [int(mod.evaluations(s)) >= budget for s in states]
+        finished = [reached(s) is not None for s in states]
         gens = [int(s.generation) for s, f in zip(states, finished) if not f]
         for i, r in enumerate(runs):
             if not finished[i] and int(states[i].generation) != min(gens):
@@ -861,8 +897,8 @@ def _main(method: str, argv, ctx: dict) -> Path:
     states = [_broadcast_state(s) for s in states]
     for r, s in zip(runs, states):
         r.start(s)
-        if batched and int(mod.evaluations(s)) >= budget:
-            r.finish(s, "budget")  # finished before the kill: its files are rewritten, unchanged
+        if batched and reached(s) is not None:
+            r.finish(s, reached(s))  # finished before the kill: its files are rewritten, unchanged
     live = [i for i, r in enumerate(runs) if not r.done]
     if not live:
         print(f"[{method}] every seed of {top} had already finished", flush=True)
@@ -872,15 +908,16 @@ def _main(method: str, argv, ctx: dict) -> Path:
         seeds_txt = (f"seed {r.seed}" if not batched else
                      f"{len(live)} seeds {[runs[i].seed for i in live]} in one program")
         if not any(runs[i].resume for i in live):
-            print(f"[{method}] new run in {top}: preset {run0['preset']}, {seeds_txt}, budget "
-                  f"{budget} evaluations, {_agents(cfg)}, horizon {run0['max_steps']}"
+            print(f"[{method}] new run in {top}: preset {run0['preset']}, {seeds_txt}, "
+                  f"{_limits_text(budget, generations)}, {_agents(cfg)}, horizon "
+                  f"{run0['max_steps']}"
                   f"{' (FAKE evaluation)' if run0['fake_eval'] else ''}; backend "
                   f"{jax.default_backend()}, {jax.device_count()} device(s), "
                   f"{jax.process_count()} process(es)", flush=True)
-        if method == "poet" and cfg.archive_capacity < cfg.archive_bound():
+        if method == "poet" and cfg.archive_capacity < cfg.archive_bound(generations):
             print(f"[{method}] warning: archive_capacity {cfg.archive_capacity} < "
-                  f"{cfg.archive_bound()} rows the budget could need; admissions stop when it is "
-                  f"full", flush=True)
+                  f"{cfg.archive_bound(generations)} rows the run could need; admissions stop when "
+                  f"it is full", flush=True)
     runs = [runs[i] for i in live]
     if batched:
         from poetjax import seeds
@@ -899,10 +936,28 @@ def _main(method: str, argv, ctx: dict) -> Path:
     return top
 
 
+def _reached(mod, state, budget, generations) -> str | None:
+    """The limit ``state`` has reached (``"generations"`` first, then ``"budget"``), or None."""
+    if generations is not None and int(state.generation) >= generations:
+        return "generations"
+    if budget is not None and int(mod.evaluations(state)) >= budget:
+        return "budget"
+    return None
+
+
+def _limits_text(budget, generations) -> str:
+    """The start line's limits, e.g. "1000 generations, no evaluation cap"."""
+    gens = "no generation limit" if generations is None else f"{generations} generations"
+    cap = "no evaluation cap" if budget is None else f"budget {budget} evaluations"
+    return f"{gens}, {cap} (whichever comes first)" if None not in (budget, generations) else (
+        f"{gens}, {cap}")
+
+
 def _loop(method, args, runs, state, step, views, pick, budget, generations, options,
           batched) -> None:
-    """Generations until every run has spent its budget (or ``--generations``): records, progress,
-    checkpoints. A batched run's seeds advance in lockstep; a finished seed's slot is ignored."""
+    """Generations until every run has reached ``generations`` or spent its ``budget`` (either may be
+    None, not both): records, progress, checkpoints. A batched run's seeds advance in lockstep; a
+    finished seed's slot is ignored."""
     mod = METHODS[method]
     host = _to_host(state)
     gen = int(host.generation if host.generation.ndim == 0 else host.generation[0])
@@ -911,12 +966,9 @@ def _loop(method, args, runs, state, step, views, pick, budget, generations, opt
     try:
         while True:
             for r, s in zip(runs, per_run):
-                if not r.done and int(mod.evaluations(s)) >= budget:
-                    r.finish(s, "budget")
-            if generations is not None and gen >= generations:
-                for r, s in zip(runs, per_run):
-                    if not r.done:
-                        r.finish(s, "generations")
+                why = _reached(mod, s, budget, generations)
+                if not r.done and why is not None:
+                    r.finish(s, why)
             if all(r.done for r in runs):
                 break
             t0 = time.perf_counter()
@@ -936,7 +988,8 @@ def _loop(method, args, runs, state, step, views, pick, budget, generations, opt
                 eta = math.nan
             else:
                 rate = (evals - evals_first_done) / max(now - t_first_done, 1e-9)
-                left_e = max(budget - evals, 0) / max(rate, 1e-9)
+                left_e = (math.inf if budget is None
+                          else max(budget - evals, 0) / max(rate, 1e-9))
                 gen_rate = (steps_here - 1) / max(now - t_first_done, 1e-9)
                 left_g = (math.inf if generations is None
                           else max(generations - gen, 0) / max(gen_rate, 1e-9))
@@ -950,7 +1003,8 @@ def _loop(method, args, runs, state, step, views, pick, budget, generations, opt
                         print(f"[{method}] this is a long run on a CPU; for a quick look use "
                               f"--preset quick (or --preset smoke)", flush=True)
             if runs[0].write:
-                print(_progress_line(method, mod, metrics, recs, batched, budget, dt, eta),
+                print(_progress_line(method, mod, metrics, recs, batched, budget, generations,
+                                     dt, eta),
                       flush=True)
             if gen % int(options["checkpoint_every"]) == 0:
                 for r, s in zip(runs, per_run):
@@ -970,27 +1024,34 @@ def _loop(method, args, runs, state, step, views, pick, budget, generations, opt
         r.close()
 
 
-def _progress_line(method, mod, metrics, recs, batched, budget, dt, eta) -> str:
-    """One line per generation: generation, evaluations of the budget, pairs, best fitness, ETA
+def _progress_line(method, mod, metrics, recs, batched, budget, generations, dt, eta) -> str:
+    """One line per generation: generation (of ``generations``), evaluations (of the budget, if
+    any; POET: by kind, training / transfer / minimal criterion), pairs, best fitness, ETA
     (a batch: the least-advanced seed's evaluations, the range of pairs, the best over seeds)."""
     gen = int(recs[0][1]["generation"])
     evals = min(int(rec["evaluations"]) for _, rec in recs)
     pairs = sorted({int(rec["active_pairs"]) for _, rec in recs})
     best = max(float(rec["best_fitness"]) if rec["best_fitness"] is not None else -math.inf
                for _, rec in recs) if batched else float(metrics["best_fitness"])
+    head = f"gen {gen:5d}" + ("" if generations is None else f"/{generations}")
     if batched:
-        head = f"gen {gen:5d} | seeds {len(recs)} running"
+        head = f"{head} | seeds {len(recs)} running"
         extra = ""
         annecs = "-".join(str(v) for v in sorted({int(rec.get("annecs", 0)) for _, rec in recs}))
     else:
-        head = f"gen {gen:5d}"
         extra = mod.progress(metrics)
         nonfinite = recs[0][1].get("nonfinite")
         if nonfinite:
             extra = f"{extra + ' | ' if extra else ''}non-finite episodes {nonfinite}"
         annecs = str(int(metrics.get("annecs", 0)))
     pairs_txt = str(pairs[0]) if len(pairs) == 1 else f"{pairs[0]}-{pairs[-1]}"
-    return (f"[{method}] {head} | evals {evals}/{budget} ({100.0 * evals / budget:5.1f}%) | pairs "
+    evals_txt = f"evals {evals}" + ("" if budget is None else
+                                    f"/{budget} ({100.0 * evals / budget:5.1f}%)")
+    kinds = recs[0][1].get("evaluations_by_kind")
+    if not batched and method == "poet" and kinds:
+        evals_txt += (f" (train {kinds['training']}, transfer {kinds['transfer']}, "
+                      f"MC {kinds['mc']})")
+    return (f"[{method}] {head} | {evals_txt} | pairs "
             f"{pairs_txt} | best {_fmt(best)} | ANNECS {annecs}{' | ' + extra if extra else ''} "
             f"| {dt:.2f} s | ETA {_fmt_duration(eta)}")
 

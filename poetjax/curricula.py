@@ -5,7 +5,8 @@ the same way (2P per generation); with ``optimizer="es"`` they train one ES agen
 controller, fixed body, ``poetjax.es``; 2K + 1 evaluations per generation) instead, exactly as POET
 would (``poetjax.optimizers``). They share POET's protocol so one runner drives all three methods::
 
-    Method.Config            frozen, hashable config dataclass (``ga`` and ``budget`` fields)
+    Method.Config            frozen, hashable config dataclass (``ga`` and ``budget`` fields;
+                             ``budget``: an optional evaluation cap, None by default)
     Method.init(key, cfg)    -> state pytree
     Method.step(state, cfg, eval_fn) -> (state, metrics: dict of arrays)
     Method.evaluations(state) -> () int32
@@ -59,8 +60,8 @@ def _check_common(name, cfg):
     if not isinstance(cfg.ga, GAConfig):
         bad("ga", "a poetjax.ga.GAConfig")
     optimizers.check(cfg.optimizer, cfg, name)
-    if not _is_int(cfg.budget) or not 1 <= cfg.budget <= BUDGET_MAX:
-        bad("budget", f"an int in [1, {BUDGET_MAX}]")
+    if cfg.budget is not None and (not _is_int(cfg.budget) or not 1 <= cfg.budget <= BUDGET_MAX):
+        bad("budget", f"None (no cap) or an int in [1, {BUDGET_MAX}]")
     return bad
 
 
@@ -75,10 +76,10 @@ def _evaluations(state) -> jax.Array:
 
 @dataclasses.dataclass(frozen=True)
 class StaticConfig:
-    """Static curriculum: the GA (or ES, ``optimizer="es"``) on one flat environment for ``budget``
-    evaluations."""
+    """Static curriculum: the GA (or ES, ``optimizer="es"``) on one flat environment; ``budget``: an
+    optional cap on its evaluations (``None``: none, the runner's ``--generations`` governs)."""
 
-    budget: int = 384_000
+    budget: int | None = None
     ga: GAConfig = dataclasses.field(default_factory=GAConfig)
     optimizer: str = "ga"
     es: ESConfig = dataclasses.field(default_factory=ESConfig)
@@ -176,9 +177,9 @@ class Static:
 
 @dataclasses.dataclass(frozen=True)
 class RRIConfig:
-    """Round-robin incremental curriculum (see the module docstring)."""
+    """Round-robin incremental curriculum (see the module docstring); ``budget`` as Static's."""
 
-    budget: int = 384_000
+    budget: int | None = None
     block: int = 5
     harden_threshold: float = 150.0
     roughness_first: float = 0.6

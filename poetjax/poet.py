@@ -97,8 +97,11 @@ class POETConfig:
     individual's 4-rollout mean, freshly evaluated"); an int k freshly evaluates only the k best by
     stored fitness (cheaper, k evaluations per score). ``proposal_transfer`` additionally trains every
     candidate population for ``proposal_generations`` GA generations in the target environment
-    before scoring it (the paper uses direct transfer only). ``budget`` is the total number of
-    evaluations of a run (checked by the runner between generations).
+    before scoring it (the paper uses direct transfer only). ``budget`` is an optional cap on the
+    total number of evaluations of a run (training, transfers and minimal-criterion checks together;
+    checked by the runner between generations); ``None`` (the default, as in the paper): no cap, the
+    run's length is its number of generations (the runner's ``--generations``, 1000 in the paper:
+    the root pair trains as long as a Static run).
 
     ``optimizer`` picks the agent optimiser of every pair (``poetjax.optimizers``): ``"ga"`` (the
     paper's GA, config ``ga``) or ``"es"`` (OpenAI-ES on the controller with a fixed body, as in
@@ -119,7 +122,7 @@ class POETConfig:
     proposal_transfer: bool = False
     proposal_generations: int = 1
     score_top_k: int | None = None
-    budget: int = 384_000
+    budget: int | None = None
     ga: GAConfig = dataclasses.field(default_factory=GAConfig)
     optimizer: str = "ga"
     es: ESConfig = dataclasses.field(default_factory=ESConfig)
@@ -149,8 +152,9 @@ class POETConfig:
         if self.score_top_k is not None and (not _is_int(self.score_top_k)
                                              or not 1 <= self.score_top_k <= self.ga.pop_size):
             bad("score_top_k", f"None or an int in [1, ga.pop_size = {self.ga.pop_size}]")
-        if not _is_int(self.budget) or not 1 <= self.budget <= BUDGET_MAX:
-            bad("budget", f"an int in [1, {BUDGET_MAX}]")
+        if self.budget is not None and (not _is_int(self.budget)
+                                        or not 1 <= self.budget <= BUDGET_MAX):
+            bad("budget", f"None (no cap) or an int in [1, {BUDGET_MAX}]")
 
     @property
     def score_k(self) -> int:
@@ -158,13 +162,18 @@ class POETConfig:
         opt, ocfg = optimizers.of(self)
         return opt.evaluations_per_score(ocfg, self.score_top_k)
 
-    def archive_bound(self) -> int:
-        """Archive rows a run can need at most: the root plus ``max_admitted`` per creation, with as
-        many generations as the budget allows for a single pair (2P evaluations each for the GA,
-        2K + 1 for ES)."""
+    def archive_bound(self, generations: int | None = None) -> int:
+        """Archive rows a run can need at most: the root plus ``max_admitted`` per creation, over
+        ``generations`` generations or as many as the budget allows for a single pair (2P
+        evaluations each for the GA, 2K + 1 for ES), whichever is fewer. ValueError when neither
+        bounds the run."""
         opt, ocfg = optimizers.of(self)
-        max_gens = self.budget // opt.evaluations_per_generation(ocfg) + 1
-        return 1 + self.max_admitted * (max_gens // self.create_every)
+        bounds = [] if generations is None else [int(generations)]
+        if self.budget is not None:
+            bounds.append(self.budget // opt.evaluations_per_generation(ocfg) + 1)
+        if not bounds:
+            raise ValueError("archive_bound: the run has neither a generation limit nor a budget")
+        return 1 + self.max_admitted * (min(bounds) // self.create_every)
 
 
 Config = POETConfig
