@@ -17,8 +17,11 @@ report to ``OUT/report`` at the end.
 Flags: ``--seeds N`` (seeds 0..N-1) or ``--seed-list 3,4``; ``--methods static,rri,poet`` (a method
 may carry an optimiser variant, ``<method>-<optimizer>``: ``poet-es`` is POET with OpenAI-ES on the
 controller and a fixed body, ``--optimizer es``, in ``OUT/poet-es-seed<s>``);
-``--preset {smoke,quick,paper}``; ``--budget``; ``--generations`` (cap per run); ``--out``;
-``--report``; hidden ``--fake-eval`` (tests).
+``--preset {smoke,quick,paper}``; ``--generations`` (every run's length; default the preset's,
+the same for every method, so the study compares equal-age populations); ``--budget`` (an optional
+total evaluation cap per run: it can end POET, whose extra pairs cost evaluations, earlier than the
+others; the report then flags the unequal lengths); ``--out``; ``--report``; hidden ``--fake-eval``
+(tests).
 """
 
 from __future__ import annotations
@@ -48,8 +51,8 @@ def run_dir(out, method: str, seed: int) -> Path:
 
 
 def status(path: Path) -> str:
-    """'missing', 'finished' or 'unfinished' (has a config but did not reach its budget /
-    generation cap, or has no final population)."""
+    """'missing', 'finished' or 'unfinished' (has a config but did not reach its generations /
+    budget, or has no final population)."""
     if not (path / "config.json").exists():
         return "missing"
     if not (path / "final_population.npz").exists():
@@ -66,8 +69,9 @@ def status(path: Path) -> str:
     if last is None:
         return "unfinished"
     cap = (cfg.get("options") or {}).get("generations")
-    if last["evaluations"] >= cfg["config"]["budget"] or (cap is not None and
-                                                          last["generation"] >= cap):
+    budget = cfg["config"].get("budget")
+    if (budget is not None and last["evaluations"] >= budget) or (cap is not None and
+                                                                  last["generation"] >= cap):
         return "finished"
     return "unfinished"
 

@@ -208,7 +208,13 @@ def counting_eval(key, weights, legs, env):
 def test_poet_with_es_counts_evaluations_and_resets_copied_agents():
     cfg = runner.build_config("poet", "smoke", optimizer="es")
     assert cfg.optimizer == "es" and cfg.es.antithetic_pairs == runner.ES_PAIRS["smoke"] == K
-    assert cfg.score_k == 1 and cfg.archive_bound() == 1 + 2 * ((1500 // 17 + 1) // 4)
+    assert cfg.budget is None and cfg.score_k == 1
+    assert cfg.archive_bound(runner.GENERATIONS["smoke"]) == 1 + 2 * (16 // 4)
+    capped = dataclasses.replace(cfg, budget=1500)  # 1500 // 17 + 1 = 89 generations at most
+    assert capped.archive_bound() == capped.archive_bound(1000) == 1 + 2 * (89 // 4)
+    assert capped.archive_bound(16) == 1 + 2 * (16 // 4)
+    with pytest.raises(ValueError, match="neither a generation limit nor a budget"):
+        cfg.archive_bound()
     opt, ocfg = optimizers.of(cfg)
     assert opt is optimizers.ES and ocfg is cfg.es
     st = poet.init(jax.random.PRNGKey(0), cfg)

@@ -120,7 +120,8 @@ def _set(path, value):
     ("options.keep", "3", "options.keep = '3' is invalid: must be an int >= 1"),
     # out of range / misspelt
     ("config.ga.pop_size", 0, "GAConfig.pop_size = 0 is invalid: must be an even int >= 2"),
-    ("config.budget", -1, "POETConfig.budget = -1 is invalid: must be an int in [1, 2000000000]"),
+    ("config.budget", -1, "POETConfig.budget = -1 is invalid: must be None (no cap) or an int in "
+     "[1, 2000000000]"),
     ("config.ga.crowding", "determinstic", "GAConfig.crowding = 'determinstic' is invalid: must be "
                                            "one of ('deterministic', 'rtr')"),
     ("run.seed", -3, "run.seed = -3 is invalid: must be an int in [0, "),
@@ -129,6 +130,13 @@ def _set(path, value):
     ("run.max_steps", KeyError, "missing field run.max_steps (an int >= 1)"),
     ("options.checkpoint_every", 0, "options.checkpoint_every = 0 is invalid: must be an int >= 1"),
     ("options.generations", -2, "options.generations = -2 is invalid: must be None or an int >= 0"),
+    ("options.generations", None, "options.generations = None is invalid: must be an int >= 0 "
+                                  "(config.budget is None: the generations are the run's only"),
+    ("run.limit", "budget", "run.limit = 'budget' is invalid: must be one of ('generations', "
+                            "'generations or budget')"),
+    ("run.limit", "generations or budget", "run.limit = 'generations or budget' is invalid: must "
+                                           "be 'generations' (config.budget is None)"),
+    ("run.limit", KeyError, "missing field run.limit (one of ('generations', "),
     ("format_version", 99, "format_version 99 is not supported"),
     ("method", "evolve", "method = 'evolve' is invalid: must be one of"),
 ])
