@@ -9,7 +9,9 @@ Writes ``poetjax.analysis.report.FIGURES`` (PNGs: diversity over generations, fi
 feature maps and QD grids, global and local generalisation, the morphology strip), ``report.md``
 (each paper finding: what was measured and whether it holds) and ``results.json``. Runs made with
 ``--fake-eval`` are scored with the runner's fake evaluation (and the report says so); real runs
-with ``poetjax.evaluate.make_eval_fn(rollouts, max_steps)`` of their own config.
+with ``poetjax.evaluate.make_eval_fn(rollouts, max_steps)`` of their own config. Every measure
+is taken over one matched generation window (report.md names it); runs of unequal length are
+refused (``--allow-unequal``: reported, flagged, without the suites).
 """
 
 from __future__ import annotations
@@ -59,13 +61,19 @@ def main(argv=None) -> dict:
     ap.add_argument("--env-batch", type=int, default=None,
                     help="environments per vmapped chunk when scoring (default: all at once)")
     ap.add_argument("--eval-seed", type=int, default=0, help="rollout keys of the suites")
+    ap.add_argument("--allow-unequal", action="store_true",
+                    help="report runs of unequal length anyway (flagged; every measure over the "
+                         "common generation window; the suites are not measured)")
     args = ap.parse_args(argv)
     cfg = report.ReportConfig(suite=suites.SuiteConfig(per_category=args.per_category),
                               local_per_class=args.local_per_class, grid_bins=args.grid,
                               strip_every=args.strip_every, env_batch=args.env_batch,
-                              eval_seed=args.eval_seed)
+                              eval_seed=args.eval_seed, allow_unequal=args.allow_unequal)
     t0 = time.perf_counter()
-    res = report.build(expand(args.runs), args.out, eval_fn_for, cfg)
+    try:
+        res = report.build(expand(args.runs), args.out, eval_fn_for, cfg)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     print(f"[report] done in {time.perf_counter() - t0:.0f} s: {Path(args.out) / 'report.md'}")
     for f in res["findings"]:
         print(f"[report]   {f['verdict']:>15}: {f['finding']}")

@@ -50,21 +50,38 @@ def mean_sd_by_generation(curves):
     return gens, mean, np.nan_to_num(sd), n
 
 
-def diversity_over_generations(curves: dict, x: str = "generation") -> Figure:
-    """Population diversity through evolution, mean +- sd over runs per method (paper Fig. 4 left).
-    ``curves`` {method: [(x (G,), diversity (G,)) per run]}."""
-    fig = new_figure(6.0, 3.6)
-    ax = fig.add_subplot(1, 1, 1)
+def diversity_over_generations(curves: dict, eval_curves: dict | None = None,
+                               window: str = "") -> Figure:
+    """Population diversity through evolution (paper Fig. 4 left). Left panel: mean +- sd over runs
+    per method on the generation axis; ``curves`` {method: [(generation (G,), diversity (G,)) per
+    run]}. Right panel (when ``eval_curves`` {method: [(evaluations (G,), diversity (G,)) per
+    run]} is given): every run's curve on the evaluations axis (runs of one method spend different
+    evaluations per generation, so no mean), which shows what POET's extra pairs cost. ``window``:
+    the matched generation window, for the title."""
+    two = bool(eval_curves)
+    fig = new_figure(11.0 if two else 6.0, 3.6)
+    ax = fig.add_subplot(1, 2 if two else 1, 1)
     for m, cs in curves.items():
         g, mean, sd, _ = mean_sd_by_generation(cs)
         ax.plot(g, mean, color=_color(m), label=f"{_label(m)} (n={len(cs)})")
         ax.fill_between(g, mean - sd, mean + sd, color=_color(m), alpha=0.2, hatch="//",
                         linewidth=0)
-    ax.set_xlabel(x)
+    ax.set_xlabel("generation")
     ax.set_ylabel("population diversity (mean L1, px)")
-    ax.set_title("Morphological diversity through evolution (POET: the flat pair)", fontsize=10)
+    ax.set_title("Morphological diversity through evolution (POET: the flat pair)"
+                 + (f"\n{window}" if window else ""), fontsize=9)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
+    if two:
+        ax2 = fig.add_subplot(1, 2, 2, sharey=ax)
+        for m, cs in eval_curves.items():
+            for i, (e, d) in enumerate(cs):
+                ax2.plot(e, d, color=_color(m), alpha=0.7, linewidth=1.0,
+                         label=f"{_label(m)} (one line per run)" if i == 0 else None)
+        ax2.set_xlabel("evaluations (training + transfers + minimal-criterion checks)")
+        ax2.set_title("The same curves against the evaluations spent", fontsize=9)
+        ax2.legend(fontsize=8)
+        ax2.grid(alpha=0.3)
     return fig
 
 

@@ -2,12 +2,19 @@
 
 ``build(run_dirs, out_dir, eval_fn_for)`` reads every run (``rundirs.load``), measures
 
-* diversity: the per-generation curve of metrics.jsonl (POET: the oldest, flat pair) and the final
-  population's diversity (``diversity.population`` of the tracked final population);
-* feature maps: every body of ``morphologies.bin`` (all populations), the QD grid per run, the
-  fraction of cells holding a "good" body (best fitness >= ``quality_fraction`` x the best cell of
-  any run) and the late coverage (fraction of cells visited by the tracked population in the last
-  ``late_fraction`` of its generations: a low value = converged morphologies);
+Every across-method measure is taken at matched generations (``poetjax.analysis.matching``): over
+the window ``0..G``, ``G`` the shortest run's last generation, which report.md names. Runs of unequal
+length are refused unless ``ReportConfig.allow_unequal`` (then they are flagged, every
+per-generation measure uses the window, "final" diversity is taken at generation ``G`` from
+morphologies.bin, and the suites, which score final populations, are not measured).
+
+* diversity: the per-generation curve of metrics.jsonl (POET: the oldest, flat pair) up to ``G``,
+  also against the evaluations spent; its mean over generations ``1..G``; the diversity at
+  generation ``G`` (``diversity.population`` of the tracked population);
+* feature maps: every body of ``morphologies.bin`` (all populations) up to generation ``G``, the
+  QD grid per run, the fraction of cells holding a "good" body (best fitness >= ``quality_fraction``
+  x the best cell of any run) and the late coverage (fraction of cells visited by the tracked
+  population in the last ``late_fraction`` of the window: a low value = converged morphologies);
 * generalisation: the tracked final population scored in the 50 environments of the global suite
   (one batched call per run); local generalisation: each final population scored in mutations of
   its own environment(s) (one batched call per run);
@@ -31,7 +38,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from poetjax.analysis import diversity, feature_maps, figures, rundirs, scoring, stats, suites
+from poetjax.analysis import (diversity, feature_maps, figures, matching, rundirs, scoring, stats,
+                              suites)
 
 FIGURES = ("diversity_over_generations.png", "final_diversity.png", "feature_maps.png",
            "generalisation.png", "local_generalisation.png", "morphology_strip.png")
@@ -42,7 +50,9 @@ class ReportConfig:
     """suite: the global suite; local_counts / local_per_class: the local suites; grid_bins: QD
     grid cells per axis; strip_every: the morphology strip's interval (the paper's 40; shorter runs
     get ~8 frames); eval_seed: rollout keys of the suites (the same for every run); env_batch:
-    environments per vmapped chunk (None: all); quality_fraction, late_fraction: see the module."""
+    environments per vmapped chunk (None: all); quality_fraction, late_fraction: see the module;
+    allow_unequal: report runs of unequal length (flagged, suites not measured) instead of
+    refusing them."""
 
     suite: suites.SuiteConfig = suites.SuiteConfig()
     local_counts: tuple = suites.LOCAL_COUNTS
@@ -53,6 +63,7 @@ class ReportConfig:
     env_batch: int | None = None
     quality_fraction: float = 0.5
     late_fraction: float = 0.25
+    allow_unequal: bool = False
 
 
 # --------------------------------------------------------------------------------------------------
@@ -88,22 +99,43 @@ def _local(run, eval_fn, cfg) -> dict:
     return {int(k): s[i * n:(i + 1) * n] for i, k in enumerate(cfg.local_counts)}
 
 
-def _late_coverage(run, cfg) -> float:
+def _late_coverage(run, cfg, end: int) -> float:
+    """Feature-map coverage of the tracked population over the late part of the window 0..end."""
     h = run.history.tracked()
+    h = h.select(h.generation <= end)
     if len(h.generation) == 0:
         return float("nan")
-    g_max = int(h.generation.max())
-    late = h.select(h.generation >= max(1, int(np.ceil((1 - cfg.late_fraction) * g_max))))
+    late = h.select(h.generation >= matching.late_start(end, cfg.late_fraction))
     if len(late.generation) == 0:
-        late = h.select(h.generation == g_max)
+        late = h.select(h.generation == int(h.generation.max()))
     legs, fit, _ = late.bodies()
     return feature_maps.qd_grid(legs, fit, cfg.grid_bins).coverage
 
 
-def _best_per_generation(run, every: int):
+def _diversity_at(run, generation: int) -> float:
+    """The tracked population's diversity at ``generation``: the final population's when the run
+    ends there, else the one recorded in morphologies.bin (ValueError if it is not there)."""
+    if run.generations == generation:
+        return float(diversity.population(run.tracked_population()[1]))
     h = run.history.tracked()
+    idx = np.flatnonzero(h.generation == generation)
+    if idx.size == 0:
+        raise ValueError(f"report: {run.path} has no morphologies.bin record of generation "
+                         f"{generation}, the matched window's end")
+    return float(diversity.population(h.legs[idx[0]]))
+
+
+def _evaluations_at(run, generation: int) -> int:
+    """The evaluations a run had spent after ``generation`` (0 before the first)."""
+    e = [r["evaluations"] for r in run.metrics if r["generation"] <= generation]
+    return int(e[-1]) if e else 0
+
+
+def _best_per_generation(run, every: int, end: int | None = None):
+    h = run.history.tracked()
+    last = int(h.generation.max()) if len(h.generation) else -1
     out = []
-    for g in range(0, int(h.generation.max()) + 1 if len(h.generation) else 0, every):
+    for g in range(0, (last if end is None else min(last, end)) + 1, every):
         idx = np.flatnonzero(h.generation == g)
         if idx.size == 0:
             continue
@@ -118,7 +150,10 @@ def _best_per_generation(run, every: int):
 # --------------------------------------------------------------------------------------------------
 
 
-def _claim_greater(name, comps, a, b, what, paper):
+def _claim_greater(name, comps, a, b, what, paper, missing=None):
+    if missing is not None:
+        return {"finding": name, "paper": paper, "measured": f"not measured ({missing})",
+                "verdict": "not measured"}
     try:
         verdict, c = stats.greater(comps, a, b)
     except KeyError:
@@ -134,9 +169,10 @@ def _claim_greater(name, comps, a, b, what, paper):
     return {"finding": name, "paper": paper, "measured": measured, "verdict": verdict}
 
 
-def _claim_similar(name, comps, what, paper):
-    if not comps:
-        return {"finding": name, "paper": paper, "measured": "not measured",
+def _claim_similar(name, comps, what, paper, missing=None):
+    if missing is not None or not comps:
+        return {"finding": name, "paper": paper,
+                "measured": "not measured" + (f" ({missing})" if missing else ""),
                 "verdict": "not measured"}
     sig = [c for c in comps if np.isfinite(c.p_adj) and c.p_adj < stats.ALPHA]
     parts = "; ".join(f"{figures.LABELS.get(c.a, c.a)} vs {figures.LABELS.get(c.b, c.b)} "
@@ -145,10 +181,12 @@ def _claim_similar(name, comps, what, paper):
     return {"finding": name, "paper": paper, "measured": f"{what}: {parts}", "verdict": verdict}
 
 
-def findings(cmp: dict) -> list[dict]:
-    """The paper's findings (§4, §5) checked against this study's comparisons ``cmp``."""
+def findings(cmp: dict, suites_missing: str | None = None) -> list[dict]:
+    """The paper's findings (§4, §5) checked against this study's comparisons ``cmp``;
+    ``suites_missing``: why the suites were not measured (their findings say so), or None."""
     d, dm = cmp["final_diversity"]["final"], cmp["mean_diversity"]["mean"]
     g, lo = cmp["generalisation"], cmp["local_generalisation"]
+    sm = suites_missing
     qd, late = cmp["qd_good_cells"]["good cells"], cmp["late_coverage"]["late coverage"]
     last = max(lo) if lo else 8
     out = [
@@ -163,24 +201,24 @@ def findings(cmp: dict) -> list[dict]:
         _claim_greater("RRI final diversity < Static", d, "static", "rri",
                        "final population diversity", "§5: RRI had decreased diversity"),
         _claim_greater("POET > RRI in flat unseen environments", g.get("flat", []), "poet", "rri",
-                       "scores in the flat category", "Fig. 6, p < 0.0001"),
+                       "scores in the flat category", "Fig. 6, p < 0.0001", sm),
         _claim_greater("Static > RRI in flat unseen environments", g.get("flat", []), "static",
-                       "rri", "scores in the flat category", "Fig. 6, p < 0.0001"),
+                       "rri", "scores in the flat category", "Fig. 6, p < 0.0001", sm),
         _claim_similar("All three similar in simple unseen environments", g.get("simple", []),
-                       "scores in the simple category", "Fig. 6: no significant difference"),
+                       "scores in the simple category", "Fig. 6: no significant difference", sm),
         _claim_greater("RRI > POET in the hardest (three features) environments",
                        g.get("three", []), "rri", "poet", "scores in the three-feature category",
-                       "Fig. 6, p < 0.0001"),
+                       "Fig. 6, p < 0.0001", sm),
         _claim_greater("RRI > Static in the hardest (three features) environments",
                        g.get("three", []), "rri", "static",
-                       "scores in the three-feature category", "Fig. 6, p < 0.0001"),
+                       "scores in the three-feature category", "Fig. 6, p < 0.0001", sm),
         _claim_greater("POET > RRI in its own (original) environments", lo.get(0, []), "poet",
-                       "rri", "local scores, 0 mutations", "Fig. 7, p < 0.05"),
+                       "rri", "local scores, 0 mutations", "Fig. 7, p < 0.05", sm),
         _claim_greater("POET > RRI after 1 mutation of its environments", lo.get(1, []), "poet",
-                       "rri", "local scores, 1 mutation", "Fig. 7, p < 0.05"),
+                       "rri", "local scores, 1 mutation", "Fig. 7, p < 0.05", sm),
         _claim_greater(f"RRI > POET after {last} mutations of their environments",
                        lo.get(last, []), "rri", "poet", f"local scores, {last} mutations",
-                       "Fig. 7, p < 0.05"),
+                       "Fig. 7, p < 0.05", sm),
         _claim_greater("POET finds good controllers for more morphologies than Static", qd,
                        "poet", "static", "fraction of QD cells with a good body",
                        "Fig. 5 / §5 (visual)"),
@@ -239,13 +277,28 @@ def build(run_dirs, out_dir, eval_fn_for, cfg: ReportConfig = ReportConfig(), lo
     groups = rundirs.by_method(runs)
     log(f"[report] {len(runs)} runs: " + ", ".join(f"{figures.LABELS.get(m, m)} x {len(rs)}"
                                                    for m, rs in groups.items()))
+    window = matching.common_window(runs)
+    if not window.equal and not cfg.allow_unequal:
+        raise ValueError("report: " + matching.unequal_message(window, "comparing methods")
+                         + ", or report them anyway, flagged, over the common window with "
+                           "--allow-unequal (the suites are then not measured)")
+    end = window.end
+    suites_missing = None
+    if not window.equal:
+        suites_missing = "runs of unequal length; the suites score final populations"
+        log(f"[report] WARNING: runs of unequal length; every measure uses "
+            f"{window.describe()}; the suites are not measured")
+    log(f"[report] matched window: {window.describe()}")
 
-    # diversity
-    curves = {m: [r.diversity_curve()[0::2] for r in rs] for m, rs in groups.items()}
-    final_div = {m: np.array([diversity.population(r.tracked_population()[1]) for r in rs])
-                 for m, rs in groups.items()}
-    mean_div = {m: np.array([np.nanmean(r.diversity_curve()[2]) if r.metrics else np.nan
-                             for r in rs]) for m, rs in groups.items()}
+    # diversity, on the common window (generation and evaluations axes)
+    cut = {m: [matching.curve_in_window(r.diversity_curve(), end) for r in rs]
+           for m, rs in groups.items()}
+    curves = {m: [(g, d) for g, _, d in cs] for m, cs in cut.items()}
+    eval_curves = {m: [(e, d) for _, e, d in cs] for m, cs in cut.items()}
+    final_div = {m: np.array([_diversity_at(r, end) for r in rs]) for m, rs in groups.items()}
+    mean_div = {m: np.array([matching.mean_in_window(g, d, end) for g, _, d in cs])
+                for m, cs in cut.items()}
+    switches = {str(r.path): matching.tracked_switch(r.history) for r in runs}
 
     # feature maps
     grids = {m: [] for m in groups}
@@ -253,6 +306,8 @@ def build(run_dirs, out_dir, eval_fn_for, cfg: ReportConfig = ReportConfig(), lo
     for m, rs in groups.items():
         for r in rs:
             legs, fit, gen = r.history.bodies()
+            keep = gen <= end
+            legs, fit, gen = legs[keep], fit[keep], gen[keep]
             grids[m].append(feature_maps.qd_grid(legs, fit, cfg.grid_bins))
             if r is rs[0]:
                 bodies[m] = (r.label, legs, fit, gen, grids[m][-1])
@@ -260,9 +315,79 @@ def build(run_dirs, out_dir, eval_fn_for, cfg: ReportConfig = ReportConfig(), lo
                  if np.isfinite(gr.best).any()]
     quality = cfg.quality_fraction * max(cell_best) if cell_best else float("nan")
     good_cells = {m: np.array([gr.filled(quality) for gr in gs]) for m, gs in grids.items()}
-    late_cov = {m: np.array([_late_coverage(r, cfg) for r in rs]) for m, rs in groups.items()}
+    late_cov = {m: np.array([_late_coverage(r, cfg, end) for r in rs])
+                for m, rs in groups.items()}
 
-    # generalisation
+    # generalisation: final populations, so only for runs of one length
+    gen_data, loc_data = {}, {}
+    if suites_missing is None:
+        gen_data, loc_data = score_suites(groups, eval_fn_for, cfg, log)
+
+    cmp = {
+        "final_diversity": _compare_groups({"final": final_div}),
+        "mean_diversity": _compare_groups({"mean": mean_div}),
+        "qd_good_cells": _compare_groups({"good cells": good_cells}),
+        "late_coverage": _compare_groups({"late coverage": late_cov}),
+        "generalisation": _compare_groups(gen_data),
+        "local_generalisation": _compare_groups(loc_data),
+    }
+    found = findings(cmp, suites_missing)
+
+    # figures
+    figs = {}
+    figs["diversity_over_generations.png"] = figures.diversity_over_generations(
+        curves, eval_curves, f"matched window: {window.describe()}")
+    figs["final_diversity.png"] = figures.boxplots_with_stars(
+        {"final population": final_div}, {"final population": cmp["final_diversity"]["final"]},
+        "Morphological diversity of the final populations", "diversity (mean L1, px)")
+    figs["feature_maps.png"] = figures.feature_map_figure(bodies)
+    if suites_missing is None:
+        figs["generalisation.png"] = figures.boxplots_with_stars(
+            gen_data, cmp["generalisation"], "Unseen environments (global suite)", "score",
+            xlabel="category (features above threshold)")
+        figs["local_generalisation.png"] = figures.boxplots_with_stars(
+            {f"{k}": v for k, v in loc_data.items()},
+            {f"{k}": v for k, v in cmp["local_generalisation"].items()},
+            "Own environments mutated k times (local suites)", "score", xlabel="mutations k")
+    strip_info = {}
+    if strips:
+        figs["morphology_strip.png"], strip_info = _strips(groups, cfg, end)
+    for name, fig in figs.items():
+        figures.save(fig, out / name)
+
+    results = {
+        "created": datetime.datetime.now().isoformat(timespec="seconds"),
+        "runs": [{"path": str(r.path), "method": r.method, "seed": r.seed, "preset": r.preset,
+                  "fake_eval": r.fake_eval, "generations": r.generations,
+                  "evaluations": r.metrics[-1]["evaluations"] if r.metrics else 0,
+                  "evaluations_at_window_end": _evaluations_at(r, end),
+                  "tracked_switch": switches[str(r.path)]}
+                 for r in runs],
+        "window": {"start": 0, "end": end, "equal_length": window.equal,
+                   "text": window.describe(), "suites_missing": suites_missing},
+        "config": _jsonable(dataclasses.asdict(cfg)),
+        "final_diversity": final_div, "mean_diversity": mean_div,
+        "qd_quality_threshold": quality, "qd_good_cells": good_cells,
+        "late_coverage": late_cov,
+        "generalisation": {c: {m: v for m, v in d.items()} for c, d in gen_data.items()},
+        "local_generalisation": {k: {m: v for m, v in d.items()} for k, d in loc_data.items()},
+        "comparisons": {k: {g: [_comparison_json(c) for c in cs] for g, cs in v.items()}
+                        for k, v in cmp.items()},
+        "findings": found, "strips": strip_info,
+    }
+    (out / "results.json").write_text(json.dumps(_jsonable(results), indent=1))
+    (out / "report.md").write_text(_markdown(results, runs, groups, cfg, list(figs)))
+    log(f"[report] wrote {len(figs)} figures, report.md and results.json to {out}")
+    results["figures"] = figs
+    return results
+
+
+def score_suites(groups, eval_fn_for, cfg, log=print):
+    """Score every run's tracked final population in the global suite and every final population
+    in its own local suite: ({category: {method: scores}}, {k: {method: scores}}). The suites score
+    FINAL populations, so the runs must have one length (ValueError naming them otherwise)."""
+    matching.require_equal_length([r for rs in groups.values() for r in rs],
+                                  "the generalisation suites (scored on final populations)")
     suite_envs = suites.generalisation_suite(cfg.suite)
     gen_scores = {m: [] for m in groups}
     loc_scores = {m: [] for m in groups}
@@ -276,68 +401,17 @@ def build(run_dirs, out_dir, eval_fn_for, cfg: ReportConfig = ReportConfig(), lo
                 for c in suites.CATEGORIES}
     loc_data = {k: {m: np.concatenate([s[k] for s in loc_scores[m]]) for m in groups}
                 for k in cfg.local_counts}
-
-    cmp = {
-        "final_diversity": _compare_groups({"final": final_div}),
-        "mean_diversity": _compare_groups({"mean": mean_div}),
-        "qd_good_cells": _compare_groups({"good cells": good_cells}),
-        "late_coverage": _compare_groups({"late coverage": late_cov}),
-        "generalisation": _compare_groups(gen_data),
-        "local_generalisation": _compare_groups(loc_data),
-    }
-    found = findings(cmp)
-
-    # figures
-    figs = {}
-    figs["diversity_over_generations.png"] = figures.diversity_over_generations(curves)
-    figs["final_diversity.png"] = figures.boxplots_with_stars(
-        {"final population": final_div}, {"final population": cmp["final_diversity"]["final"]},
-        "Morphological diversity of the final populations", "diversity (mean L1, px)")
-    figs["feature_maps.png"] = figures.feature_map_figure(bodies)
-    figs["generalisation.png"] = figures.boxplots_with_stars(
-        gen_data, cmp["generalisation"], "Unseen environments (global suite)", "score",
-        xlabel="category (features above threshold)")
-    figs["local_generalisation.png"] = figures.boxplots_with_stars(
-        {f"{k}": v for k, v in loc_data.items()},
-        {f"{k}": v for k, v in cmp["local_generalisation"].items()},
-        "Own environments mutated k times (local suites)", "score", xlabel="mutations k")
-    strip_info = {}
-    if strips:
-        figs["morphology_strip.png"], strip_info = _strips(groups, cfg)
-    for name, fig in figs.items():
-        figures.save(fig, out / name)
-
-    results = {
-        "created": datetime.datetime.now().isoformat(timespec="seconds"),
-        "runs": [{"path": str(r.path), "method": r.method, "seed": r.seed, "preset": r.preset,
-                  "fake_eval": r.fake_eval, "generations": r.generations,
-                  "evaluations": r.metrics[-1]["evaluations"] if r.metrics else 0}
-                 for r in runs],
-        "config": _jsonable(dataclasses.asdict(cfg)),
-        "final_diversity": final_div, "mean_diversity": mean_div,
-        "qd_quality_threshold": quality, "qd_good_cells": good_cells,
-        "late_coverage": late_cov,
-        "generalisation": {c: {m: v for m, v in d.items()} for c, d in gen_data.items()},
-        "local_generalisation": {k: {m: v for m, v in d.items()} for k, d in loc_data.items()},
-        "comparisons": {k: {g: [_comparison_json(c) for c in cs] for g, cs in v.items()}
-                        for k, v in cmp.items()},
-        "findings": found, "strips": strip_info,
-    }
-    (out / "results.json").write_text(json.dumps(_jsonable(results), indent=1))
-    (out / "report.md").write_text(_markdown(results, runs, groups, cfg))
-    log(f"[report] wrote {len(figs)} figures, report.md and results.json to {out}")
-    results["figures"] = figs
-    return results
+    return gen_data, loc_data
 
 
-def _strips(groups, cfg):
+def _strips(groups, cfg, end: int):
     from poetjax import render  # lazy: imports the walker geometry
 
     images, labels, info = [], [], {}
     for m, rs in groups.items():
         r = rs[0]
-        every = figures.strip_every(r.generations, cfg.strip_every)
-        best = _best_per_generation(r, every)
+        every = figures.strip_every(min(r.generations, end), cfg.strip_every)
+        best = _best_per_generation(r, every, end)
         if not best:
             continue
         f = render.morphology_strip([b[1] for b in best],
@@ -351,8 +425,9 @@ def _strips(groups, cfg):
     return figures.image_rows(images, labels), info
 
 
-def _markdown(results, runs, groups, cfg) -> str:
+def _markdown(results, runs, groups, cfg, figure_names) -> str:
     fake = any(r.fake_eval for r in runs)
+    win = results["window"]
     lines = ["# Study report", ""]
     lines.append(f"Created {results['created']} from {len(runs)} run directories ("
                  + ", ".join(f"{figures.LABELS.get(m, m)}: {len(rs)}" for m, rs in groups.items())
@@ -368,16 +443,37 @@ def _markdown(results, runs, groups, cfg) -> str:
               "be significant (two runs vs two: the smallest two-sided p is 0.33); the pooled "
               "suite "
               "scores can, but then describe these few populations rather than the methods.", ""]
-    budgets = {m: sorted({r.metrics[-1]["evaluations"] if r.metrics else 0 for r in rs})
-               for m, rs in groups.items()}
-    if len({b for v in budgets.values() for b in v}) > 1:
-        lines += ["**The methods' runs used different numbers of evaluations ("
+    lines += [f"**Matched generation window: {win['text']}.** Every per-generation measure uses "
+              f"it: the diversity curves end at generation {win['end']}; \"throughout the run\" "
+              f"is the mean diversity over generations 1-{win['end']}; late coverage covers "
+              f"generations {matching.late_start(win['end'], cfg.late_fraction)}-{win['end']} "
+              f"(the last {cfg.late_fraction:.0%}); the feature maps hold the bodies of "
+              f"generations 0-{win['end']}; final diversity is that of generation {win['end']}.",
+              ""]
+    if not win["equal_length"]:
+        lines += ["**WARNING: the runs are of unequal length "
+                  + "(" + ", ".join(f"`{r['path']}`: {r['generations']}" for r in results["runs"])
+                  + " generations), so the populations compared at the end of the window are not "
+                  "every run's final ones; the generalisation suites, which score final "
+                  "populations, were not measured.**", ""]
+    evals = {m: sorted({int(r["evaluations_at_window_end"]) for r in results["runs"]
+                        if r["method"] == m}) for m in groups}
+    if len({b for v in evals.values() for b in v}) > 1:
+        lines += ["At generation " + str(win["end"]) + " the methods had spent different numbers "
+                  "of evaluations ("
                   + ", ".join(f"{figures.LABELS.get(m, m)}: {'/'.join(map(str, v))}"
-                              for m, v in budgets.items())
-                  + "), so these comparisons confound the method with its budget** (the smoke and "
-                  "quick presets give POET a larger budget; the paper preset gives every method "
-                  "384 000).",
-                  ""]
+                              for m, v in evals.items())
+                  + "): the populations compared have the same age, and POET paid for its extra "
+                  "pairs (transfers, minimal-criterion checks, their training); the diversity "
+                  "figure's right panel shows the curves against the evaluations.", ""]
+    switched = [(r, r["tracked_switch"]) for r in results["runs"] if r["tracked_switch"]]
+    for r, sw in switched:
+        inside = sw["generation"] <= win["end"]
+        lines += [f"**Tracked pair of `{r['path']}`: from generation {sw['generation']} on it is "
+                  f"environment {sw['env_id']}, not the root (flat) pair**, which was evicted as "
+                  f"the oldest pair past max_pairs; the curves and measures follow the oldest "
+                  f"active pair" + ("" if inside else f" (after the window's end, generation "
+                                                      f"{win['end']})") + ".", ""]
     lines += ["## Findings of the paper", "", "| # | finding (paper) | measured here | verdict |",
               "|---|---|---|---|"]
     for i, f in enumerate(results["findings"], 1):
@@ -385,12 +481,18 @@ def _markdown(results, runs, groups, cfg) -> str:
                      f"**{f['verdict']}** |")
     lines += ["", "## Figures", ""]
     for name in FIGURES:
-        lines.append(f"![{name}]({name})")
-    lines += ["", "## Runs", "", "| run | method | seed | preset | generations | evaluations |",
-              "|---|---|---|---|---|---|"]
+        if name in figure_names:
+            lines.append(f"![{name}]({name})")
+    lines += ["", "## Runs", "", "| run | method | seed | preset | generations | evaluations | "
+              f"evaluations at generation {win['end']} | tracked pair |",
+              "|---|---|---|---|---|---|---|---|"]
     for r in results["runs"]:
+        sw = r["tracked_switch"]
+        tracked = ("root throughout" if not sw else
+                   f"root until {sw['generation'] - 1}, then environment {sw['env_id']}")
         lines.append(f"| `{r['path']}` | {r['method']} | {r['seed']} | {r['preset']} | "
-                     f"{r['generations']} | {r['evaluations']} |")
+                     f"{r['generations']} | {r['evaluations']} | "
+                     f"{r['evaluations_at_window_end']} | {tracked} |")
     lines += ["", "## Settings", "",
               f"- global suite: {cfg.suite.per_category} environments x {len(suites.CATEGORIES)} "
               f"categories {suites.CATEGORIES}, seed {cfg.suite.seed}, thresholds roughness "
@@ -403,6 +505,7 @@ def _markdown(results, runs, groups, cfg) -> str:
               f"- QD grid {cfg.grid_bins} x {cfg.grid_bins}; good cell: best fitness >= "
               f"{cfg.quality_fraction} x best cell of any run = "
               f"{results['qd_quality_threshold']:.4g}",
-              f"- late coverage: the last {cfg.late_fraction:.0%} of the tracked population's "
-              f"generations", ""]
+              f"- late coverage: the last {cfg.late_fraction:.0%} of the matched window "
+              f"(generations {matching.late_start(win['end'], cfg.late_fraction)}-{win['end']})",
+              ""]
     return "\n".join(lines) + "\n"
