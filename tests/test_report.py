@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from poetjax.analysis import report, rundirs
 
@@ -58,3 +59,78 @@ def test_study_then_report_end_to_end(tmp_path):
         got = results["final_diversity"][run.method][0]
         np.testing.assert_allclose(got, m, rtol=1e-4)
     assert results["strips"]["poet"]["generations"][0] == 0
+    # equal-length runs: report.md names the matched window; the figure has both axes
+    assert results["window"] == {"start": 0, "end": 3, "equal_length": True,
+                                 "text": "generations 0-3 (every run ran 3 generations)",
+                                 "suites_missing": None}
+    assert "Matched generation window: generations 0-3 (every run ran 3 generations)" in md
+    assert "WARNING" not in md
+    fig = res["figures"]["diversity_over_generations.png"]
+    assert [ax.get_xlabel().split(" ")[0] for ax in fig.axes[:2]] == ["generation", "evaluations"]
+
+
+def test_report_matches_generations_refuses_unequal_runs_and_names_the_tracked_switch(tmp_path):
+    """Runs of unequal length (POET 16 generations, Static 10): the report and the suites refuse
+    them, naming the lengths; with ``allow_unequal`` every per-generation measure uses the common
+    window 0-10 (report.md names it and flags the runs) and the suites are not measured. The smoke
+    POET run evicts its root pair (4 pairs at most), and the report says from which generation the
+    tracked pair is another one."""
+    from experiments import report as report_cli
+    from experiments import runner
+    from experiments.report import eval_fn_for
+    from poetjax.analysis import diversity, matching
+
+    poet_dir, static_dir = tmp_path / "poet-seed0", tmp_path / "static-seed0"
+    runner.main("poet", ["--preset", "smoke", "--fake-eval", "--out", str(poet_dir)])
+    runner.main("static", ["--preset", "smoke", "--fake-eval", "--generations", "10", "--out",
+                           str(static_dir)])
+    dirs = [static_dir, poet_dir]
+    with pytest.raises(ValueError, match=r"comparing methods needs runs of equal length(.|\n)*"
+                                         r"10 generations: .*static-seed0(.|\n)*16 generations"):
+        report.build(dirs, tmp_path / "r0", eval_fn_for, strips=False)
+    with pytest.raises(SystemExit, match="--allow-unequal"):
+        report_cli.main([str(d) for d in dirs] + ["--out", str(tmp_path / "r1")])
+    runs = [rundirs.load(d) for d in dirs]
+    with pytest.raises(ValueError, match=r"the generalisation suites \(scored on final "
+                                         r"populations\) needs runs of equal length"):
+        report.score_suites(rundirs.by_method(runs), eval_fn_for, report.ReportConfig())
+    assert not (tmp_path / "r0" / "report.md").exists()
+
+    cfg = report.ReportConfig(allow_unequal=True, grid_bins=8)
+    res = report.build(dirs, tmp_path / "r", eval_fn_for, cfg, strips=False)
+    assert res["window"]["end"] == 10 and not res["window"]["equal_length"]
+    md = (tmp_path / "r" / "report.md").read_text()
+    assert "Matched generation window: generations 0-10, the shortest run's" in md
+    assert "late coverage covers generations 8-10" in md
+    assert "WARNING: the runs are of unequal length" in md
+    suite_findings = [f for f in res["findings"] if "Fig. 6" in f["paper"] or "Fig. 7" in f["paper"]]
+    assert len(suite_findings) == 8
+    assert all(f["verdict"] == "not measured" and "unequal length" in f["measured"]
+               for f in suite_findings)
+    assert not (tmp_path / "r" / "generalisation.png").exists()
+    # every measure at generation <= 10, POET included
+    poet = rundirs.load(poet_dir)
+    rec = {r["generation"]: r for r in poet.metrics}
+    np.testing.assert_allclose(res["mean_diversity"]["poet"][0],
+                               np.mean([rec[g]["diversity"] for g in range(1, 11)]))
+    np.testing.assert_allclose(res["final_diversity"]["poet"][0], rec[10]["diversity"], rtol=1e-4)
+    tracked = poet.history.tracked()
+    at10 = tracked.legs[np.flatnonzero(tracked.generation == 10)[0]]
+    assert res["final_diversity"]["poet"][0] == pytest.approx(diversity.population(at10))
+    run_rows = {r["method"]: r for r in res["runs"]}
+    assert run_rows["poet"]["generations"] == 16
+    assert run_rows["poet"]["evaluations_at_window_end"] == rec[10]["evaluations"]
+    # the diversity figure: generation axis cut at 10, and an evaluations-axis panel
+    fig = res["figures"]["diversity_over_generations.png"]
+    ax_g, ax_e = fig.axes[:2]
+    assert max(max(line.get_xdata()) for line in ax_g.lines) == 10
+    assert "evaluations" in ax_e.get_xlabel()
+    assert max(max(line.get_xdata()) for line in ax_e.lines) == rec[10]["evaluations"]
+    # the root pair was evicted: the tracked pair's switch is reported
+    sw = matching.tracked_switch(poet.history)
+    assert sw is not None and sw["env_id"] != 0
+    assert tracked.env_id[tracked.generation == sw["generation"] - 1][0] == 0
+    assert run_rows["poet"]["tracked_switch"] == sw
+    assert (f"from generation {sw['generation']} on it is environment {sw['env_id']}, not the "
+            f"root (flat) pair") in md
+    assert run_rows["static"]["tracked_switch"] is None
