@@ -28,7 +28,7 @@ Every evaluation is still counted and logged by kind (training / transfer / mini
 * ``paper``: the paper's values (P = 192, 4 rollouts, 1000-step episodes, 1000 generations: a
   Static run's 384 000 evaluations, and POET's root pair trains as long with up to 20 pairs).
 * ``quick``: for a CPU: P = 32, 400-step episodes, fewer POET pairs/children, thresholds scaled by
-  the horizon (400/1000), 150 generations (a quick POET run is about an hour on a 2-core CPU;
+  the horizon (400/1000), 50 generations (a quick POET run is about an hour on a 2-core CPU;
   README "Run time" says how that was estimated).
 * ``smoke``: tiny (P = 8, 100-step episodes, <= 4 pairs, creation every 4 generations, thresholds
   lowered so that environments get created and RRI hardens), 16 generations: a whole run in under
@@ -90,7 +90,7 @@ from poetjax.analysis import history as _history
 PRESETS = ("paper", "quick", "smoke")
 METHODS = {"poet": poet, "static": curricula.Static, "rri": curricula.RRI}
 METHOD_IDS = {"static": 0, "rri": 1, "poet": 2}  # fold_in data of each method's key
-GENERATIONS = {"paper": 1000, "quick": 150, "smoke": 16}  # the run length of every method
+GENERATIONS = {"paper": 1000, "quick": 50, "smoke": 16}  # the run length of every method
 LIMITS = ("generations", "generations or budget")  # config.json run.limit
 HORIZON = {"paper": 1000, "quick": 400, "smoke": 100}
 CHECKPOINT_EVERY = {"paper": 10, "quick": 5, "smoke": 2}
