@@ -955,8 +955,8 @@ def _limits_text(budget, generations) -> str:
 
 def _loop(method, args, runs, state, step, views, pick, budget, generations, options,
           batched) -> None:
-    """Generations until every run has reached ``generations`` or spent its ``budget`` (either may be
-    None, not both): records, progress, checkpoints. A batched run's seeds advance in lockstep; a
+    """Generations until every run has reached ``generations`` or spent its ``budget`` (either may
+    be None, not both): records, progress, checkpoints. A batched run's seeds advance in lockstep; a
     finished seed's slot is ignored."""
     mod = METHODS[method]
     host = _to_host(state)

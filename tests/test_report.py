@@ -103,7 +103,8 @@ def test_report_matches_generations_refuses_unequal_runs_and_names_the_tracked_s
     assert "Matched generation window: generations 0-10, the shortest run's" in md
     assert "late coverage covers generations 8-10" in md
     assert "WARNING: the runs are of unequal length" in md
-    suite_findings = [f for f in res["findings"] if "Fig. 6" in f["paper"] or "Fig. 7" in f["paper"]]
+    suite_findings = [f for f in res["findings"]
+                      if "Fig. 6" in f["paper"] or "Fig. 7" in f["paper"]]
     assert len(suite_findings) == 8
     assert all(f["verdict"] == "not measured" and "unequal length" in f["measured"]
                for f in suite_findings)

@@ -10,6 +10,7 @@ evaluates populations with an ``EvalFn``) and ``figures`` (matplotlib, Agg):
 * ``scoring``       a population's score in many environments in one batched call.
 * ``stats``         Mann-Whitney U, Bonferroni correction, star notation.
 * ``rundirs``       reading a run directory (config, metrics, final population, history).
+* ``matching``      the matched generation window of a set of runs; the tracked pair's switch.
 * ``figures``       the study's figures; ``report`` builds figures + report.md from run dirs.
 
 Submodules are imported on demand (``from poetjax.analysis import diversity``) so that the runner's

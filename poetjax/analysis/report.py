@@ -1,12 +1,12 @@
 """The study report: the paper's figures and a report.md of its findings, from run directories.
 
-``build(run_dirs, out_dir, eval_fn_for)`` reads every run (``rundirs.load``), measures
-
-Every across-method measure is taken at matched generations (``poetjax.analysis.matching``): over
-the window ``0..G``, ``G`` the shortest run's last generation, which report.md names. Runs of unequal
-length are refused unless ``ReportConfig.allow_unequal`` (then they are flagged, every
+Every across-method measure is taken at matched generations (``poetjax.analysis.matching``):
+over the window ``0..G``, ``G`` the shortest run's last generation, which report.md names. Runs of
+unequal length are refused unless ``ReportConfig.allow_unequal`` (then they are flagged, every
 per-generation measure uses the window, "final" diversity is taken at generation ``G`` from
 morphologies.bin, and the suites, which score final populations, are not measured).
+
+``build(run_dirs, out_dir, eval_fn_for)`` reads every run (``rundirs.load``), measures
 
 * diversity: the per-generation curve of metrics.jsonl (POET: the oldest, flat pair) up to ``G``,
   also against the evaluations spent; its mean over generations ``1..G``; the diversity at
