@@ -7,8 +7,9 @@ population), which appends one fixed-size float32 record per population to
     [P, generation, env_id, slot, fitness (P), legs (P * 8)]        (4 + 9 P float32)
 
 For Static and RRI there is one population (env_id 0, slot 0); for POET one record per *active*
-pair (its environment id and slot). Cost: 36 bytes per body; since every body costs at least two
-evaluations, a paper run (384 000 evaluations) writes at most ~7 MB. Generation 0 is the initial
+pair (its environment id and slot). Cost: 36 bytes per body, one record of P bodies per active
+population per generation: a paper Static / RRI run (1000 generations) writes ~7 MB, a paper POET
+run at most 20 x that (~140 MB, 20 active pairs throughout). Generation 0 is the initial
 population (fitness -inf: not evaluated yet). The bodies recorded are the survivors of each
 generation (children that lose their crowding competition are not recorded).
 
