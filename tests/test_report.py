@@ -102,6 +102,9 @@ def test_report_matches_generations_refuses_unequal_runs_and_names_the_tracked_s
     md = (tmp_path / "r" / "report.md").read_text()
     assert "Matched generation window: generations 0-10, the shortest run's" in md
     assert "late coverage covers generations 8-10" in md
+    assert "diversity averaged over generations 1-10: median POET" in md
+    assert "feature-map coverage of generations 8-10: median POET" in md
+    assert "population diversity at generation 10: median POET" in md
     assert "WARNING: the runs are of unequal length" in md
     suite_findings = [f for f in res["findings"]
                       if "Fig. 6" in f["paper"] or "Fig. 7" in f["paper"]]

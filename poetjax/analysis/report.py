@@ -181,25 +181,35 @@ def _claim_similar(name, comps, what, paper, missing=None):
     return {"finding": name, "paper": paper, "measured": f"{what}: {parts}", "verdict": verdict}
 
 
-def findings(cmp: dict, suites_missing: str | None = None) -> list[dict]:
+def findings(cmp: dict, suites_missing: str | None = None,
+             window: tuple[int, int] | None = None) -> list[dict]:
     """The paper's findings (§4, §5) checked against this study's comparisons ``cmp``;
-    ``suites_missing``: why the suites were not measured (their findings say so), or None."""
+    ``suites_missing``: why the suites were not measured (their findings say so), or None;
+    ``window``: (end, first late generation) of the matched window, named in the texts."""
     d, dm = cmp["final_diversity"]["final"], cmp["mean_diversity"]["mean"]
     g, lo = cmp["generalisation"], cmp["local_generalisation"]
     sm = suites_missing
+    if window is None:
+        final_w, mean_w, late_w = ("final population diversity",
+                                   "diversity averaged over generations",
+                                   "feature-map coverage of the last quarter of the run")
+    else:
+        final_w = f"population diversity at generation {window[0]}"
+        mean_w = f"diversity averaged over generations 1-{window[0]}"
+        late_w = f"feature-map coverage of generations {window[1]}-{window[0]}"
     qd, late = cmp["qd_good_cells"]["good cells"], cmp["late_coverage"]["late coverage"]
     last = max(lo) if lo else 8
     out = [
         _claim_greater("POET final diversity > Static", d, "poet", "static",
-                       "final population diversity", "Fig. 4 right, p < 0.01"),
+                       final_w, "Fig. 4 right, p < 0.01"),
         _claim_greater("POET final diversity > RRI", d, "poet", "rri",
-                       "final population diversity", "Fig. 4 right, p < 0.01"),
+                       final_w, "Fig. 4 right, p < 0.01"),
         _claim_greater("POET diversity > Static throughout the run", dm, "poet", "static",
-                       "diversity averaged over generations", "Fig. 4 left"),
+                       mean_w, "Fig. 4 left"),
         _claim_greater("POET diversity > RRI throughout the run", dm, "poet", "rri",
-                       "diversity averaged over generations", "Fig. 4 left"),
+                       mean_w, "Fig. 4 left"),
         _claim_greater("RRI final diversity < Static", d, "static", "rri",
-                       "final population diversity", "§5: RRI had decreased diversity"),
+                       final_w, "§5: RRI had decreased diversity"),
         _claim_greater("POET > RRI in flat unseen environments", g.get("flat", []), "poet", "rri",
                        "scores in the flat category", "Fig. 6, p < 0.0001", sm),
         _claim_greater("Static > RRI in flat unseen environments", g.get("flat", []), "static",
@@ -225,10 +235,10 @@ def findings(cmp: dict, suites_missing: str | None = None) -> list[dict]:
         _claim_greater("POET finds good controllers for more morphologies than RRI", qd, "poet",
                        "rri", "fraction of QD cells with a good body", "Fig. 5 / §5 (visual)"),
         _claim_greater("POET converges morphologically more slowly than Static", late, "poet",
-                       "static", "feature-map coverage of the last quarter of the run",
+                       "static", late_w,
                        "Fig. 5 / §5 (visual)"),
         _claim_greater("POET converges morphologically more slowly than RRI", late, "poet",
-                       "rri", "feature-map coverage of the last quarter of the run",
+                       "rri", late_w,
                        "Fig. 5 / §5 (visual)"),
     ]
     return out
@@ -331,7 +341,7 @@ def build(run_dirs, out_dir, eval_fn_for, cfg: ReportConfig = ReportConfig(), lo
         "generalisation": _compare_groups(gen_data),
         "local_generalisation": _compare_groups(loc_data),
     }
-    found = findings(cmp, suites_missing)
+    found = findings(cmp, suites_missing, (end, matching.late_start(end, cfg.late_fraction)))
 
     # figures
     figs = {}
