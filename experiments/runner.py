@@ -340,7 +340,10 @@ def _read_saved(method: str, run_dir: Path) -> dict:
             ("fake_eval", "a bool", lambda v: isinstance(v, bool)),
             ("limit", f"one of {LIMITS}", lambda v: v in LIMITS)):
         if key not in run:
-            raise SystemExit(f"{where}missing field run.{key} ({allowed})")
+            old = ("; a run directory written before runs were limited by generations (and the "
+                   "methods' keys made independent) cannot be resumed by this version"
+                   if key == "limit" else "")
+            raise SystemExit(f"{where}missing field run.{key} ({allowed}){old}")
         if not ok(run[key]):
             raise _invalid(f"run.{key}", run[key], allowed, where)
     options = saved.get("options", {})

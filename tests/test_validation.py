@@ -136,7 +136,9 @@ def _set(path, value):
                             "'generations or budget')"),
     ("run.limit", "generations or budget", "run.limit = 'generations or budget' is invalid: must "
                                            "be 'generations' (config.budget is None)"),
-    ("run.limit", KeyError, "missing field run.limit (one of ('generations', "),
+    ("run.limit", KeyError, "missing field run.limit (one of ('generations', 'generations or "
+                            "budget')); a run directory written before runs were limited by "
+                            "generations"),
     ("format_version", 99, "format_version 99 is not supported"),
     ("method", "evolve", "method = 'evolve' is invalid: must be one of"),
 ])
