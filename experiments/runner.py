@@ -63,6 +63,7 @@ import datetime
 import json
 import math
 import os
+import signal
 import sys
 import tempfile
 import time
@@ -72,6 +73,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments import overrides
 from poetjax import (checkpoint, compile_cache, curricula, devices, es, ga, morphology, optimizers,
                      poet, programs, terrain)
 from poetjax.analysis import history as _history
@@ -81,6 +83,10 @@ METHODS = {"poet": poet, "static": curricula.Static, "rri": curricula.RRI}
 HORIZON = {"paper": 1000, "quick": 400, "smoke": 100}
 CHECKPOINT_EVERY = {"paper": 10, "quick": 5, "smoke": 2}
 LONG_RUN_S = 15 * 60
+# The longest episode horizon accepted (--max-steps): 10x the paper's 1000 steps, 200 s of simulated
+# time at 50 FPS, in which even a walker at 0.45 m/s reaches the flag (88.7 m); beyond it an episode
+# only adds standing still, while every evaluation of the run costs max_steps physics steps.
+MAX_STEPS_MAX = 10_000
 
 
 # --------------------------------------------------------------------------------------------------
@@ -219,15 +225,53 @@ def _parser(method: str) -> argparse.ArgumentParser:
     p.add_argument("--process-id", type=int, default=None, help="this process's index")
     p.add_argument("--distributed", action="store_true",
                    help="join a jax.distributed run autodetected from SLURM / Open MPI")
+    p.add_argument("--set", action="append", default=None, metavar="FIELD=VALUE",
+                   help="set any config field by its config.json name (e.g. ga.pop_size=64, "
+                        "mc_high=250, es.sigma=0.05) or run option (max_steps=80, generations=5); "
+                        "repeatable; checked by the config's validators")
+    p.add_argument("--config", dest="config_file", default=None, metavar="FILE.json",
+                   help="settings from a JSON file (a run's config.json, or {field: value}), "
+                        "applied on top of the preset and below the flags and --set")
+    p.add_argument("--render-every", type=int, default=None, metavar="G",
+                   help="every G generations write a clip of the best walker of each population "
+                        "to RUN_DIR/clips/ (default: off; needs the real physics)")
     p.add_argument("--fake-eval", action="store_const", const=True, default=None,
                    help=argparse.SUPPRESS)
     p.add_argument("--step-delay", type=float, default=0.0, help=argparse.SUPPRESS)
     return p
 
 
-def _run_config(method: str, args) -> dict:
+def _apply_settings(method: str, args) -> None:
+    """Fold ``--config`` and ``--set`` into ``args`` (``experiments.overrides``)."""
+    overrides.apply_to_args(method, args, METHODS[method].Config)
+
+
+def _settings_config(cfg, args):
+    """``cfg`` with the ``--set`` / ``--config`` config fields applied and checked."""
+    return overrides.apply_to_config(cfg, getattr(args, "config_overrides", None) or {},
+                                     getattr(args, "override_sources", None) or {})
+
+
+def _check_budget(cfg, args) -> None:
+    """A budget below one generation's evaluations would end the run before it starts."""
+    opt, ocfg = optimizers.of(cfg)
+    per_gen = int(opt.evaluations_per_generation(ocfg))
+    if int(cfg.budget) < per_gen:
+        what = (f"2 x ga.pop_size = {per_gen}" if opt.name == "ga"
+                else f"2 x es.antithetic_pairs + 1 = {per_gen}")
+        src = (getattr(args, "override_sources", None) or {}).get("budget")
+        raise _invalid("--budget", int(cfg.budget), f"an int >= {per_gen}, the evaluations of one "
+                       f"generation ({what})", "" if src is None else f"{src}: ")
+
+
+def _run_config(method: str, args, base_cfg=None) -> dict:
+    """The config.json dict of a run from its flags (``base_cfg``: the config to apply ``--set`` /
+    ``--config`` to instead of the preset's, e.g. a resumed run's saved one)."""
     preset = args.preset or "paper"
-    cfg = build_config(method, preset, args.budget, getattr(args, "optimizer", None))
+    cfg = (build_config(method, preset, args.budget, getattr(args, "optimizer", None))
+           if base_cfg is None else base_cfg)
+    cfg = _settings_config(cfg, args)
+    _check_budget(cfg, args)
     run = {"seed": 0 if args.seed is None else int(args.seed), "preset": preset,
            "max_steps": int(args.max_steps or HORIZON[preset]), "fake_eval": bool(args.fake_eval)}
     options = {"generations": args.generations,
@@ -277,8 +321,11 @@ def _validate_args(method: str, args) -> None:
         raise _invalid("--seed", args.seed, f"an int in [0, {SEED_MAX}]")
     if args.budget is not None and not 1 <= args.budget <= poet.BUDGET_MAX:
         raise _invalid("--budget", args.budget, f"an int in [1, {poet.BUDGET_MAX}] (evaluations)")
-    if args.max_steps is not None and args.max_steps < 1:
-        raise _invalid("--max-steps", args.max_steps, "an int >= 1 (env steps per episode)")
+    if args.max_steps is not None and not 1 <= args.max_steps <= MAX_STEPS_MAX:
+        raise _invalid("--max-steps", args.max_steps,
+                       f"an int in [1, {MAX_STEPS_MAX}] (env steps per episode)")
+    if args.render_every is not None and args.render_every < 1:
+        raise _invalid("--render-every", args.render_every, "an int >= 1 (generations)")
     if not (math.isfinite(args.step_delay) and args.step_delay >= 0):
         raise _invalid("--step-delay", args.step_delay, "a finite number of seconds >= 0")
     _check_options({"generations": args.generations,
@@ -320,7 +367,8 @@ def _read_saved(method: str, run_dir: Path) -> dict:
     for key, allowed, ok in (
             ("seed", f"an int in [0, {SEED_MAX}]", lambda v: _is_int(v) and 0 <= v <= SEED_MAX),
             ("preset", f"one of {PRESETS}", lambda v: v in PRESETS),
-            ("max_steps", "an int >= 1", lambda v: _is_int(v) and v >= 1),
+            ("max_steps", f"an int in [1, {MAX_STEPS_MAX}]",
+             lambda v: _is_int(v) and 1 <= v <= MAX_STEPS_MAX),
             ("fake_eval", "a bool", lambda v: isinstance(v, bool))):
         if key not in run:
             raise SystemExit(f"{where}missing field run.{key} ({allowed})")
@@ -400,6 +448,7 @@ def truncate_metrics(path: Path, generation: int) -> int:
         if rec.get("generation", math.inf) <= generation:
             kept.append(line)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".metrics.", suffix=".tmp")
+    os.fchmod(fd, checkpoint.file_mode())  # as a plain open would (mkstemp: 0o600)
     with os.fdopen(fd, "w") as f:
         f.write("".join(line + "\n" for line in kept))
     os.replace(tmp, path)
@@ -422,6 +471,7 @@ def _count_records(path: Path) -> int:
 
 def _save_npz_atomic(path: Path, arrays: dict) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.npz")
+    os.fchmod(fd, checkpoint.file_mode())  # as a plain open would (mkstemp: 0o600)
     os.close(fd)
     np.savez(tmp, **arrays)
     os.replace(tmp, path)
@@ -790,7 +840,7 @@ def _resume_config(method: str, args, run_dir: Path) -> dict:
     saved = _read_saved(method, run_dir)
     identity_flags = any(v is not None for v in (args.seed, args.preset, args.budget,
                                                  args.max_steps, args.fake_eval, args.optimizer))
-    if identity_flags:
+    if identity_flags or getattr(args, "config_overrides", None):
         merged = argparse.Namespace(**vars(args))
         merged.seed = saved["run"]["seed"] if args.seed is None else args.seed
         for flag in ("preset", "max_steps", "fake_eval"):
@@ -800,8 +850,17 @@ def _resume_config(method: str, args, run_dir: Path) -> dict:
             merged.budget = saved["config"].get("budget")
         if args.optimizer is None:
             merged.optimizer = saved["config"].get("optimizer", "ga")
+        base = None
+        if args.preset is None:  # the saved config (which may hold --set values) is the base
+            base = config_from_saved(method, saved)
+            changes = {k: v for k, v in (("budget", args.budget), ("optimizer", args.optimizer))
+                       if v is not None}
+            try:
+                base = dataclasses.replace(base, **changes)
+            except ValueError as e:
+                raise SystemExit(str(e)) from None
         try:
-            checkpoint.check_config(run_dir, _run_config(method, merged))
+            checkpoint.check_config(run_dir, _run_config(method, merged, base))
         except checkpoint.ConfigMismatchError as e:
             raise SystemExit(str(e)) from None
     options = dict(saved.get("options", {}))
@@ -877,7 +936,15 @@ def _plan(method: str, args) -> dict:
 
 def _main(method: str, argv, ctx: dict) -> Path:
     args = _parser(method).parse_args(argv)
-    _validate_args(method, args)
+    _apply_settings(method, args)
+    try:
+        _validate_args(method, args)
+    except SystemExit as e:  # name the --set / --config item a refused value came from
+        msg = str(e.code)
+        for key, src in (args.override_sources or {}).items():
+            if msg.startswith("--" + key.replace("_", "-") + " "):
+                raise SystemExit(f"{src}: {msg}") from None
+        raise
     want = _configure_devices(args)
     compile_cache.enable()
     _join_processes(args)
@@ -975,17 +1042,95 @@ def _main(method: str, argv, ctx: dict) -> Path:
     return top
 
 
+class _Interrupted(Exception):
+    """SIGINT or SIGTERM (a cluster's preemption) arrived: save a checkpoint and stop."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+class _Signals:
+    """SIGINT / SIGTERM handlers for the generation loop. A signal raises ``_Interrupted`` at once,
+    except inside ``protect()`` (writing a generation's records or a checkpoint), where it is held
+    until the write is complete, so the run files always describe one generation."""
+
+    def __init__(self):
+        self.pending, self.depth, self.old = None, 0, {}
+
+    def __enter__(self):
+        for s in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self.old[s] = signal.signal(s, self._handle)
+            except ValueError:  # not the main thread: leave the handlers alone
+                pass
+        return self
+
+    def __exit__(self, *exc):
+        for s, h in self.old.items():
+            signal.signal(s, h)
+        return False
+
+    def _handle(self, signum, frame):
+        if self.pending is None:
+            self.pending = signum
+        if self.depth == 0:
+            raise _Interrupted(signum)
+
+    def protect(self):
+        signals = self
+
+        class _Guard:
+            def __enter__(self):
+                signals.depth += 1
+
+            def __exit__(self, *exc):
+                signals.depth -= 1
+                if signals.depth == 0 and signals.pending is not None and exc[0] is None:
+                    raise _Interrupted(signals.pending)
+                return False
+
+        return _Guard()
+
+
+def _preempted(gen: int, ctx: dict) -> bool:
+    """Several processes: whether jax.distributed's preemption notice (SIGTERM to any process) asks
+    every process to stop at this generation (``multihost_utils.reached_preemption_sync_point``,
+    orbax's preemption mechanism), so that they all save the same one."""
+    if not _multi() or ctx.get("no_preemption_sync"):
+        return False
+    from jax.experimental import multihost_utils as mu
+
+    try:
+        return bool(mu.reached_preemption_sync_point(int(gen)))
+    except RuntimeError:  # the preemption service is not running in this jax.distributed setup
+        ctx["no_preemption_sync"] = True
+        return False
+
+
 def _loop(method, args, runs, state, step, views, pick, budget, generations, options,
           batched) -> None:
     """Generations until every run has spent its budget (or ``--generations``): records, progress,
-    checkpoints. A batched run's seeds advance in lockstep; a finished seed's slot is ignored."""
+    checkpoints. A batched run's seeds advance in lockstep; a finished seed's slot is ignored.
+    SIGINT (Ctrl-C) and SIGTERM (a cluster's preemption) save a checkpoint of the last complete
+    generation and exit with status 128 + the signal's number and a message."""
+    with _Signals() as sig:
+        _loop_body(method, args, runs, state, step, views, pick, budget, generations, options,
+                   batched, sig)
+
+
+def _loop_body(method, args, runs, state, step, views, pick, budget, generations, options,
+               batched, sig) -> None:
     mod = METHODS[method]
     host = _to_host(state)
     gen = int(host.generation if host.generation.ndim == 0 else host.generation[0])
     steps_here, t_first_done, evals_first_done, estimated = 0, None, None, False
     per_run = views(host)
+    sync = {}
     try:
         while True:
+            if _preempted(gen, sync):
+                raise _Interrupted(signal.SIGTERM)
             for r, s in zip(runs, per_run):
                 if not r.done and int(mod.evaluations(s)) >= budget:
                     r.finish(s, "budget")
@@ -996,13 +1141,15 @@ def _loop(method, args, runs, state, step, views, pick, budget, generations, opt
             if all(r.done for r in runs):
                 break
             t0 = time.perf_counter()
-            state, metrics = step(state)
+            new_state, metrics = step(state)
             metrics = jax.device_get(_to_host(metrics))
-            host = _to_host(state)
+            new_host = _to_host(new_state)
             dt = time.perf_counter() - t0
-            per_run = views(host)
-            recs = [(r, r.record(s, pick(metrics, i), dt))
-                    for i, (r, s) in enumerate(zip(runs, per_run)) if not r.done]
+            with sig.protect():  # the generation's records are written whole, or not at all
+                state, host = new_state, new_host
+                per_run = views(host)
+                recs = [(r, r.record(s, pick(metrics, i), dt))
+                        for i, (r, s) in enumerate(zip(runs, per_run)) if not r.done]
             gen = int(recs[0][1]["generation"])
             steps_here += 1
             now = time.perf_counter()
@@ -1029,19 +1176,27 @@ def _loop(method, args, runs, state, step, views, pick, budget, generations, opt
                 print(_progress_line(method, mod, metrics, recs, batched, budget, dt, eta),
                       flush=True)
             if gen % int(options["checkpoint_every"]) == 0:
-                for r, s in zip(runs, per_run):
-                    if not r.done:
-                        r.save(s, announce=args.step_delay > 0)
+                with sig.protect():
+                    for r, s in zip(runs, per_run):
+                        if not r.done:
+                            r.save(s, announce=args.step_delay > 0)
+            if args.render_every and gen % int(args.render_every) == 0 and runs[0].write:
+                with sig.protect():
+                    _render_clips(method, runs, per_run, gen)
             if args.step_delay > 0:
                 time.sleep(args.step_delay)
-    except KeyboardInterrupt:
-        for r, s in zip(runs, views(host)):
+    except (KeyboardInterrupt, _Interrupted) as e:
+        signum = e.signum if isinstance(e, _Interrupted) else signal.SIGINT
+        sig.depth += 1  # a second signal during the save is held, not raised
+        for r, s in zip(runs, per_run):
             if not r.done and r.write:
-                r.ck.save(int(s.generation), s)
+                r.save(s, announce=False)
                 r.close()
-        print(f"\n[{method}] interrupted: checkpoint saved at generation {gen}; resume with "
+        name = signal.Signals(signum).name
+        gen = int(per_run[0].generation)
+        print(f"\n[{method}] {name} received: checkpoint saved at generation {gen}; resume with "
               f"--resume {runs[0].run_dir.parent if batched else runs[0].run_dir}", flush=True)
-        raise SystemExit(130)
+        raise SystemExit(128 + int(signum))
     for r in runs:
         r.close()
 

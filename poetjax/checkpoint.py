@@ -140,12 +140,22 @@ def fingerprint(config: dict) -> str:
     return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()
 
 
+def file_mode() -> int:
+    """The permission bits a plain ``open(path, "w")`` gives a new file: 0o666 less the umask
+    (``tempfile.mkstemp``, used for atomic writes, makes files 0o600, owner-only)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def write_json_atomic(path, obj) -> None:
-    """Write JSON to ``path`` atomically (temporary file in the same directory, then replace)."""
+    """Write JSON to ``path`` atomically (temporary file in the same directory, then replace),
+    with the permissions of a plain ``open`` under the user's umask (``file_mode``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, file_mode())
         with os.fdopen(fd, "w") as f:
             json.dump(obj, f, indent=2, sort_keys=True, allow_nan=False)
             f.write("\n")

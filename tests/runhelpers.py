@@ -48,16 +48,31 @@ def kill_at(cmd: list[str], marker: str, env: dict) -> int:
     """Start ``cmd``, SIGKILL it as soon as a line containing ``marker`` is printed; return its exit
     code (-SIGKILL when the kill landed)."""
     import signal
+
+    return signal_at(cmd, marker, env, signal.SIGKILL)[0]
+
+
+def signal_at(cmd: list[str], marker: str, env: dict, signum: int,
+              timeout: float = 300.0) -> tuple[int, str]:
+    """Start ``cmd``, send it ``signum`` as soon as a line containing ``marker`` is printed and let
+    it exit by itself (SIGKILL only after ``timeout`` s); return (exit code, all its output)."""
+    import signal
     import subprocess
 
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
+    lines = []
     try:
         for line in proc.stdout:
+            lines.append(line)
             if marker in line:
-                proc.send_signal(signal.SIGKILL)
+                proc.send_signal(signum)
                 break
+        if signum == signal.SIGKILL:
+            proc.kill()
+        lines.append(proc.communicate(timeout=timeout)[0] or "")
     finally:
-        proc.kill()
+        if proc.poll() is None:
+            proc.kill()
         proc.wait(timeout=60)
-    return proc.returncode
+    return proc.returncode, "".join(lines)

@@ -29,7 +29,7 @@ FAKE = ["--preset", "smoke", "--fake-eval"]
     (["--generations", "-1"], "--generations = -1 is invalid: must be None or an int >= 0"),
     (["--checkpoint-every", "0"], "--checkpoint-every = 0 is invalid: must be an int >= 1"),
     (["--keep", "0"], "--keep = 0 is invalid: must be an int >= 1"),
-    (["--max-steps", "0"], "--max-steps = 0 is invalid: must be an int >= 1"),
+    (["--max-steps", "0"], "--max-steps = 0 is invalid: must be an int in [1, 10000]"),
     (["--seed", "-1"], "--seed = -1 is invalid: must be an int in [0, 9223372036854775807]"),
     (["--step-delay", "-1"], "--step-delay = -1.0 is invalid: must be a finite number"),
     (["--step-delay", "nan"], "--step-delay = nan is invalid"),
@@ -126,7 +126,7 @@ def _set(path, value):
     ("run.seed", -3, "run.seed = -3 is invalid: must be an int in [0, "),
     ("run.preset", "huge", "run.preset = 'huge' is invalid: must be one of ('paper', 'quick', "
                            "'smoke')"),
-    ("run.max_steps", KeyError, "missing field run.max_steps (an int >= 1)"),
+    ("run.max_steps", KeyError, "missing field run.max_steps (an int in [1, 10000])"),
     ("options.checkpoint_every", 0, "options.checkpoint_every = 0 is invalid: must be an int >= 1"),
     ("options.generations", -2, "options.generations = -2 is invalid: must be None or an int >= 0"),
     ("format_version", 99, "format_version 99 is not supported"),
