@@ -73,7 +73,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import overrides
+from experiments import overrides, quiet
 from poetjax import (checkpoint, compile_cache, curricula, devices, es, ga, morphology, optimizers,
                      poet, programs, terrain)
 from poetjax.analysis import history as _history
@@ -936,6 +936,7 @@ def _plan(method: str, args) -> dict:
 
 def _main(method: str, argv, ctx: dict) -> Path:
     args = _parser(method).parse_args(argv)
+    quiet.third_party_warnings()  # only when this process is the program itself
     _apply_settings(method, args)
     try:
         _validate_args(method, args)
@@ -1040,6 +1041,24 @@ def _main(method: str, argv, ctx: dict) -> Path:
     state = _place(state, args, cfg, batched)
     _loop(method, args, runs, state, step, views, pick, budget, generations, options, batched)
     return top
+
+
+def _render_clips(method: str, runs, per_run, gen: int) -> None:
+    """``--render-every``: a clip of the best walker of each population of every run at this
+    generation, ``RUN_DIR/clips/gen<G>.gif`` (``poetjax.clips``; real physics, episode keys from
+    seed 0 so that clips of successive generations show the same terrains)."""
+    from poetjax import clips
+
+    for r, s in zip(runs, per_run):
+        if r.done:
+            continue
+        path = r.run_dir / "clips" / f"gen{gen:05d}.gif"
+        t0 = time.perf_counter()
+        res = clips.best_walkers_clip(r.mod.final_arrays(s), method, path,
+                                      int(r.config["run"]["max_steps"]),
+                                      title=f"{method} generation {gen}")
+        print(f"[{method}] clip: {res['frames']} frames of {len(res['segments'])} walker(s) -> "
+              f"{res['path']} ({time.perf_counter() - t0:.1f} s)", flush=True)
 
 
 class _Interrupted(Exception):
