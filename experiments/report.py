@@ -7,7 +7,10 @@ Usage::
 
 Writes ``poetjax.analysis.report.FIGURES`` (PNGs: diversity over generations, final diversity,
 feature maps and QD grids, global and local generalisation, the morphology strip), ``report.md``
-(each paper finding: what was measured and whether it holds) and ``results.json``. Runs made with
+(each paper finding: what was measured and whether it holds), ``results.json``, one walker clip
+per method (``walker_<method>.gif``: the best walker of its first run's populations, real physics;
+``--clip-steps 0`` for none) and the environment lineage of each POET run
+(``lineage_<method>-seed<s>.png``). Every flag is checked before any work. Runs made with
 ``--fake-eval`` are scored with the runner's fake evaluation (and the report says so); real runs
 with ``poetjax.evaluate.make_eval_fn(rollouts, max_steps)`` of their own config.
 """
@@ -19,8 +22,33 @@ import sys
 import time
 from pathlib import Path
 
+from experiments import quiet
 from poetjax import devices
 from poetjax.analysis import report, suites
+
+# flag -> (smallest value, what it is); each is refused below it before any work
+LOWER_BOUNDS = {"per_category": (1, "environments per suite category"),
+                "local_per_class": (1, "environments per local class"),
+                "grid": (1, "QD grid cells per axis"),
+                "strip_every": (1, "generations between strip frames"),
+                "env_batch": (1, "environments per chunk, or omitted for all at once"),
+                "eval_seed": (0, "a PRNG seed"),
+                "devices": (1, "devices"),
+                "clip_steps": (0, "env steps per walker clip, 0 for no clips"),
+                "clip_populations": (1, "populations per walker clip")}
+
+
+def check_args(args) -> None:
+    """Every flag's value before any work: SystemExit naming the flag, the value and the range."""
+    for name, (low, what) in LOWER_BOUNDS.items():
+        v = getattr(args, name)
+        if v is not None and v < low:
+            raise SystemExit(f"--{name.replace('_', '-')} = {v} is invalid: must be an int >= "
+                             f"{low} ({what})")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise SystemExit(f"--out = {args.out!r} is invalid: must be a directory (a file of that "
+                         f"name exists)")
 
 
 def eval_fn_for(run):
@@ -65,16 +93,26 @@ def main(argv=None) -> dict:
     ap.add_argument("--eval-seed", type=int, default=0, help="rollout keys of the suites")
     ap.add_argument("--devices", type=int, default=None, metavar="N",
                     help="devices the scoring is split over (default: on a CPU one per core)")
+    ap.add_argument("--clip-steps", type=int, default=None, metavar="N",
+                    help="env steps of each walker clip (default: the run's horizon; 0: no clips)")
+    ap.add_argument("--clip-populations", type=int, default=3, metavar="N",
+                    help="populations in each method's walker clip (default 3)")
     args = ap.parse_args(argv)
-    if args.devices is not None and args.devices < 1:
-        raise SystemExit(f"--devices = {args.devices} is invalid: must be an int >= 1")
+    check_args(args)
+    runs = expand(args.runs)  # named errors for missing run directories, before any work
+    for d in runs:
+        if not (d / "final_population.npz").exists():
+            raise SystemExit(f"{d}: no final_population.npz (the run has not finished; resume "
+                             f"it with --resume {d})")
+    quiet.third_party_warnings()
     devices.use_all_cores(args.devices)
     cfg = report.ReportConfig(suite=suites.SuiteConfig(per_category=args.per_category),
                               local_per_class=args.local_per_class, grid_bins=args.grid,
                               strip_every=args.strip_every, env_batch=args.env_batch,
-                              eval_seed=args.eval_seed)
+                              eval_seed=args.eval_seed, clip_steps=args.clip_steps,
+                              clip_populations=args.clip_populations)
     t0 = time.perf_counter()
-    res = report.build(expand(args.runs), args.out, eval_fn_for, cfg)
+    res = report.build(runs, args.out, eval_fn_for, cfg)
     print(f"[report] done in {time.perf_counter() - t0:.0f} s: {Path(args.out) / 'report.md'}")
     for f in res["findings"]:
         print(f"[report]   {f['verdict']:>15}: {f['finding']}")

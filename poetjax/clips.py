@@ -144,9 +144,10 @@ def write(segments, path, every: int = 2, size=(6.0, 3.0), dpi: int = 80,
 
 def best_walkers_clip(final: dict, method: str, path, max_steps: int, *, pair: int | None = None,
                       k: int = 1, steps: int | None = None, every: int | None = None,
-                      seed: int = 0, title: str = "") -> dict:
-    """The clip of a run's final arrays: the ``k`` best walkers of each (or the ``pair``-th)
-    population in its own environment, written to ``path`` (see ``output_path``). Returns
+                      seed: int = 0, title: str = "", limit: int | None = None) -> dict:
+    """The clip of a run's final arrays: the ``k`` best walkers of each (or the ``pair``-th; or the
+    first ``limit``) population in its own environment, written to ``path`` (see
+    ``output_path``). Returns
     ``{"path", "frames", "segments": [{"label", "index", "fitness", "return"}], "note"}``."""
     pops = populations(final, method)
     if pair is not None:
@@ -155,6 +156,8 @@ def best_walkers_clip(final: dict, method: str, path, max_steps: int, *, pair: i
                              f"(this run has {len(pops)} population/environment(s): "
                              + ", ".join(p.label for p in pops) + ")")
         pops = [pops[int(pair)]]
+    if limit is not None:
+        pops = pops[:max(int(limit), 1)]
     steps = int(max_steps if steps is None else steps)
     every = default_every(steps) if every is None else int(every)
     out, note = output_path(path)

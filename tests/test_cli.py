@@ -189,3 +189,42 @@ def test_signal_saves_a_checkpoint_and_resume_finishes_the_same(tmp_path, tmp_pa
 
 def runner_root() -> Path:
     return Path(__file__).resolve().parents[1]
+
+
+# --------------------------------------------------------------------------------------------------
+# Report flags
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("flag, value, message", [
+    ("--grid", "0", "--grid = 0 is invalid: must be an int >= 1 (QD grid cells per axis)"),
+    ("--grid", "-3", "--grid = -3 is invalid: must be an int >= 1"),
+    ("--per-category", "0", "--per-category = 0 is invalid: must be an int >= 1"),
+    ("--local-per-class", "0", "--local-per-class = 0 is invalid: must be an int >= 1"),
+    ("--strip-every", "0", "--strip-every = 0 is invalid: must be an int >= 1"),
+    ("--env-batch", "0", "--env-batch = 0 is invalid: must be an int >= 1"),
+    ("--eval-seed", "-1", "--eval-seed = -1 is invalid: must be an int >= 0"),
+    ("--devices", "0", "--devices = 0 is invalid: must be an int >= 1"),
+    ("--clip-steps", "-1", "--clip-steps = -1 is invalid: must be an int >= 0"),
+    ("--clip-populations", "0", "--clip-populations = 0 is invalid: must be an int >= 1"),
+])
+def test_bad_report_flags_are_refused_before_any_work(tmp_path, flag, value, message):
+    from experiments import report
+
+    with pytest.raises(SystemExit) as e:
+        report.main([str(tmp_path / "missing"), "--out", str(tmp_path / "rep"), flag, value])
+    assert message in str(e.value)
+    assert not (tmp_path / "rep").exists()
+
+
+def test_report_refuses_missing_and_unfinished_runs(tmp_path):
+    from experiments import report
+
+    with pytest.raises(SystemExit, match="no such run directory"):
+        report.main([str(tmp_path / "missing"), "--out", str(tmp_path / "rep")])
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text("{}")
+    with pytest.raises(SystemExit, match="no final_population.npz"):
+        report.main([str(run), "--out", str(tmp_path / "rep")])
+    assert not (tmp_path / "rep").exists()

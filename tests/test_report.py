@@ -58,3 +58,14 @@ def test_study_then_report_end_to_end(tmp_path):
         got = results["final_diversity"][run.method][0]
         np.testing.assert_allclose(got, m, rtol=1e-4)
     assert results["strips"]["poet"]["generations"][0] == 0
+    # the environment lineage of the POET run and one walker clip per method, embedded
+    from PIL import Image
+
+    assert [p["file"] for p in results["lineage"]] == ["lineage_poet-seed0.png"]
+    assert (rep / "lineage_poet-seed0.png").read_bytes().startswith(PNG)
+    assert "## POET environment lineage" in md and "![lineage_poet-seed0.png]" in md
+    assert [c["file"] for c in results["clips"]] == ["walker_static.gif", "walker_poet.gif"]
+    for c in results["clips"]:
+        assert f"![{c['file']}]({c['file']})" in md
+        with Image.open(rep / c["file"]) as im:
+            assert im.n_frames == c["frames"] >= 40 * len(c["segments"]) >= 40

@@ -53,6 +53,12 @@ class ReportConfig:
     env_batch: int | None = None
     quality_fraction: float = 0.5
     late_fraction: float = 0.25
+    # walker clips (``poetjax.clips``, real physics): the best walker of the first run of each
+    # method, of at most ``clip_populations`` of its populations, ``clip_steps`` env steps each
+    # (None: the run's horizon; 0: no clips); ``lineage``: POET's environment tree per POET run
+    clip_steps: int | None = None
+    clip_populations: int = 3
+    lineage: bool = True
 
 
 # --------------------------------------------------------------------------------------------------
@@ -306,6 +312,8 @@ def build(run_dirs, out_dir, eval_fn_for, cfg: ReportConfig = ReportConfig(), lo
         figs["morphology_strip.png"], strip_info = _strips(groups, cfg)
     for name, fig in figs.items():
         figures.save(fig, out / name)
+    lineage_pics = _lineage_pictures(groups, out, log) if cfg.lineage else []
+    clip_files = _walker_clips(groups, out, cfg, log)
 
     results = {
         "created": datetime.datetime.now().isoformat(timespec="seconds"),
@@ -322,12 +330,55 @@ def build(run_dirs, out_dir, eval_fn_for, cfg: ReportConfig = ReportConfig(), lo
         "comparisons": {k: {g: [_comparison_json(c) for c in cs] for g, cs in v.items()}
                         for k, v in cmp.items()},
         "findings": found, "strips": strip_info,
+        "lineage": lineage_pics, "clips": clip_files,
     }
     (out / "results.json").write_text(json.dumps(_jsonable(results), indent=1))
     (out / "report.md").write_text(_markdown(results, runs, groups, cfg))
     log(f"[report] wrote {len(figs)} figures, report.md and results.json to {out}")
     results["figures"] = figs
     return results
+
+
+def _lineage_pictures(groups, out: Path, log) -> list[dict]:
+    """lineage_<method>-seed<s>.png for every POET run with a lineage.json."""
+    from poetjax.analysis import lineage
+
+    pics = []
+    for m, rs in groups.items():
+        for r in rs:
+            path = Path(r.path) / "lineage.json"
+            if not m.startswith("poet") or not path.exists():
+                continue
+            name = f"lineage_{m}-seed{r.seed}.png"
+            lin = json.loads(path.read_text())
+            figures.save(lineage.figure(lin, r.label), out / name)
+            pics.append({"run": str(r.path), "method": m, "file": name,
+                         "environments": len(lin["environments"]), "annecs": lin["annecs"]})
+    if pics:
+        log(f"[report] drew the environment lineage of {len(pics)} POET run(s)")
+    return pics
+
+
+def _walker_clips(groups, out: Path, cfg, log) -> list[dict]:
+    """walker_<method>.gif: the best walker of (up to ``cfg.clip_populations`` of) the
+    populations of each method's first run, in their own environments (``poetjax.clips``)."""
+    if cfg.clip_steps == 0:
+        return []
+    from poetjax import clips
+
+    made = []
+    for m, rs in groups.items():
+        r = rs[0]
+        n = len(clips.populations(r.final, r.method))
+        steps = r.max_steps if cfg.clip_steps is None else min(int(cfg.clip_steps), r.max_steps)
+        name = f"walker_{m}.gif"
+        res = clips.best_walkers_clip(r.final, r.method, out / name, r.max_steps, steps=steps,
+                                      title=r.label, limit=cfg.clip_populations)
+        made.append({"run": str(r.path), "method": m, "file": name, "frames": res["frames"],
+                     "segments": res["segments"]})
+        log(f"[report] {name}: {res['frames']} frames, the best walker of "
+            f"{len(res['segments'])} of the {n} population/environment(s) of {r.label}")
+    return made
 
 
 def _strips(groups, cfg):
@@ -386,6 +437,25 @@ def _markdown(results, runs, groups, cfg) -> str:
     lines += ["", "## Figures", ""]
     for name in FIGURES:
         lines.append(f"![{name}]({name})")
+    if results.get("clips"):
+        lines += ["", "## The best walkers", "",
+                  "The best walker (highest stored fitness) of each population of each method's "
+                  "first run, rolled out on the real physics in its own environment"
+                  + (" (these runs were trained with the FAKE evaluation, so the walkers are "
+                     "not expected to walk)" if fake else "") + ":", ""]
+        for c in results["clips"]:
+            lines.append(f"**{figures.LABELS.get(c['method'], c['method'])}** "
+                         f"(`{c['run']}`; " + "; ".join(
+                             f"{s['label']}: return {s['return']:.1f}" for s in c["segments"])
+                         + f")\n\n![{c['file']}]({c['file']})\n")
+    if results.get("lineage"):
+        lines += ["", "## POET environment lineage", "",
+                  "Every environment a POET run admitted, from the tree of parents (depth first), "
+                  "with one terrain drawn from its parameters; the bar is its life in the run.",
+                  ""]
+        for p in results["lineage"]:
+            lines.append(f"`{p['run']}`: {p['environments']} environments, ANNECS {p['annecs']}"
+                         f"\n\n![{p['file']}]({p['file']})\n")
     lines += ["", "## Runs", "", "| run | method | seed | preset | generations | evaluations |",
               "|---|---|---|---|---|---|"]
     for r in results["runs"]:
