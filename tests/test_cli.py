@@ -185,6 +185,17 @@ def test_signal_saves_a_checkpoint_and_resume_finishes_the_same(tmp_path, tmp_pa
     assert "resumed" in res.stdout and "at generation 4" in res.stdout
     assert_same_files(run, ref)
     assert records(run)[-1] == records(ref)[-1]  # the same final metrics line
+    # and the same final state, every array of the pytree bit for bit
+    import chex
+    import jax
+
+    from poetjax import checkpoint, curricula
+
+    cfg = checkpoint.config_from_dict(curricula.StaticConfig, _config(run)["config"])
+    template = curricula.Static.init(jax.random.PRNGKey(0), cfg)
+    (s_run, g_run), (s_ref, g_ref) = (checkpoint.restore(d, template) for d in (run, ref))
+    assert g_run == g_ref == 9
+    chex.assert_trees_all_equal(s_run, s_ref)
 
 
 def runner_root() -> Path:

@@ -3,7 +3,10 @@ broken by an API change fails CI.
 
 The kernel runs with ``POETJAX_NB_SMALL=1`` (the notebooks' smallest settings), the repository's
 JAX compilation cache (inherited from conftest's environment) and ``POETJAX_NB_OUT`` in a temporary
-directory, so nothing is written into the repository. Outputs are not stored back. Under
+directory, so nothing is written into the repository. Outputs are not stored back: the
+committed notebooks hold the outputs of a run with their default settings (01_walker, 02_poet with
+``POETJAX_NB_GENERATIONS=12`` on the smoke preset) or, for 03_study, ``POETJAX_NB_SMALL=1`` (the
+stand-in evaluation), so a reader sees the pictures without running anything. Under
 ``POETJAX_NB_SMALL`` from a cold compilation cache on 2 idle CPU cores, 01_walker takes ~10-25 s
 and 02_poet ~90 s, nearly all of it tracing and compiling the physics (2-3x that when the cores are
 heavily shared); with a warm cache about 10 s and 30 s.
@@ -26,15 +29,22 @@ def test_notebooks_exist():
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
-def test_notebook_is_clean_v4(path):
-    """Valid nbformat v4, python3 kernel, no stored outputs."""
+def test_notebook_is_v4_with_its_outputs(path):
+    """Valid nbformat v4, python3 kernel, committed executed top to bottom (execution counts
+    1, 2, ...), no error outputs, and pictures among the outputs (01_walker: the bodies, the
+    terrains, the rollout stills and its GIF)."""
     nb = nbformat.read(path, as_version=nbformat.NO_CONVERT)
     assert nb.nbformat == 4
     nbformat.validate(nb)
     assert nb.metadata["kernelspec"]["name"] == "python3"
-    for cell in nb.cells:
-        if cell.cell_type == "code":
-            assert cell.outputs == [] and cell.execution_count is None, "outputs are stored"
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert [c.execution_count for c in code] == list(range(1, len(code) + 1)), "not run in order"
+    outputs = [o for c in code for o in c.outputs]
+    assert not [o for o in outputs if o.output_type == "error"], "an error output is stored"
+    images = [m for o in outputs for m in o.get("data", {}) if m.startswith("image/")]
+    assert images, "no pictures stored"
+    if path.stem == "01_walker":
+        assert images.count("image/png") >= 4 and "image/gif" in images
 
 
 @pytest.mark.slow
