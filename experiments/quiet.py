@@ -27,11 +27,11 @@ def is_program() -> bool:
     return getattr(getattr(main, "__spec__", None), "name", "").startswith("experiments.")
 
 
-def third_party_warnings() -> None:
-    """In a program (``is_program``): install the filters and import MJX with its warp lines
-    dropped (idempotent). Elsewhere nothing."""
+def third_party_warnings(force: bool = False) -> None:
+    """In a program (``is_program``), or anywhere with ``force`` (the notebooks): install the
+    filters and import MJX with its warp lines dropped (idempotent). Elsewhere nothing."""
     global _done
-    if _done or not is_program():
+    if _done or not (force or is_program()):
         return
     _done = True
     warnings.filterwarnings("ignore", message=r"Brax System, piplines and environments are not "

@@ -7,7 +7,10 @@ Usage::
 
 Flags: ``--seed`` ``--budget`` (evaluations) ``--generations`` (stop after this many in total)
 ``--out RUN_DIR`` ``--resume RUN_DIR`` ``--preset {paper,quick,smoke}`` ``--checkpoint-every N``
-``--keep K`` (checkpoints kept) ``--max-steps`` (episode horizon of the real evaluation)
+``--keep K`` (checkpoints kept) ``--max-steps`` (episode horizon of the real evaluation, at most
+``MAX_STEPS_MAX``) ``--set FIELD=VALUE`` (repeatable) and ``--config FILE.json`` (any config field or
+run option by its config.json name: ``experiments.overrides``) ``--render-every G`` (a clip of the
+best walkers every G generations in ``RUN_DIR/clips/``: ``poetjax.clips``)
 ``--optimizer {ga,es}`` (the agent optimiser: the paper's GA, default, or OpenAI-ES on the controller
 with a fixed body as in Wang et al.'s POET; ES perturbation pairs K per preset: ``ES_PAIRS``).
 
@@ -42,7 +45,9 @@ must be writable and have room for a checkpoint. On resume the newest checkpoint
 check (fingerprint, format version, layout, SHA-256 digest) is used; newer refused ones are moved to
 ``quarantine/``, never deleted or overwritten; a run killed before its first checkpoint starts over.
 A write failure mid-run (disk full, read-only) stops the run with a message naming the path and the
-latest complete checkpoint, from which ``--resume`` continues. metrics.jsonl records ``nonfinite``:
+latest complete checkpoint, from which ``--resume`` continues. SIGINT and SIGTERM (a cluster's
+preemption) save a checkpoint of the last complete generation and exit with 128 + the signal number;
+run files get the permissions of a plain ``open`` under the user's umask. metrics.jsonl records ``nonfinite``:
 episodes of the generation's training whose physics went non-finite (contained by ``poetjax.env``).
 
 Hidden flags (for tests): ``--fake-eval`` replaces the physics with ``fake_eval_fn``, a cheap,
@@ -1074,11 +1079,11 @@ class _Signals:
     except inside ``protect()`` (writing a generation's records or a checkpoint), where it is held
     until the write is complete, so the run files always describe one generation."""
 
-    def __init__(self):
-        self.pending, self.depth, self.old = None, 0, {}
+    def __init__(self, signums=(signal.SIGINT, signal.SIGTERM)):
+        self.pending, self.depth, self.old, self.signums = None, 0, {}, tuple(signums)
 
     def __enter__(self):
-        for s in (signal.SIGINT, signal.SIGTERM):
+        for s in self.signums:
             try:
                 self.old[s] = signal.signal(s, self._handle)
             except ValueError:  # not the main thread: leave the handlers alone
@@ -1133,7 +1138,8 @@ def _loop(method, args, runs, state, step, views, pick, budget, generations, opt
     checkpoints. A batched run's seeds advance in lockstep; a finished seed's slot is ignored.
     SIGINT (Ctrl-C) and SIGTERM (a cluster's preemption) save a checkpoint of the last complete
     generation and exit with status 128 + the signal's number and a message."""
-    with _Signals() as sig:
+    # several processes: SIGTERM is left to jax.distributed's preemption notifier (``_preempted``)
+    with _Signals((signal.SIGINT,) if _multi() else (signal.SIGINT, signal.SIGTERM)) as sig:
         _loop_body(method, args, runs, state, step, views, pick, budget, generations, options,
                    batched, sig)
 
@@ -1200,8 +1206,7 @@ def _loop_body(method, args, runs, state, step, views, pick, budget, generations
                         if not r.done:
                             r.save(s, announce=args.step_delay > 0)
             if args.render_every and gen % int(args.render_every) == 0 and runs[0].write:
-                with sig.protect():
-                    _render_clips(method, runs, per_run, gen)
+                _render_clips(method, runs, per_run, gen)  # a signal may cut a clip, not the run
             if args.step_delay > 0:
                 time.sleep(args.step_delay)
     except (KeyboardInterrupt, _Interrupted) as e:
