@@ -18,7 +18,8 @@ Flags: ``--seeds N`` (seeds 0..N-1) or ``--seed-list 3,4``; ``--methods static,r
 may carry an optimiser variant, ``<method>-<optimizer>``: ``poet-es`` is POET with OpenAI-ES on the
 controller and a fixed body, ``--optimizer es``, in ``OUT/poet-es-seed<s>``);
 ``--preset {smoke,quick,paper}``; ``--budget``; ``--generations`` (cap per run); ``--out``;
-``--report``; hidden ``--fake-eval`` (tests).
+``--report``; ``--set FIELD=VALUE`` (every run, as the run programs' ``--set``); hidden
+``--fake-eval`` (tests).
 """
 
 from __future__ import annotations
@@ -94,6 +95,9 @@ def main(argv=None) -> list[Path]:
     ap.add_argument("--devices", type=int, default=None, metavar="N",
                     help="devices each run's evaluations are split over (default: on a CPU one "
                          "host device per core; resumed runs keep their recorded count)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a config field for every run (as the run programs' --set; repeatable; "
+                         "a resumed run must match it)")
     ap.add_argument("--fake-eval", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.devices is not None and args.devices < 1:
@@ -138,6 +142,8 @@ def main(argv=None) -> list[Path]:
                 argv_run = ["--resume", str(d)]
             if args.generations is not None:
                 argv_run += ["--generations", str(args.generations)]
+            for item in args.set:
+                argv_run += ["--set", item]
             t0 = time.perf_counter()
             runner.main(variant(m)[0], argv_run)
             dt = time.perf_counter() - t0

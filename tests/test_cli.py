@@ -239,3 +239,20 @@ def test_report_refuses_missing_and_unfinished_runs(tmp_path):
     with pytest.raises(SystemExit, match="no final_population.npz"):
         report.main([str(run), "--out", str(tmp_path / "rep")])
     assert not (tmp_path / "rep").exists()
+
+
+def test_study_passes_set_to_every_run_and_resumes_with_it(tmp_path):
+    from experiments import study
+
+    def args(pop):
+        return ["--seeds", "1", "--methods", "static,poet", "--preset", "smoke", "--fake-eval",
+                "--generations", "1", "--set", f"ga.pop_size={pop}", "--out", str(tmp_path)]
+
+    dirs = study.main(args(10))
+    assert [_config(d)["config"]["ga"]["pop_size"] for d in dirs] == [10, 10]
+    (dirs[1] / "final_population.npz").unlink()  # the POET run becomes unfinished: resumed
+    with pytest.raises(SystemExit, match=r"config\.ga\.pop_size: saved 10, requested 12"):
+        study.main(args(12))
+    study.main(args(10))  # resumed with the same --set: accepted, and finished again
+    assert (dirs[1] / "final_population.npz").exists()
+    assert [r["evaluations"] for r in records(dirs[0])] == [20]  # 2 x 10

@@ -12,6 +12,7 @@ and 02_poet ~90 s, nearly all of it tracing and compiling the physics (2-3x that
 heavily shared); with a warm cache about 10 s and 30 s.
 """
 
+import os
 import pathlib
 
 import nbformat
@@ -50,6 +51,8 @@ def test_notebook_is_v4_with_its_outputs(path):
 @pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_executes(path, tmp_path, monkeypatch):
+    root = str(NB_DIR.parent)  # the kernel imports this checkout, not another installed copy
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
     monkeypatch.setenv("POETJAX_NB_SMALL", "1")
     monkeypatch.setenv("POETJAX_NB_OUT", str(tmp_path))
     monkeypatch.delenv("POETJAX_NB_GENERATIONS", raising=False)  # the small default
