@@ -1,10 +1,11 @@
 """``--set dotted.field=value`` and ``--config FILE.json``: every setting of a run from the command
 line, on top of a preset.
 
-Names are config.json's: a field of the method's config dataclass by its dotted path (``ga.pop_size``,
-``mc_high``, ``es.sigma``; ``config.`` may prefix it), or a run option (``max_steps``, ``seed``,
-``generations``, ``checkpoint_every``, ``keep``, ``devices``, ``budget``, ``optimizer``, ``preset``;
-``run.`` / ``options.`` may prefix it), which acts as the flag of the same name. Layering, lowest
+Names are config.json's: a field of the method's config dataclass by its dotted path
+(``ga.pop_size``, ``mc_high``, ``es.sigma``; ``config.`` may prefix it), or a run option
+(``max_steps``, ``seed``, ``generations``, ``checkpoint_every``, ``keep``, ``devices``, ``budget``,
+``optimizer``, ``preset``; ``run.`` / ``options.`` may prefix it), which acts as the flag of the
+same name. Layering, lowest
 first: the preset, ``--config FILE``, then the flags and ``--set`` (a flag and a ``--set`` of the
 same field that disagree are refused). ``--set`` values are strings parsed to the field's type
 (``int``, ``float``, ``bool`` as true/false, ``none``/``null`` where a field may be None, a JSON
@@ -13,8 +14,8 @@ the config dataclasses' own validators (``GAConfig.pop_size = 0 is invalid: must
 runner's flag checks; every refusal names the ``--set`` / ``--config`` item it came from.
 
 A ``--config`` file is either a run's config.json (its ``method`` must match; its
-``format_version`` / ``poetjax_version`` are ignored) or a JSON object of settings, nested or dotted:
-``{"ga": {"pop_size": 12}, "mc_high": 250, "max_steps": 80}``.
+``format_version`` / ``poetjax_version`` are ignored) or a JSON object of settings, nested or
+dotted: ``{"ga": {"pop_size": 12}, "mc_high": 250, "max_steps": 80}``.
 """
 
 from __future__ import annotations

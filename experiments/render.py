@@ -6,10 +6,10 @@ Usage::
     python -m experiments.render runs/poet-smoke --pair 2 --best 3 --out pair2.gif
 
 Rolls out, on the real physics, the best walker (``--best K``: the K best) of each population of a
-finished run (``final_population.npz``) in its own environment — Static: the flat one; RRI: each of
-its five; POET: each active pair's (``--pair N``: only the N-th) — and writes the episodes one after
-another into one GIF, or an MP4 when ffmpeg is available (else the GIF, with a note). Each episode
-is at least ``poetjax.clips.MIN_FRAMES`` frames: one that ends early holds its last frame.
+finished run (``final_population.npz``) in its own environment (Static: the flat one; RRI: each
+of its five; POET: each active pair's; ``--pair N``: only the N-th) and writes the episodes one
+after another into one GIF, or an MP4 when ffmpeg is available (else the GIF, with a note). Each
+episode is at least ``poetjax.clips.MIN_FRAMES`` frames: one that ends early holds its last frame.
 ``--steps`` (default: the run's horizon), ``--every`` (states per frame; default 2, more for long
 horizons), ``--seed`` (the terrain and push of the episodes). The horizon is the run's own.
 """

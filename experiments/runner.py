@@ -8,9 +8,9 @@ Usage::
 Flags: ``--seed`` ``--budget`` (evaluations) ``--generations`` (stop after this many in total)
 ``--out RUN_DIR`` ``--resume RUN_DIR`` ``--preset {paper,quick,smoke}`` ``--checkpoint-every N``
 ``--keep K`` (checkpoints kept) ``--max-steps`` (episode horizon of the real evaluation, at most
-``MAX_STEPS_MAX``) ``--set FIELD=VALUE`` (repeatable) and ``--config FILE.json`` (any config field or
-run option by its config.json name: ``experiments.overrides``) ``--render-every G`` (a clip of the
-best walkers every G generations in ``RUN_DIR/clips/``: ``poetjax.clips``)
+``MAX_STEPS_MAX``) ``--set FIELD=VALUE`` (repeatable) and ``--config FILE.json`` (any config
+field or run option by its config.json name: ``experiments.overrides``) ``--render-every G`` (a
+clip of the best walkers every G generations in ``RUN_DIR/clips/``: ``poetjax.clips``)
 ``--optimizer {ga,es}`` (the agent optimiser: the paper's GA, default, or OpenAI-ES on the controller
 with a fixed body as in Wang et al.'s POET; ES perturbation pairs K per preset: ``ES_PAIRS``).
 
@@ -47,8 +47,9 @@ check (fingerprint, format version, layout, SHA-256 digest) is used; newer refus
 A write failure mid-run (disk full, read-only) stops the run with a message naming the path and the
 latest complete checkpoint, from which ``--resume`` continues. SIGINT and SIGTERM (a cluster's
 preemption) save a checkpoint of the last complete generation and exit with 128 + the signal number;
-run files get the permissions of a plain ``open`` under the user's umask. metrics.jsonl records ``nonfinite``:
-episodes of the generation's training whose physics went non-finite (contained by ``poetjax.env``).
+run files get the permissions of a plain ``open`` under the user's umask. metrics.jsonl records
+``nonfinite``: episodes of the generation's training whose physics went non-finite (contained by
+``poetjax.env``).
 
 Hidden flags (for tests): ``--fake-eval`` replaces the physics with ``fake_eval_fn``, a cheap,
 deterministic, trainable stand-in, so runner / resume tests take seconds; it is recorded in

@@ -70,7 +70,8 @@ def record(key, pop: Population, index: int, steps: int, max_steps: int) -> rend
 
 
 def frame_indices(n_states: int, every: int, min_frames: int = MIN_FRAMES) -> list[int]:
-    """The states drawn for one segment: every ``every``-th, then the last held to ``min_frames``."""
+    """The states drawn for one segment: every ``every``-th, then the last one held until there
+    are ``min_frames``."""
     idx = list(range(0, n_states, max(int(every), 1)))
     return idx + [idx[-1]] * max(min_frames - len(idx), 0)
 
