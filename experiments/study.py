@@ -20,8 +20,8 @@ controller and a fixed body, ``--optimizer es``, in ``OUT/poet-es-seed<s>``);
 ``--preset {smoke,quick,paper}``; ``--generations`` (every run's length; default the preset's,
 the same for every method, so the study compares equal-age populations); ``--budget`` (an optional
 total evaluation cap per run: it can end POET, whose extra pairs cost evaluations, earlier than the
-others; the report then flags the unequal lengths); ``--out``; ``--report``; hidden ``--fake-eval``
-(tests).
+others; the report then flags the unequal lengths); ``--out``; ``--report``; ``--set FIELD=VALUE``
+(every run, as the run programs' ``--set``); ``--devices``; hidden ``--fake-eval`` (tests).
 """
 
 from __future__ import annotations
@@ -98,6 +98,9 @@ def main(argv=None) -> list[Path]:
     ap.add_argument("--devices", type=int, default=None, metavar="N",
                     help="devices each run's evaluations are split over (default: on a CPU one "
                          "host device per core; resumed runs keep their recorded count)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a config field for every run (as the run programs' --set; repeatable; "
+                         "a resumed run must match it)")
     ap.add_argument("--fake-eval", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.devices is not None and args.devices < 1:
@@ -142,6 +145,8 @@ def main(argv=None) -> list[Path]:
                 argv_run = ["--resume", str(d)]
             if args.generations is not None:
                 argv_run += ["--generations", str(args.generations)]
+            for item in args.set:
+                argv_run += ["--set", item]
             t0 = time.perf_counter()
             runner.main(variant(m)[0], argv_run)
             dt = time.perf_counter() - t0

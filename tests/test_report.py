@@ -68,6 +68,18 @@ def test_study_then_report_end_to_end(tmp_path):
     fig = res["figures"]["diversity_over_generations.png"]
     assert [ax.get_xlabel().split(" ")[0] for ax in fig.axes[:2]] == ["generation", "evaluations"]
 
+    # the environment lineage of the POET run and one walker clip per method, embedded
+    from PIL import Image
+
+    assert [p["file"] for p in results["lineage"]] == ["lineage_poet-seed0.png"]
+    assert (rep / "lineage_poet-seed0.png").read_bytes().startswith(PNG)
+    assert "## POET environment lineage" in md and "![lineage_poet-seed0.png]" in md
+    assert [c["file"] for c in results["clips"]] == ["walker_static.gif", "walker_poet.gif"]
+    for c in results["clips"]:
+        assert f"![{c['file']}]({c['file']})" in md
+        with Image.open(rep / c["file"]) as im:
+            assert im.n_frames == c["frames"] >= 40 * len(c["segments"]) >= 40
+
 
 def test_report_matches_generations_refuses_unequal_runs_and_names_the_tracked_switch(tmp_path):
     """Runs of unequal length (POET 16 generations, Static 10): the report and the suites refuse
