@@ -57,10 +57,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from poetjax import env, evaluate, ga, morphology, policy, sharding, terrain, walker
+from poetjax import compile_cache, devices, env, evaluate, ga, morphology, policy, sharding, terrain
+from poetjax import walker
 
 WEIGHT_SCALE = 0.3  # random controllers: policy.init x 0.3, so not every episode dies at once
-DEFAULT_BATCHES = (1, 64, 768)
+DEFAULT_BATCHES = (1, 64, 768, 3072)
+ALL_CORE_BATCHES = (64, 768, 3072)  # split over every device (on a CPU: one per core)
 ACCEL_BATCH = 15360  # added to the default batches when the backend is not the CPU
 RATIO_BATCH = 768
 PAST_5CM, PAST_20CM = 0.05, 0.20
@@ -308,9 +310,10 @@ def bench_gym(key: jax.Array, steps: int, seed: int = 0) -> dict:
 # --------------------------------------------------------------------------------------------------
 
 
-def bench_ga(key: jax.Array, pop_size: int, rollouts: int, max_steps: int, label: str) -> dict:
+def bench_ga(key: jax.Array, pop_size: int, rollouts: int, max_steps: int, label: str,
+             n_devices: int = 1) -> dict:
     cfg = ga.GAConfig(pop_size=pop_size, rollouts=rollouts)
-    gen = ga.make_generation(cfg, evaluate.make_eval_fn(rollouts, max_steps))
+    gen = ga.make_generation(cfg, evaluate.make_eval_fn(rollouts, max_steps, n_devices))
     k_init, k1, k2 = jax.random.split(key, 3)
     pop = ga.init(k_init, cfg)
     params = terrain.flat()
@@ -323,8 +326,97 @@ def bench_ga(key: jax.Array, pop_size: int, rollouts: int, max_steps: int, label
         "max_env_steps_per_generation": 2 * pop_size * rollouts * max_steps,
         "compile_s": trace_s + xla_s, "trace_s": trace_s, "xla_compile_s": xla_s,
         "first_call_s": first_s, "seconds_per_generation": run_s,
-        "best_fitness": float(st.best_fitness),
+        "best_fitness": float(st.best_fitness), "devices": n_devices,
     }
+
+
+def bench_stages(states: env.WalkerState, weights: jax.Array, reps: int = 10) -> dict:
+    """Microseconds per batch of each stage of an env step (one device): every stage is jitted
+    alone over the batch (nested stages include what they build on; ``substep`` is one 10 ms
+    physics step with the welded warm start and the PGS; an env step is ``SUBSTEPS`` of them plus
+    the rest)."""
+    from brax.generalized import dynamics, mass
+    from brax.generalized.constraint import point_jacobian
+
+    from poetjax import contacts, solver
+
+    b = int(states.t.shape[0])
+    act = jax.vmap(policy.apply)(weights, states.obs)
+    target = jnp.asarray(walker.MOTOR_SPEED) * jnp.sign(act)
+    cap = walker.MOTOR_TORQUE * jnp.clip(jnp.abs(act), 0.0, 1.0)
+
+    def kin(s):
+        sys = walker.body_system(s.legs)
+        return walker._kin(sys, s.phys.q, s.phys.qd)
+
+    def massm(s):
+        sys = walker.body_system(s.legs)
+        return mass.matrix(sys, walker._kin(sys, s.phys.q, s.phys.qd)[1])
+
+    def inverse(s):
+        return solver.spd_inverse(massm(s))
+
+    def bias(s):
+        sys = walker.body_system(s.legs)
+        _, st = walker._kin(sys, s.phys.q, s.phys.qd)
+        mm = mass.matrix(sys, st)
+        st = st.replace(mass_mx=mm, mass_mx_inv=solver.spd_inverse(mm))
+        return dynamics.forward(sys, st, jnp.zeros(walker.NQ))
+
+    def geometry(s):
+        sys = walker.body_system(s.legs)
+        x, st = walker._kin(sys, s.phys.q, s.phys.qd)
+        d, n, p = walker.candidates(s.tx, s.ty, s.legs, x)
+        sel = jax.lax.top_k(-d, walker.NUM_SLOTS)[1]
+        jac = jax.vmap(point_jacobian, in_axes=(None, None, None, 0, 0))(
+            sys, st.root_com, st.cdof, jax.vmap(walker._to3)(p[sel]),
+            jnp.asarray(walker.CAND_LINK)[sel])
+        return d, jac.vel
+
+    def substep(s, t, c):
+        return walker.substep(walker.body_system(s.legs), s.legs, s.tx, s.ty, s.phys, t, c, 0.0)
+
+    stages = {
+        "env_step": (lambda s, a: env.step(s, a), (states, act)),
+        "kinematics_com": (kin, (states,)),
+        "mass_matrix": (massm, (states,)),
+        "mass_matrix_inverse": (inverse, (states,)),
+        "bias_forces": (bias, (states,)),
+        "contacts_jacobians": (geometry, (states,)),
+        "substep": (substep, (states, target, cap)),
+        "lidar": (lambda s: contacts.raycast(s.tx, s.ty, s.phys.q[:2], jnp.asarray(env.LIDAR_DIRS),
+                                             env.LIDAR_RANGE), (states,)),
+        "hull_overlap": (lambda s: contacts.polygon_hits_ground(
+            s.tx, s.ty, walker.hull_polygon(s.phys.q)), (states,)),
+        "policy": (lambda w, s: policy.apply(w, s.obs), (weights, states)),
+    }
+    out = {}
+    for name, (fn, args) in stages.items():
+        f = jax.jit(jax.vmap(fn))
+        _block(f(*args))
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            r = f(*args)
+        _block(r)
+        out[name] = (time.perf_counter() - t0) / reps * 1e6
+    r = dict(n=walker.NUM_ROWS)
+    ka, kb = jax.random.split(jax.random.PRNGKey(0))
+    m = jax.random.normal(ka, (b, r["n"], walker.NQ))
+    a = jnp.einsum("bri,bsi->brs", m, m) + 0.1 * jnp.eye(r["n"])
+    rhs = jax.random.normal(kb, (b, r["n"]))
+    lo = jnp.zeros((b, r["n"])).at[:, walker.MOTOR_ROWS].set(-80.0)
+    hi = jnp.full((b, r["n"]), jnp.inf).at[:, walker.MOTOR_ROWS].set(80.0)
+    pgs = jax.jit(jax.vmap(lambda a, rhs, lo, hi: solver.pgs(
+        a, rhs, lo, hi, jnp.zeros(r["n"]), jnp.ones(r["n"], bool), walker.SOLVER_SWEEPS,
+        walker.ROW_ORDER, walker.PAIRS, jnp.ones(4))))
+    _block(pgs(a, rhs, lo, hi))
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        x = pgs(a, rhs, lo, hi)
+    _block(x)
+    out["pgs_sweeps"] = (time.perf_counter() - t0) / reps * 1e6
+    return {"batch": b, "us_per_batch": out,
+            "note": "each stage jitted alone; nested stages include what they build on"}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -427,6 +519,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ga-steps", type=_positive, default=None, help="GA horizon (1000 / quick 100)")
     p.add_argument("--devices-batch", type=_positive, default=None,
                    help="batch of the device section (default 768; --quick: the largest batch)")
+    p.add_argument("--devices", type=_positive, default=None,
+                   help="host devices on a CPU (default one per core): the all-core section")
     p.add_argument("--host-devices", type=int, default=4,
                    help="forced host devices of the CPU device section (default 4; 0 skips it)")
     p.add_argument("--sharded-only", action="store_true", help=argparse.SUPPRESS)
@@ -468,6 +562,21 @@ def run(args: argparse.Namespace) -> dict:
               f"(compile {r['compile_s']:.1f} s)", flush=True)
     tp = res["throughput"]
     res["env_steps_per_s"] = {k: v["env_steps_per_s"] for k, v in tp.items()}
+    n_dev = jax.local_device_count()
+    res["all_cores"] = {"devices": n_dev, "throughput": {}}
+    if n_dev > 1 and not args.quick:
+        for b in ALL_CORE_BATCHES:
+            r = bench_sharded(k_tp, _per_devices(b, n_dev), steps)
+            res["all_cores"]["throughput"][str(b)] = r
+            print(f"[bench] batch {b:>6} on {n_dev} devices: {r['env_steps_per_s']:10.0f} "
+                  f"env-steps/s", flush=True)
+    res["env_steps_per_s_all_cores"] = {k: v["env_steps_per_s"]
+                                        for k, v in res["all_cores"]["throughput"].items()}
+    if str(RATIO_BATCH) in tp and not args.quick:
+        st = jax.tree.map(lambda x: x[:RATIO_BATCH], all_states)
+        res["stages"] = bench_stages(st, all_weights[:RATIO_BATCH])
+        print("[bench] stages (us per batch of 768): " + ", ".join(
+            f"{k} {v:.0f}" for k, v in res["stages"]["us_per_batch"].items()), flush=True)
     res["compile_s"] = {k: v["compile_s"] for k, v in tp.items()}
     res["peak_mem_mb"] = {k: v["peak_mem_mb"] for k, v in tp.items()}
 
@@ -491,8 +600,11 @@ def run(args: argparse.Namespace) -> dict:
         g = bench_gym(k_gym, gym_steps, args.seed)
         res["gym"] = g
         res["gym_env_steps_per_s"] = g["env_steps_per_s"]
-        res["ratio_vs_gymnasium_machine"] = (res["env_steps_per_s"][str(ratio_batch)]
-                                             / (g["env_steps_per_s"] * res["cores"]))
+        best = res["env_steps_per_s_all_cores"].get(str(ratio_batch),
+                                                    res["env_steps_per_s"][str(ratio_batch)])
+        res["ratio_vs_gymnasium_machine"] = best / (g["env_steps_per_s"] * res["cores"])
+        res["ratio_vs_gymnasium_machine_one_device"] = (
+            res["env_steps_per_s"][str(ratio_batch)] / (g["env_steps_per_s"] * res["cores"]))
         print(f"[bench] gymnasium: {g['env_steps_per_s']:.0f} env-steps/s (one process)", flush=True)
 
     if args.skip_ga:
@@ -501,7 +613,7 @@ def run(args: argparse.Namespace) -> dict:
         res["ga_settings"] = None
     else:
         label = "full" if full_ga else "quick (reduced)" if args.quick else "custom (reduced)"
-        gr = bench_ga(k_ga, ga_pop, ga_rollouts, ga_steps, label)
+        gr = bench_ga(k_ga, ga_pop, ga_rollouts, ga_steps, label, jax.device_count())
         res["ga"] = gr
         res["ga_seconds_per_generation"] = gr["seconds_per_generation"]
         res["ga_settings"] = {k: gr[k] for k in ("label", "pop_size", "rollouts", "max_steps",
@@ -559,6 +671,13 @@ def table(res: dict) -> str:
         lines.append(f"| {b} | {r['steps']} | {r['env_steps_per_s']:.0f} | {r['compile_s']:.1f} | "
                      f"{r['first_call_s']:.2f} | {r['run_s']:.2f} | {r['peak_mem_mb']:.0f} | "
                      f"{r['frac_fell']:.2f} |")
+    ac = res.get("all_cores", {}).get("throughput", {})
+    if ac:
+        lines.append("all cores (" + str(res["all_cores"]["devices"]) + " devices): " + ", ".join(
+            f"batch {b} {r['env_steps_per_s']:.0f}" for b, r in ac.items()) + " env-steps/s")
+    if res.get("stages"):
+        lines.append("stages, us per batch of " + str(res["stages"]["batch"]) + ": " + ", ".join(
+            f"{k} {v:.0f}" for k, v in res["stages"]["us_per_batch"].items()))
     p = res["penetration"]
     lines += ["",
               f"penetration ({p['episodes']} random-controller episodes, horizon {p['horizon']}, "
@@ -605,6 +724,8 @@ def _jsonable(v):
 
 def main(argv: list[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
+    devices.use_all_cores(args.devices)  # before jax starts: one host device per core on a CPU
+    compile_cache.enable()
     if args.sharded_only:  # the subprocess of bench_host_devices: one JSON line
         r = bench_sharded(jax.random.split(jax.random.PRNGKey(args.seed), 4)[0],
                           args.devices_batch or RATIO_BATCH, args.steps or 200)

@@ -286,7 +286,7 @@ def _check_budget(cfg, args) -> None:
     """A budget below one generation's evaluations would end the run before it starts."""
     opt, ocfg = optimizers.of(cfg)
     per_gen = int(opt.evaluations_per_generation(ocfg))
-    if int(cfg.budget) < per_gen:
+    if cfg.budget is not None and int(cfg.budget) < per_gen:
         what = (f"2 x ga.pop_size = {per_gen}" if opt.name == "ga"
                 else f"2 x es.antithetic_pairs + 1 = {per_gen}")
         src = (getattr(args, "override_sources", None) or {}).get("budget")

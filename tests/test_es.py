@@ -339,7 +339,7 @@ def test_learns_on_flat_ground():
     two seeds.
 
     lr 0.03 (not POET's 0.01, meant for hundreds of 512-perturbation steps) so that 30 steps show
-    it. Measured (2-core CPU, physics of session 3: exact limit/motor pairs, welded warm start):
+    it. Measured (2-core CPU, physics with exact limit/motor pairs and the welded warm start, d20f02c):
     the perturbations' mean fitness (the Gaussian-smoothed objective ES climbs), last 5
     generations minus first 5: seed 0 +54.6, seed 3 +33.8 (seeds 1 and 2, not run: -0.2, +10.4;
     a single short run is seed-sensitive, hence the average over two); the mean's own fitness over

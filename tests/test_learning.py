@@ -15,7 +15,7 @@ noisy, so single generations jitter by a few points).
 
 Measured (jax 0.10.2, CPU; this key): best -12.3 -> 5-generation mean -0.3 (+12.0); mean fitness
 -79.3 -> -65.7 (+13.6). Other keys gave best gains of +7 .. +12 and mean gains of +14 .. +37.
-With session 3's joint-limit solver (exact limit/motor pairs, welded warm start): best -14.7 ->
+With the joint-limit solver of d20f02c (exact limit/motor pairs, welded warm start): best -14.7 ->
 -5.3 (+9.4), mean -73.2 -> -58.8 (+14.4).
 The margins below are about half the measured gains. Runtime on 2 CPU cores: 28 s from a cold
 compilation cache on idle cores (about 0.3 s per generation, the rest tracing and compiling
@@ -28,7 +28,7 @@ import numpy as np
 from poetjax import evaluate, ga, terrain
 
 POP, HORIZON, ROLLOUTS, GENERATIONS = 16, 150, 1, 25
-BEST_GAIN = 5.0  # measured +12.0 (+9.4 with session 3's limit solver)
+BEST_GAIN = 5.0  # measured +12.0 (+9.4 with the limit solver of d20f02c)
 MEAN_GAIN = 6.0  # measured +13.6 (+14.4)
 
 
