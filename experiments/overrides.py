@@ -37,6 +37,9 @@ SECTIONS = ("config.", "run.", "options.")
 IGNORED_FILE_KEYS = ("format_version", "poetjax_version")
 
 
+DERIVED_KEYS = ("run.limit",)  # config.json entries computed from the settings
+
+
 def _refuse(source: str, why: str) -> SystemExit:
     return SystemExit(f"{source} is invalid: {why}")
 
@@ -152,7 +155,8 @@ def read_config_file(path: str, method: str) -> list[tuple[str, object, str]]:
                 flat.append((name, v, f"{source}: {name}"))
 
     walk(data, "")
-    return flat
+    # run.limit is derived from the budget (which governs), not a setting of its own
+    return [f for f in flat if f[0] not in DERIVED_KEYS]
 
 
 def _resolve(name: str, fields: dict, source: str) -> tuple[str, str]:

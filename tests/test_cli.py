@@ -170,7 +170,7 @@ def test_signal_saves_a_checkpoint_and_resume_finishes_the_same(tmp_path, tmp_pa
     ref = tmp_path / "ref"
     runner.main("static", _cmd("--out", str(ref))[3:])
     run = tmp_path / "run"
-    rc, out = signal_at(_cmd("--out", str(run), "--step-delay", "1.0"), "gen     4 |", env, signum)
+    rc, out = signal_at(_cmd("--out", str(run), "--step-delay", "1.0"), "gen     4/", env, signum)
     assert rc == 128 + signum, out
     name = signal.Signals(signum).name
     assert f"{name} received: checkpoint saved at generation 4; resume with --resume {run}" in out
