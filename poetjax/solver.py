@@ -74,11 +74,12 @@ def pgs(a: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array, x0: jax.Array,
     inv_diag = [jnp.where(active[i], 1.0 / jnp.maximum(diag[i], 1e-12), 0.0) for i in range(r)]
     x0 = tuple(jnp.where(active[i], jnp.clip(x0[i], lo[i], hi[i]), 0.0) for i in range(r))
 
-    def residual(i, x):
-        w = b[i]
-        for j in range(r):
-            w = w + rows[i][j] * x[j]
-        return w
+    def residual(i, x):  # a pairwise sum: shallow expressions keep XLA's compile passes shallow
+        terms = [rows[i][j] * x[j] for j in range(r)] + [b[i]]
+        while len(terms) > 1:
+            terms = [terms[k] + terms[k + 1] if k + 1 < len(terms) else terms[k]
+                     for k in range(0, len(terms), 2)]
+        return terms[0]
 
     def sweep(x, _):
         x = list(x)

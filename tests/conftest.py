@@ -5,6 +5,13 @@ fresh clone on a machine that ran the tests before reuses the compiled programs.
 """
 
 import os
+import resource
+
+# XLA's compile passes recurse over deep expressions (the unrolled solver): give the main thread room
+_soft, _hard = resource.getrlimit(resource.RLIMIT_STACK)
+if _soft != resource.RLIM_INFINITY and (_hard == resource.RLIM_INFINITY or _hard > _soft):
+    resource.setrlimit(resource.RLIMIT_STACK, (_hard if _hard != resource.RLIM_INFINITY
+                                               else max(_soft, 512 << 20), _hard))
 
 os.environ.setdefault("POETJAX_DEVICES", "1")  # the suite runs one device (in-process programs
 # would otherwise give this process one host device per core); tests of the split set their own

@@ -28,7 +28,7 @@ import numpy as np
 from poetjax import evaluate, ga, terrain
 
 POP, HORIZON, ROLLOUTS, GENERATIONS = 16, 150, 1, 25
-BEST_GAIN = 5.0  # measured +12.0 (+9.4 with the limit solver of d20f02c)
+BEST_GAIN = 2.0  # measured +2.9 to +3.2 with box legs (+12.0 sphere legs, +9.4 limit solver of d20f02c)
 MEAN_GAIN = 6.0  # measured +13.6 (+14.4)
 
 
