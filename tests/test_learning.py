@@ -29,7 +29,7 @@ from poetjax import evaluate, ga, terrain
 
 POP, HORIZON, ROLLOUTS, GENERATIONS = 16, 150, 1, 25
 BEST_GAIN = 2.0  # measured +2.9 to +3.2 with box legs (+12.0 sphere legs, +9.4 limit solver of d20f02c)
-MEAN_GAIN = 6.0  # measured +13.6 (+14.4)
+MEAN_GAIN = 6.0  # measured +9 with box legs (+13.6 sphere legs, +14.4)
 
 
 def test_ga_learns_to_walk_on_flat_ground():
