@@ -60,43 +60,32 @@ def pgs(a: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array, x0: jax.Array,
     u unilateral (lo 0, hi inf) and m boxed: a limit and a servo on one joint. Each pair is solved
     exactly at m's place in ``order`` (u's place is skipped): Gauss-Seidel on two colinear rows
     only creeps (both forces grow by the same step each sweep).
-
-    Written on scalars (R unrolled entries of x, R x R of a): under vmap every operation is
-    elementwise over the batch, so XLA fuses a whole sweep into one loop instead of hundreds of
-    small row-dot kernels (4-5x faster on a CPU at batch 768 than the row-vector form, d20f02c).
     """
     r = b.shape[0]
     order = range(r) if order is None else [int(i) for i in order]
     by_m = {int(m): (k, int(u)) for k, (u, m) in enumerate(pairs)}
     skip = {u for _, u in by_m.values()}
-    rows = [[a[i, j] for j in range(r)] for i in range(r)]
-    diag = [rows[i][i] for i in range(r)]
-    inv_diag = [jnp.where(active[i], 1.0 / jnp.maximum(diag[i], 1e-12), 0.0) for i in range(r)]
-    x0 = tuple(jnp.where(active[i], jnp.clip(x0[i], lo[i], hi[i]), 0.0) for i in range(r))
-
-    def residual(i, x):  # a pairwise sum: shallow expressions keep XLA's compile passes shallow
-        terms = [rows[i][j] * x[j] for j in range(r)] + [b[i]]
-        while len(terms) > 1:
-            terms = [terms[k] + terms[k + 1] if k + 1 < len(terms) else terms[k]
-                     for k in range(0, len(terms), 2)]
-        return terms[0]
+    diag = jnp.diagonal(a)
+    inv_diag = jnp.where(active, 1.0 / jnp.maximum(diag, 1e-12), 0.0)
+    x = jnp.where(active, jnp.clip(x0, lo, hi), 0.0)
 
     def sweep(x, _):
-        x = list(x)
         for i in order:
             if i in skip:
                 continue
-            w = residual(i, x)
+            w = a[i] @ x + b[i]
             if i in by_m:
                 k, u = by_m[i]
-                x[i], x[u] = _pair(w, residual(u, x), diag[i], lo[i], hi[i], x[i], x[u],
-                                   active[i], active[u], inv_diag[i], pair_sign[k])
+                xm, xu = _pair(w, a[u] @ x + b[u], diag[i], lo[i], hi[i], x[i], x[u], active[i],
+                               active[u], inv_diag[i], pair_sign[k])
+                x = x.at[i].set(xm).at[u].set(xu)
                 continue
-            x[i] = jnp.where(active[i], jnp.clip(x[i] - w * inv_diag[i], lo[i], hi[i]), 0.0)
-        return tuple(x), None
+            xi = jnp.clip(x[i] - w * inv_diag[i], lo[i], hi[i])
+            x = x.at[i].set(jnp.where(active[i], xi, 0.0))
+        return x, None
 
-    x, _ = jax.lax.scan(sweep, x0, None, length=sweeps)
-    return jnp.stack(x)
+    x, _ = jax.lax.scan(sweep, x, None, length=sweeps)
+    return x
 
 
 def _pair(w_m, w_u, d, lo_m, hi_m, x_m, x_u, act_m, act_u, d_inv, s):
