@@ -73,7 +73,7 @@ class Program:
         self._replicated = None
 
     def path(self, leaves, tree) -> Path:
-        base = self.directory or compile_cache.directory() / SUBDIR
+        base = self.directory or compile_cache.directory().parent / SUBDIR  # beside jax's cache
         return Path(base) / f"{_signature(self.key, leaves, tree)}.bin"
 
     def __call__(self, *args):
