@@ -1068,17 +1068,15 @@ def _main(method: str, argv, ctx: dict) -> Path:
         step = lambda s: seeds.step(mod, s, cfg, eval_fn, args.seed_batching)  # noqa: E731
         views = lambda h: [seeds.unstack(h, i) for i in range(len(runs))]  # noqa: E731
         pick = lambda m, i: jax.tree.map(lambda x: x[i], m)  # noqa: E731
-    elif args.shard or _multi():  # sharded states: the traced step follows their layout
+    else:
         state = states[live[0]]
-        step = lambda s: mod.step(s, cfg, eval_fn)  # noqa: E731
         views = lambda h: [h]  # noqa: E731
         pick = lambda m, i: m  # noqa: E731
-    else:  # one run, one process: stored programs (a second start loads instead of tracing)
-        state = states[live[0]]
+    if not batched and (args.shard or _multi()):  # sharded: the traced step follows the layout
+        step = lambda s: mod.step(s, cfg, eval_fn)  # noqa: E731
+    elif not batched:  # one run, one process: stored programs (a second start loads them)
         key = method + "|" + json.dumps(runs[0].config["config"], sort_keys=True)
         step = programs.generation_step(mod, cfg, eval_fn, key)
-        views = lambda h: [h]  # noqa: E731
-        pick = lambda m, i: m  # noqa: E731
         if write:
             print(f"[{method}] generation program: "
                   + ("loading it from the cache" if step.stored(state) else
