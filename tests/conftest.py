@@ -18,4 +18,7 @@ os.environ.setdefault("POETJAX_DEVICES", "1")  # the suite runs one device (in-p
 
 from poetjax import compile_cache  # noqa: E402
 
-compile_cache.enable()
+# Read-only in this process: jaxlib 0.10's CPU executable serialisation (the cache write) segfaulted
+# in a long suite process after a few hundred compiles (never in a short one). The programs the
+# CLI tests start as subprocesses still write the cache, and this process reads what they wrote.
+compile_cache.enable(write=False)
