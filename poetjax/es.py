@@ -57,7 +57,7 @@ from poetjax.checks import field_error, is_int as _is_int, is_real as _is_real
 import optax
 
 from poetjax import morphology, policy
-from poetjax.ga import EvalFn, GenStats
+from poetjax.ga import EvalFn, GenStats, eval_with_nonfinite
 from poetjax.ordered import ordered_mean
 
 Schedule = Callable[[jax.Array], jax.Array]
@@ -267,7 +267,8 @@ def generation(key: jax.Array, state: ESState, env_params: Any, cfg: ESConfig,
     eps, offsets = antithetic(k_noise, k, sigma)
     rows = jnp.concatenate([theta[None, :] + offsets, theta[None, :]], axis=0)  # (2K + 1, W)
     legs = jnp.broadcast_to(state.legs[0], (2 * k + 1, morphology.NUM_LEG_PARAMS))
-    f = _clean(eval_fn(k_eval, rows, legs, env_params))
+    fitness, nonfinite = eval_with_nonfinite(k_eval, rows, legs, env_params, eval_fn)
+    f = _clean(fitness)
     f_pert, f_mean = f[:2 * k], f[2 * k]
 
     ascent = gradient(eps, f_pert, sigma)
@@ -276,7 +277,8 @@ def generation(key: jax.Array, state: ESState, env_params: Any, cfg: ESConfig,
                         fitness=f_mean[None], opt_state=opt_state, step=state.step + 1)
     stats = GenStats(best_fitness=f_mean, mean_fitness=ordered_mean(f_pert),
                      median_fitness=jnp.median(f_pert), diversity=jnp.float32(0.0),
-                     evaluations=jnp.int32(2 * k + 1), best_legs=state.legs[0], best_weights=theta)
+                     evaluations=jnp.int32(2 * k + 1), best_legs=state.legs[0], best_weights=theta,
+                     nonfinite=nonfinite)
     return new, stats
 
 

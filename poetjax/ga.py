@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import flax.struct
 import jax
@@ -174,9 +174,17 @@ def evaluate(key: jax.Array, pop: Population, env_params: Any, eval_fn: EvalFn) 
     return pop.replace(fitness=_clean(eval_fn(key, pop.weights, pop.legs, env_params)))
 
 
+class Evaluation(NamedTuple):
+    """Every optimiser's evaluation result: raw fitness (P,) float32 (NaN / inf kept) and
+    nonfinite () int32, the non-finite episodes and fitness values among them."""
+
+    fitness: jax.Array
+    nonfinite: jax.Array
+
+
 def eval_with_nonfinite(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params: Any,
-                        eval_fn: EvalFn) -> tuple[jax.Array, jax.Array]:
-    """One ``eval_fn`` call: (raw fitness (P,) float32, nonfinite () int32).
+                        eval_fn: EvalFn) -> Evaluation:
+    """One ``eval_fn`` call: ``Evaluation(raw fitness (P,) float32, nonfinite () int32)``.
 
     ``nonfinite`` = the episodes whose physics went non-finite (``eval_fn.with_nonfinite``, if the
     eval_fn has it; 0 otherwise) plus the fitness values that are not finite (NaN / inf).
@@ -188,7 +196,7 @@ def eval_with_nonfinite(key: jax.Array, weights: jax.Array, legs: jax.Array, env
         fitness, per = fn(key, weights, legs, env_params)
         episodes = jnp.sum(jnp.asarray(per, jnp.int32), dtype=jnp.int32)
     fitness = jnp.asarray(fitness, jnp.float32)
-    return fitness, episodes + jnp.sum(~jnp.isfinite(fitness), dtype=jnp.int32)
+    return Evaluation(fitness, episodes + jnp.sum(~jnp.isfinite(fitness), dtype=jnp.int32))
 
 
 def nonfinite_of(stats: GenStats) -> jax.Array:

@@ -7,7 +7,8 @@ both have ``weights (P, 2720)``, ``legs (P, 8)``, ``fitness (P,)``, P = 1 for ES
 
     init(key, ocfg) -> state                  a fresh agent state
     pad(ocfg) -> state                        the state of an unused POET slot (all-zero weights)
-    generation(key, state, env_params, ocfg, eval_fn) -> (state, ga.GenStats)
+    generation(key, state, env_params, ocfg, eval_fn) -> (state, ga.GenStats)  (nonfinite counted
+                                              from the one ``Evaluation`` type, ``ga.eval_with_nonfinite``)
     score(key, state, env_params, eval_fn, top_k=None) -> (score (), evaluations () int32)
     reset(state, ocfg) -> state               applied to an agent POET copies into another pair
     evaluations_per_generation(ocfg) -> int   (GA 2P, ES 2K + 1)
@@ -20,7 +21,7 @@ are bit-identical.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +30,31 @@ from poetjax import es, ga, morphology, policy
 from poetjax.ga import EvalFn
 
 NAMES = ("ga", "es")
+Evaluation = ga.Evaluation  # every optimiser's evaluation: (fitness (P,) float32, nonfinite ())
+
+
+@runtime_checkable
+class Optimizer(Protocol):
+    """An agent optimiser: a namespace of pure functions over its agent state (see above);
+    ``OPTIMIZERS`` holds the GA and ES, looked up by a method config's ``optimizer`` name."""
+
+    name: str
+
+    def init(self, key: jax.Array, ocfg) -> Any: ...
+
+    def pad(self, ocfg) -> Any: ...
+
+    def generation(self, key: jax.Array, state, env_params, ocfg,
+                   eval_fn: EvalFn) -> tuple[Any, ga.GenStats]: ...
+
+    def score(self, key: jax.Array, state, env_params, eval_fn: EvalFn,
+              top_k: int | None = None) -> tuple[jax.Array, jax.Array]: ...
+
+    def reset(self, state, ocfg) -> Any: ...
+
+    def evaluations_per_generation(self, ocfg) -> int: ...
+
+    def evaluations_per_score(self, ocfg, top_k: int | None = None) -> int: ...
 
 
 class GA:
@@ -98,8 +124,8 @@ def get(name: str):
 
 def of(cfg):
     """(the optimiser namespace, its config) of a method config with ``optimizer``, ``ga``, ``es``."""
-    name = getattr(cfg, "optimizer", "ga")
-    return get(name), getattr(cfg, name)
+    opt = get(cfg.optimizer)
+    return opt, {"ga": cfg.ga, "es": cfg.es}[opt.name]
 
 
 def check(name: str, cfg, owner: str) -> None:

@@ -162,21 +162,21 @@ def generation_step(method, cfg, eval_fn, key: str):
     """``state -> (state, metrics)``: one generation of ``method`` (Static, RRI or POET) as stored
     programs, one per POET schedule (which periodic pieces run; ``method.schedule``). ``key`` names
     the config (not the seed: one program serves every seed of a config)."""
-    scheduled = hasattr(method, "schedule")
+    from poetjax import methods
+
+    method = methods.entry(method)
 
     def step(state):
-        dispatch = method.schedule(int(state.generation), cfg) if scheduled else None
+        dispatch = method.schedule(int(state.generation), cfg)
 
         def make():
-            if dispatch is None:
-                return lambda s: method.step(s, cfg, eval_fn)
-            return lambda s: method.step(s, cfg, eval_fn, dispatch=dispatch)
+            return lambda s: method.step(s, cfg, eval_fn, dispatch)
 
         return program(f"{key}|{getattr(eval_fn, '__name__', eval_fn)}|{dispatch}", make)(state)
 
     def stored(state) -> bool:
         """Whether the program of ``state``'s next generation is stored (a start that loads)."""
-        dispatch = method.schedule(int(state.generation), cfg) if scheduled else None
+        dispatch = method.schedule(int(state.generation), cfg)
         k = f"{key}|{getattr(eval_fn, '__name__', eval_fn)}|{dispatch}"
         leaves, tree = jax.tree.flatten((state,))
         return (_MEMO[k].status is not None if k in _MEMO

@@ -24,11 +24,15 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from poetjax import methods
+
 MODES = ("map", "vmap")
 
 
 def init(method, keys: jax.Array, cfg):
-    """Stacked initial states for keys (S, 2): ``method`` is poet, curricula.Static or RRI."""
+    """Stacked initial states for keys (S, 2): ``method`` is a ``methods.METHODS`` entry, name or
+    namespace (poet, curricula.Static or RRI)."""
+    method = methods.entry(method)
     return stack([method.init(k, cfg) for k in keys])
 
 
@@ -41,6 +45,7 @@ def step(method, states, cfg, eval_fn, mode: str = "map"):
     """One generation of every seed: states with a leading seed axis -> (states, metrics (S, ...))."""
     if mode not in MODES:
         raise ValueError(f"mode = {mode!r} is invalid: must be one of {MODES}")
+    method = methods.entry(method)
     gen = states.generation
     if gen.ndim:  # stacked by ``init``: every seed is at the same generation
         gen = gen[0]
@@ -49,8 +54,7 @@ def step(method, states, cfg, eval_fn, mode: str = "map"):
         axes = jax.tree.map(lambda _: 0, states).replace(generation=None)
         return jax.vmap(lambda s: method.step(s, cfg, eval_fn), in_axes=(axes,),
                         out_axes=(axes, 0))(states)
-    fn = _mapped_step(method, cfg, eval_fn,
-                      method.schedule(gen, cfg) if hasattr(method, "schedule") else None)
+    fn = _mapped_step(method, cfg, eval_fn, method.schedule(gen, cfg))
     n = jax.tree.leaves(states)[0].shape[0]
     return fn(states.replace(generation=jnp.broadcast_to(gen, (n,))))
 
@@ -59,12 +63,8 @@ def step(method, states, cfg, eval_fn, mode: str = "map"):
 def _mapped_step(method, cfg, eval_fn, dispatch):
     """The jitted ``lax.map`` of ``method.step`` over seeds for one schedule (POET: which periodic
     pieces run), compiled once per run and schedule, with the generation traced."""
-    def one(s):
-        if dispatch is None:
-            return method.step(s, cfg, eval_fn)
-        return method.step(s, cfg, eval_fn, dispatch=dispatch)
-
-    return jax.jit(lambda states: jax.lax.map(one, states))
+    return jax.jit(lambda states: jax.lax.map(
+        lambda s: method.step(s, cfg, eval_fn, dispatch), states))
 
 
 def unstack(states, i: int):

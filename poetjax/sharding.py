@@ -20,21 +20,20 @@ def make_mesh(devices=None) -> Mesh:
     return Mesh(np.asarray(devices), (AXIS,))
 
 
-def _population_axis(state) -> int:
-    """Axis of the individual dimension in ``state.pop`` leaves: 1 with a leading pair axis (POET),
-    else 0 (Static, RRI)."""
-    return 1 if hasattr(state, "active") else 0
+def state_shardings(state, mesh: Mesh, pop_size: int, method, batched: bool = False):
+    """A pytree of NamedShardings matching ``state``, a state of ``method`` (a ``methods.METHODS``
+    entry, name or namespace): leaves of ``state.pop`` whose individual axis (the method's
+    ``pop_axis``: 1 behind POET's pair axis, else 0) has ``pop_size`` entries (divisible by the mesh
+    size) are split over the mesh; the rest replicate. ``batched``: ``state`` has a leading seed
+    axis (``poetjax.seeds``)."""
+    from poetjax import methods
 
 
-def state_shardings(state, mesh: Mesh, pop_size: int, batched: bool = False):
-    """A pytree of NamedShardings matching ``state``: leaves of ``state.pop`` whose individual axis
-    has ``pop_size`` entries (divisible by the mesh size) are split over the mesh; the rest replicate.
-    ``batched``: ``state`` has a leading seed axis (``poetjax.seeds``)."""
     n = mesh.devices.size
     if pop_size % n:
         raise ValueError(f"pop_size = {pop_size} must be divisible by the number of devices {n} "
                          "to shard individuals")
-    axis = _population_axis(state) + int(batched)
+    axis = methods.entry(method).pop_axis + int(batched)
     rep = NamedSharding(mesh, PartitionSpec())
 
     def for_pop(leaf):
@@ -45,14 +44,12 @@ def state_shardings(state, mesh: Mesh, pop_size: int, batched: bool = False):
         return rep
 
     shardings = jax.tree.map(lambda _: rep, state)
-    if hasattr(state, "pop"):
-        shardings = shardings.replace(pop=jax.tree.map(for_pop, state.pop))
-    return shardings
+    return shardings.replace(pop=jax.tree.map(for_pop, state.pop))
 
 
-def shard_state(state, mesh: Mesh, pop_size: int, batched: bool = False):
-    """``state`` placed on ``mesh`` (see ``state_shardings``); values are unchanged."""
-    return jax.device_put(state, state_shardings(state, mesh, pop_size, batched))
+def shard_state(state, mesh: Mesh, pop_size: int, method, batched: bool = False):
+    """``state`` of ``method`` placed on ``mesh`` (see ``state_shardings``); values unchanged."""
+    return jax.device_put(state, state_shardings(state, mesh, pop_size, method, batched))
 
 
 def shard_population(pop, mesh: Mesh, axis: int = 0):

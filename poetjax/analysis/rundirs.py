@@ -1,9 +1,8 @@
-"""Reading a run directory written by ``experiments.runner`` (config.json, metrics.jsonl,
-final_population.npz, morphologies.bin) into one ``Run`` record for the analysis."""
+"""Reading a run directory written by the run library (``poetjax.run.rundir``: config.json,
+metrics.jsonl, final_population.npz, morphologies.bin) into one ``Run`` record for the analysis."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import NamedTuple
 
@@ -11,6 +10,8 @@ import numpy as np
 
 from poetjax.analysis import history as _history
 from poetjax.analysis import suites
+from poetjax.run import rundir
+from poetjax.stand_in import evaluation_of
 
 METHOD_ORDER = ("static", "rri", "poet")
 METHOD_LABELS = {"static": "Static", "rri": "RRI", "poet": "POET",
@@ -19,15 +20,16 @@ METHOD_LABELS = {"static": "Static", "rri": "RRI", "poet": "POET",
 
 
 class Run(NamedTuple):
-    """path; method ('static' | 'rri' | 'poet'); seed; preset; fake_eval; max_steps; rollouts;
-    pop_size; config (config.json's dict); metrics (list of metrics.jsonl records); final (the
-    arrays of final_population.npz); history (``history.History``)."""
+    """path; method ('static' | 'rri' | 'poet', '-es' for ES runs); seed; preset; evaluation
+    ('physics' | 'stand-in', ``poetjax.stand_in``); max_steps; rollouts; pop_size; config
+    (config.json's dict); metrics (list of metrics.jsonl records); final (the arrays of
+    final_population.npz); history (``history.History``)."""
 
     path: Path
     method: str
     seed: int
     preset: str
-    fake_eval: bool
+    evaluation: str
     max_steps: int
     rollouts: int
     pop_size: int
@@ -35,6 +37,11 @@ class Run(NamedTuple):
     metrics: list
     final: dict
     history: _history.History
+
+    @property
+    def fake_eval(self) -> bool:
+        """Whether the run used the stand-in evaluation (results.json's ``fake_eval``)."""
+        return self.evaluation == "stand-in"
 
     @property
     def label(self) -> str:
@@ -79,22 +86,14 @@ class Run(NamedTuple):
 def load(run_dir) -> Run:
     """Read one run directory; raises FileNotFoundError naming the missing file."""
     path = Path(run_dir)
-    cfg_path = path / "config.json"
-    if not cfg_path.exists():
+    if not (path / rundir.CONFIG_FILE).exists():
         raise FileNotFoundError(f"{path}: no config.json (not a run directory)")
-    config = json.loads(cfg_path.read_text())
-    final_path = path / "final_population.npz"
+    config = rundir.read_config(path)
+    final_path = path / rundir.FINAL_FILE
     if not final_path.exists():
         raise FileNotFoundError(f"{path}: no final_population.npz (the run has not finished; "
                                 f"resume it with --resume {path})")
-    metrics = []
-    mpath = path / "metrics.jsonl"
-    if mpath.exists():
-        for line in mpath.read_text().splitlines():
-            try:
-                metrics.append(json.loads(line))
-            except ValueError:
-                break
+    metrics = rundir.read_metrics(path)
     with np.load(final_path) as z:
         final = {k: z[k] for k in z.files}
     run = config["run"]
@@ -102,7 +101,7 @@ def load(run_dir) -> Run:
     optimizer = config["config"].get("optimizer", "ga")  # ES runs are their own method variant
     method = config["method"] if optimizer == "ga" else f"{config['method']}-{optimizer}"
     return Run(path=path, method=method, seed=int(run["seed"]), preset=run["preset"],
-               fake_eval=bool(run.get("fake_eval", False)), max_steps=int(run["max_steps"]),
+               evaluation=evaluation_of(run), max_steps=int(run["max_steps"]),
                rollouts=int(ga.get("rollouts", 4)), pop_size=int(ga["pop_size"]), config=config,
                metrics=metrics, final=final, history=_history.load(path))
 

@@ -4,14 +4,14 @@ line, on top of a preset.
 Names are config.json's: a field of the method's config dataclass by its dotted path
 (``ga.pop_size``, ``mc_high``, ``es.sigma``; ``config.`` may prefix it), or a run option
 (``max_steps``, ``seed``, ``generations``, ``checkpoint_every``, ``keep``, ``devices``, ``budget``,
-``optimizer``, ``preset``; ``run.`` / ``options.`` may prefix it), which acts as the flag of the
+``optimizer``, ``preset``, ``evaluation``; ``run.`` / ``options.`` may prefix it), which acts as the flag of the
 same name. Layering, lowest
 first: the preset, ``--config FILE``, then the flags and ``--set`` (a flag and a ``--set`` of the
 same field that disagree are refused). ``--set`` values are strings parsed to the field's type
 (``int``, ``float``, ``bool`` as true/false, ``none``/``null`` where a field may be None, a JSON
 list for ``es.legs``); ``--config`` values are JSON values taken as they are. Ranges are checked by
 the config dataclasses' own validators (``GAConfig.pop_size = 0 is invalid: must be ...``) and the
-runner's flag checks; every refusal names the ``--set`` / ``--config`` item it came from.
+run library's flag checks (``validate``); every refusal names the ``--set`` / ``--config`` item it came from.
 
 A ``--config`` file is either a run's config.json (its ``method`` must match; its
 ``format_version`` / ``poetjax_version`` are ignored) or a JSON object of settings, nested or
@@ -27,11 +27,14 @@ import math
 import typing
 from pathlib import Path
 
+from poetjax.run.presets import PRESETS
+from poetjax.stand_in import EVALUATIONS
+
 # run options settable by name -> (the argparse attribute, its kind); each acts as its flag
 ARG_KEYS = {
     "seed": "int", "max_steps": "int", "budget": "int", "optimizer": "str", "preset": "str",
     "generations": "int|None", "checkpoint_every": "int", "keep": "int", "devices": "int",
-    "fake_eval": "bool",
+    "evaluation": "str", "fake_eval": "bool",
 }
 SECTIONS = ("config.", "run.", "options.")
 IGNORED_FILE_KEYS = ("format_version", "poetjax_version")
@@ -201,7 +204,7 @@ def apply_to_args(method: str, args, config_cls) -> None:
         value = parse_value(ARG_KEYS[key], raw, source, origin == "set")
         if origin == "file" and not _json_kind_ok(ARG_KEYS[key], value):
             raise _refuse(source, f"must be {ARG_KEYS[key].replace('|None', ' or null')}")
-        if key in ("preset", "optimizer") and value is not None and not isinstance(value, str):
+        if key in ("preset", "optimizer", "evaluation") and value is not None and not isinstance(value, str):
             raise _refuse(source, "must be a string")
         current = getattr(args, key, None)
         if current is not None and key not in sources:  # the flag itself was given
@@ -213,16 +216,12 @@ def apply_to_args(method: str, args, config_cls) -> None:
         # else: --set wins over the file, a later --set over an earlier one
         setattr(args, key, value)
         sources[key] = source
-    if "preset" in sources and args.preset is not None and args.preset not in _presets():
-        raise _refuse(sources["preset"], f"preset must be one of {_presets()}")
+    if "preset" in sources and args.preset is not None and args.preset not in PRESETS:
+        raise _refuse(sources["preset"], f"preset must be one of {PRESETS}")
+    if "evaluation" in sources and args.evaluation not in EVALUATIONS:
+        raise _refuse(sources["evaluation"], f"evaluation must be one of {EVALUATIONS}")
     args.config_overrides = config
     args.override_sources = sources
-
-
-def _presets():
-    from experiments.runner import PRESETS
-
-    return PRESETS
 
 
 def apply_to_config(cfg, overrides: dict, sources: dict):
