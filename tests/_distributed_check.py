@@ -11,7 +11,7 @@ distributed.initialize(f"127.0.0.1:{port}", 2, pid)
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments.runner import fake_eval_fn  # noqa: E402
+from poetjax.stand_in import fake_eval_fn  # noqa: E402
 from poetjax import ga, terrain  # noqa: E402
 
 cfg = ga.GAConfig(pop_size=8)

@@ -6,7 +6,8 @@ import sys
 import jax
 import numpy as np
 
-from experiments.runner import build_config, fake_eval_fn
+from poetjax.run.presets import build_config
+from poetjax.stand_in import fake_eval_fn
 from poetjax import curricula, ga, poet, seeds, sharding, terrain
 
 
@@ -63,13 +64,13 @@ for name, method in (("static", curricula.Static), ("poet", poet)):
 import tempfile  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from experiments import runner  # noqa: E402
+from poetjax.run import session  # noqa: E402
 from tests.runhelpers import records  # noqa: E402
 
 d = Path(tempfile.mkdtemp())
-flags = ["--preset", "smoke", "--fake-eval", "--generations", "6"]
-runner.main("poet", flags + ["--seed", "2", "--out", str(d / "plain")])
-runner.main("poet", flags + ["--seeds", "1-2", "--shard", "--out", str(d / "sharded")])
+flags = ["--preset", "smoke", "--evaluation", "stand-in", "--generations", "6"]
+session.main("poet", flags + ["--seed", "2", "--out", str(d / "plain")])
+session.main("poet", flags + ["--seeds", "1-2", "--shard", "--out", str(d / "sharded")])
 a, b = d / "plain", d / "sharded" / "seed2"
 fa, fb = np.load(a / "final_population.npz"), np.load(b / "final_population.npz")
 out["runner_shard_equal"] = (records(a) == records(b)

@@ -103,11 +103,11 @@ def test_history_roundtrip_truncate_and_tracked(tmp_path):
 
 
 def test_runner_writes_history_and_resume_truncates(tmp_path):
-    from experiments import runner
+    from poetjax.run import session
     from poetjax.analysis import rundirs
 
     d = tmp_path / "st"
-    runner.main("static", ["--preset", "smoke", "--fake-eval", "--generations", "5",
+    session.main("static", ["--preset", "smoke", "--evaluation", "stand-in", "--generations", "5",
                            "--checkpoint-every", "2", "--out", str(d)])
     h = history.load(d)
     assert list(h.generation) == list(range(6))
@@ -121,7 +121,7 @@ def test_runner_writes_history_and_resume_truncates(tmp_path):
     with open(d / history.HISTORY_FILE, "ab") as f:
         f.write(np.full(10, 6, np.float32).tobytes())
     shutil.rmtree(d / "checkpoints" / "5")
-    runner.main("static", ["--resume", str(d), "--generations", "7"])
+    session.main("static", ["--resume", str(d), "--generations", "7"])
     h = history.load(d)
     assert list(h.generation) == list(range(8))
 
@@ -129,7 +129,7 @@ def test_runner_writes_history_and_resume_truncates(tmp_path):
 def test_score_in_envs_matches_loop():
     import jax
 
-    from experiments.runner import fake_eval_fn
+    from poetjax.stand_in import fake_eval_fn
     from poetjax import terrain
     from poetjax.analysis import scoring
 

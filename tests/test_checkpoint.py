@@ -128,7 +128,7 @@ def test_config_json_and_mismatch_names_field(tmp_path):
 
 
 def _cmd(*args):
-    return [sys.executable, "-m", "experiments.poet", "--preset", "smoke", "--fake-eval",
+    return [sys.executable, "-m", "experiments.poet", "--preset", "smoke", "--evaluation", "stand-in",
             "--generations", "12", "--checkpoint-every", "3", *args]
 
 
@@ -138,7 +138,7 @@ def _flags(*args):
 
 
 def test_kill_and_resume_is_bit_identical(tmp_path, tmp_path_factory, reference):
-    from experiments import runner
+    from poetjax.run import rundir, session
 
     env = subprocess_env(tmp_path_factory)
     ref, run = reference, tmp_path / "run"  # the uninterrupted reference: an in-process run
@@ -152,9 +152,9 @@ def test_kill_and_resume_is_bit_identical(tmp_path, tmp_path_factory, reference)
     # resuming with a different identity flag is refused, naming the field; so is starting a new
     # run in an existing run directory
     with pytest.raises(SystemExit, match=r"run\.seed: saved 0, requested 5"):
-        runner.main("poet", ["--resume", str(run), "--seed", "5"])
+        session.main("poet", ["--resume", str(run), "--seed", "5"])
     with pytest.raises(SystemExit, match="--resume"):
-        runner.main("poet", _flags("--out", str(run)))
+        session.main("poet", _flags("--out", str(run)))
 
     out = subprocess.run([sys.executable, "-m", "experiments.poet", "--resume", str(run)],
                          cwd=ROOT, env=env, check=True, capture_output=True, text=True, timeout=300)
@@ -270,10 +270,10 @@ def test_no_usable_checkpoint_is_refused_and_nothing_changes(tmp_path):
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """An uninterrupted in-process run: 12 generations, fake evaluation."""
-    from experiments import runner
+    from poetjax.run import rundir, session
 
     ref = tmp_path_factory.mktemp("reference") / "ref"
-    runner.main("poet", _flags("--out", str(ref)))
+    session.main("poet", _flags("--out", str(ref)))
     return ref
 
 
@@ -290,15 +290,15 @@ def _assert_same_run(run, ref):
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_runner_falls_back_to_newest_good_checkpoint(tmp_path, reference, capsys):
-    from experiments import runner
+    from poetjax.run import rundir, session
 
     run = tmp_path / "run"
-    runner.main("poet", _flags("--generations", "9", "--out", str(run)))
-    assert runner._committed_steps(run) == [3, 6, 9]
+    session.main("poet", _flags("--generations", "9", "--out", str(run)))
+    assert rundir.committed_steps(run) == [3, 6, 9]
     _truncate(run, 9)
     _set_meta(run, 6, fingerprint="0" * 64)  # "from another config"
     capsys.readouterr()
-    runner.main("poet", ["--resume", str(run), "--generations", str(GENS)])
+    session.main("poet", ["--resume", str(run), "--generations", str(GENS)])
     out = capsys.readouterr().out
     assert "checkpoint 9 refused" in out and "checkpoint 6 refused" in out
     assert "newest good checkpoint, generation 3" in out and "resumed" in out
@@ -307,18 +307,18 @@ def test_runner_falls_back_to_newest_good_checkpoint(tmp_path, reference, capsys
 
 
 def test_runner_resumes_a_run_killed_before_its_first_checkpoint(tmp_path, reference):
-    from experiments import runner
+    from poetjax.run import rundir, session
 
     run = tmp_path / "run"
-    runner.main("poet", _flags("--out", str(run), "--generations", "0"))
+    session.main("poet", _flags("--out", str(run), "--generations", "0"))
     shutil.rmtree(run / "checkpoints")  # as if killed between config.json and checkpoint 0
     (run / "metrics.jsonl").write_text("")
-    runner.main("poet", ["--resume", str(run), "--generations", str(GENS)])
+    session.main("poet", ["--resume", str(run), "--generations", str(GENS)])
     _assert_same_run(run, reference)
     # but a run with records and no checkpoint is never overwritten
     shutil.rmtree(run / "checkpoints")
     with pytest.raises(SystemExit, match="no checkpoint but its metrics.jsonl has records"):
-        runner.main("poet", ["--resume", str(run)])
+        session.main("poet", ["--resume", str(run)])
 
 
 def _proc(cmd, env):
@@ -371,16 +371,16 @@ def test_random_kills_then_resume_are_bit_identical(tmp_path, tmp_path_factory, 
 
 
 def runner_steps(run):
-    from experiments import runner
+    from poetjax.run import rundir, session
 
-    return runner._committed_steps(run)
+    return rundir.committed_steps(run)
 
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_disk_full_during_save_stops_cleanly_and_loses_nothing(tmp_path, reference, monkeypatch):
     import orbax.checkpoint as ocp
 
-    from experiments import runner
+    from poetjax.run import rundir, session
 
     run = tmp_path / "run"
     real_save = ocp.CheckpointManager.save
@@ -395,20 +395,20 @@ def test_disk_full_during_save_stops_cleanly_and_loses_nothing(tmp_path, referen
 
     monkeypatch.setattr(ocp.CheckpointManager, "save", full_disk)
     with pytest.raises(SystemExit) as e:
-        runner.main("poet", _flags("--out", str(run)))
+        session.main("poet", _flags("--out", str(run)))
     msg = str(e.value)
     assert "No space left on device" in msg and "ENOSPC" in msg and str(run / "checkpoints") in msg
     assert "latest complete checkpoint is generation 3" in msg and f"--resume {run}" in msg
     monkeypatch.undo()
-    assert runner._committed_steps(run) == [0, 3]
-    runner.main("poet", ["--resume", str(run)])  # space freed: the run continues, nothing lost
+    assert rundir.committed_steps(run) == [0, 3]
+    session.main("poet", ["--resume", str(run)])  # space freed: the run continues, nothing lost
     _assert_same_run(run, reference)
     assert not list((run / "checkpoints").glob("*tmp*"))  # the partial save was cleaned up
 
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_not_enough_free_space_is_refused_before_writing(tmp_path, monkeypatch):
-    from experiments import runner
+    from poetjax.run import rundir, session
 
     st = _state()
     with checkpoint.Checkpointer(tmp_path / "ck", FP) as ck:
@@ -421,7 +421,7 @@ def test_not_enough_free_space_is_refused_before_writing(tmp_path, monkeypatch):
     with checkpoint.Checkpointer(tmp_path / "ck", FP) as ck:
         _assert_equal(ck.restore(st), st)
     with pytest.raises(SystemExit, match="MB free, a checkpoint needs about"):
-        runner.main("poet", _flags("--out", str(tmp_path / "run")))
+        session.main("poet", _flags("--out", str(tmp_path / "run")))
     assert not (tmp_path / "run" / "config.json").exists()
 
 
@@ -438,26 +438,26 @@ def _deny_writes_under(monkeypatch, root):
 
 
 def test_read_only_run_directory_is_refused_before_any_work(tmp_path, monkeypatch):
-    from experiments import runner
+    from poetjax.run import rundir, session
 
     run = tmp_path / "run"
-    runner.main("poet", _flags("--generations", "3", "--out", str(run)))
+    session.main("poet", _flags("--generations", "3", "--out", str(run)))
     snapshot = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
     os.chmod(run, 0o555)
     try:
         _deny_writes_under(monkeypatch, run)
         with pytest.raises(SystemExit, match=rf"cannot resume the run: {run} is not writable "
                                              r"\(PermissionError EACCES"):
-            runner.main("poet", ["--resume", str(run), "--generations", "6"])
+            session.main("poet", ["--resume", str(run), "--generations", "6"])
         with pytest.raises(SystemExit, match="cannot start the run: .* is not writable"):
-            runner.main("poet", _flags("--out", str(run / "sub")))
+            session.main("poet", _flags("--out", str(run / "sub")))
     finally:
         os.chmod(run, 0o755)
     assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == snapshot
 
 
 def test_disk_full_on_other_run_files_names_the_path(tmp_path, reference, monkeypatch):
-    from experiments import runner
+    from poetjax.run import rundir, session
 
     run = tmp_path / "run"
     real = checkpoint.write_json_atomic
@@ -469,10 +469,10 @@ def test_disk_full_on_other_run_files_names_the_path(tmp_path, reference, monkey
 
     monkeypatch.setattr(checkpoint, "write_json_atomic", full)
     with pytest.raises(SystemExit) as e:
-        runner.main("poet", _flags("--out", str(run)))
+        session.main("poet", _flags("--out", str(run)))
     msg = str(e.value)
     assert f"OSError ENOSPC: No space left on device ({run / 'lineage.json'})" in msg
     assert "latest complete checkpoint is generation 3" in msg  # saved just before lineage.json
     monkeypatch.undo()
-    runner.main("poet", ["--resume", str(run)])
+    session.main("poet", ["--resume", str(run)])
     _assert_same_run(run, reference)

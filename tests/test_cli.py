@@ -1,7 +1,7 @@
 """The run programs as a researcher's tool (issue 17): every config field from the command line
 (``--set``, ``--config``), inputs refused before any work, SIGTERM / SIGINT saving a checkpoint that
 ``--resume`` finishes exactly, and run files readable under the user's umask. Stand-in evaluation
-(``--fake-eval``) and tiny runs only."""
+(``--fake-eval``, the older spelling of ``--evaluation stand-in``) and tiny runs only."""
 
 from __future__ import annotations
 
@@ -57,7 +57,7 @@ def test_config_file_replays_a_run_and_flags_win(tmp_path):
                          str(again)])
     a, b = _config(first), _config(again)
     assert b["config"] == a["config"] and b["config"]["mc_high"] == 250.0
-    assert b["run"] == dict(a["run"], seed=4) and b["run"]["fake_eval"] is True
+    assert b["run"] == dict(a["run"], seed=4) and b["run"]["evaluation"] == "stand-in"
     # a plain settings file, nested and dotted
     f = tmp_path / "settings.json"
     f.write_text(json.dumps({"ga": {"pop_size": 10}, "mc_low": -150, "max_steps": 60,

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.runner import fake_eval_fn
+from poetjax.stand_in import fake_eval_fn
 from poetjax import curricula, ga, terrain
 
 GCFG = ga.GAConfig(pop_size=8)

@@ -20,8 +20,8 @@ import numpy as np
 import optax
 import pytest
 
-from experiments import runner
-from experiments.runner import fake_eval_fn
+from poetjax.run import presets, session
+from poetjax.stand_in import fake_eval_fn
 from poetjax import checkpoint, curricula, es, morphology, optimizers, poet, policy, terrain
 from runhelpers import kill_at, records, subprocess_env
 
@@ -206,10 +206,10 @@ def counting_eval(key, weights, legs, env):
 
 
 def test_poet_with_es_counts_evaluations_and_resets_copied_agents():
-    cfg = runner.build_config("poet", "smoke", optimizer="es")
-    assert cfg.optimizer == "es" and cfg.es.antithetic_pairs == runner.ES_PAIRS["smoke"] == K
+    cfg = presets.build_config("poet", "smoke", optimizer="es")
+    assert cfg.optimizer == "es" and cfg.es.antithetic_pairs == presets.ES_PAIRS["smoke"] == K
     assert cfg.budget is None and cfg.score_k == 1
-    assert cfg.archive_bound(runner.GENERATIONS["smoke"]) == 1 + 2 * (16 // 4)
+    assert cfg.archive_bound(presets.GENERATIONS["smoke"]) == 1 + 2 * (16 // 4)
     capped = dataclasses.replace(cfg, budget=1500)  # 1500 // 17 + 1 = 89 generations at most
     assert capped.archive_bound() == capped.archive_bound(1000) == 1 + 2 * (89 // 4)
     assert capped.archive_bound(16) == 1 + 2 * (16 // 4)
@@ -279,14 +279,14 @@ def test_optax_state_round_trips_through_orbax(tmp_path):
     # continuing from the restored state is bit-identical
     _assert_equal(gen(jax.random.PRNGKey(9), back, None), gen(jax.random.PRNGKey(9), st, None))
     # a whole POET state with ES agents
-    cfg = runner.build_config("poet", "smoke", optimizer="es")
+    cfg = presets.build_config("poet", "smoke", optimizer="es")
     ps = poet.init(jax.random.PRNGKey(1), cfg)
     for _ in range(5):
         ps, _ = poet.step(ps, cfg, fake_eval_fn)
     with checkpoint.Checkpointer(tmp_path / "poet", "0" * 64) as ck:
         ck.save(5, ps)
         _assert_equal(ck.restore(poet.init(jax.random.PRNGKey(0), cfg)), ps)
-        ga_template = poet.init(jax.random.PRNGKey(0), runner.build_config("poet", "smoke"))
+        ga_template = poet.init(jax.random.PRNGKey(0), presets.build_config("poet", "smoke"))
         with pytest.raises(checkpoint.CheckpointError, match="layout"):
             ck.restore(ga_template)
 
@@ -295,14 +295,14 @@ def test_optax_state_round_trips_through_orbax(tmp_path):
 
 
 def _cmd(*args):
-    return [sys.executable, "-m", "experiments.poet", "--preset", "smoke", "--fake-eval",
+    return [sys.executable, "-m", "experiments.poet", "--preset", "smoke", "--evaluation", "stand-in",
             "--optimizer", "es", "--generations", "12", "--checkpoint-every", "3", *args]
 
 
 def test_es_run_killed_and_resumed_is_bit_identical(tmp_path, tmp_path_factory):
     env = subprocess_env(tmp_path_factory)
     ref, run = tmp_path / "ref", tmp_path / "run"
-    runner.main("poet", _cmd("--out", str(ref))[3:])  # the uninterrupted reference, in-process
+    session.main("poet", _cmd("--out", str(ref))[3:])  # the uninterrupted reference, in-process
     saved = checkpoint.read_config(ref)
     assert saved["config"]["optimizer"] == "es" and saved["config"]["es"]["antithetic_pairs"] == K
 
@@ -312,7 +312,7 @@ def test_es_run_killed_and_resumed_is_bit_identical(tmp_path, tmp_path_factory):
     assert 6 <= len((run / "metrics.jsonl").read_text().splitlines()) < 12
 
     with pytest.raises(SystemExit, match=r"config\.optimizer: saved 'es', requested 'ga'"):
-        runner.main("poet", ["--resume", str(run), "--optimizer", "ga"])
+        session.main("poet", ["--resume", str(run), "--optimizer", "ga"])
     out = subprocess.run([sys.executable, "-m", "experiments.poet", "--resume", str(run)],
                          cwd=ROOT, env=env, check=True, capture_output=True, text=True, timeout=300)
     assert "resumed" in out.stdout

@@ -11,13 +11,14 @@ import pytest
 
 from runhelpers import assert_same_files, records
 
-from experiments import runner
+from poetjax import stand_in
+from poetjax.run import presets, session
 from poetjax import curricula
 from poetjax.analysis import history
 
 
 def _run(method, out, *flags):
-    runner.main(method, ["--fake-eval", "--out", str(out), *flags])
+    session.main(method, ["--evaluation", "stand-in", "--out", str(out), *flags])
     return json.loads((out / "config.json").read_text())
 
 
@@ -32,18 +33,18 @@ def test_poet_generations_govern_paper_and_quick(tmp_path, preset):
     assert conf["config"]["budget"] is None and conf["options"]["generations"] == 3
     recs = records(out)
     assert [r["generation"] for r in recs] == [1, 2, 3]
-    pop = runner.build_config("poet", preset).ga.pop_size
+    pop = presets.build_config("poet", preset).ga.pop_size
     for r in recs:  # one pair, no transfer before generation 5: training only, 2P per generation
         assert r["evaluations_by_kind"] == {"training": 2 * pop * r["generation"], "transfer": 0,
                                             "mc": 0}
         assert r["evaluations"] == sum(r["evaluations_by_kind"].values())
-    assert runner.GENERATIONS["paper"] == 1000  # the default length of a paper run
+    assert presets.GENERATIONS["paper"] == 1000  # the default length of a paper run
 
 
 def test_quick_poet_and_static_end_at_the_same_generation(tmp_path):
     """No --generations: every method of a preset runs the preset's generations, POET too (its
     transfers and minimal-criterion checks no longer shorten it)."""
-    g = runner.GENERATIONS["quick"]
+    g = presets.GENERATIONS["quick"]
     ends = {}
     for method in ("poet", "static"):
         conf = _run(method, tmp_path / method, "--preset", "quick")
@@ -61,14 +62,14 @@ def test_budget_is_an_optional_cap_and_generations_extend_on_resume(tmp_path):
     conf = _run("poet", tmp_path / "capped", "--preset", "smoke", "--budget", "300")
     assert conf["run"]["limit"] == "generations or budget" and conf["config"]["budget"] == 300
     last = records(tmp_path / "capped")[-1]
-    assert last["evaluations"] >= 300 and last["generation"] < runner.GENERATIONS["smoke"]
+    assert last["evaluations"] >= 300 and last["generation"] < presets.GENERATIONS["smoke"]
     assert records(tmp_path / "capped")[-2]["evaluations"] < 300
     # a smoke run ends at the preset's generations; raising --generations on resume extends it,
     # to the same run as one started with the larger count
-    smoke = runner.GENERATIONS["smoke"]
+    smoke = presets.GENERATIONS["smoke"]
     _run("static", tmp_path / "short", "--preset", "smoke")
     assert records(tmp_path / "short")[-1]["generation"] == smoke
-    runner.main("static", ["--resume", str(tmp_path / "short"), "--generations", str(smoke + 4)])
+    session.main("static", ["--resume", str(tmp_path / "short"), "--generations", str(smoke + 4)])
     _run("static", tmp_path / "long", "--preset", "smoke", "--generations", str(smoke + 4))
     assert records(tmp_path / "short")[-1]["generation"] == smoke + 4
     assert_same_files(tmp_path / "short", tmp_path / "long")
@@ -88,15 +89,15 @@ def test_static_and_rri_of_one_seed_are_independent(tmp_path):
     assert np.all(np.isfinite(f_s)) and np.all(np.isfinite(f_r))
     assert not np.any(f_s == f_r)  # every first-generation fitness differs
 
-    keys = {m: runner.method_key(m, 0) for m in runner.METHODS}
+    keys = {m: presets.method_key(m, 0) for m in presets.METHOD_IDS}
     assert len({tuple(np.asarray(k).tolist()) for k in keys.values()}) == 3
     # the pairing the per-method keys remove: one shared key gives identical first generations
-    cfg_s = runner.build_config("static", "smoke")
-    cfg_r = runner.build_config("rri", "smoke")
+    cfg_s = presets.build_config("static", "smoke")
+    cfg_r = presets.build_config("rri", "smoke")
     shared = jax.random.PRNGKey(0)
-    s1, _ = curricula.Static.step(curricula.Static.init(shared, cfg_s), cfg_s, runner.fake_eval_fn)
-    r1, _ = curricula.RRI.step(curricula.RRI.init(shared, cfg_r), cfg_r, runner.fake_eval_fn)
+    s1, _ = curricula.Static.step(curricula.Static.init(shared, cfg_s), cfg_s, stand_in.fake_eval_fn)
+    r1, _ = curricula.RRI.step(curricula.RRI.init(shared, cfg_r), cfg_r, stand_in.fake_eval_fn)
     assert jnp.array_equal(s1.pop.fitness, r1.pop.fitness)
     own_s, _ = curricula.Static.step(curricula.Static.init(keys["static"], cfg_s), cfg_s,
-                                     runner.fake_eval_fn)
+                                     stand_in.fake_eval_fn)
     np.testing.assert_array_equal(np.asarray(own_s.pop.fitness), f_s)  # the runner uses method_key

@@ -14,11 +14,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import runner
-from experiments.runner import fake_eval_fn
+from poetjax.run import presets
+from poetjax.stand_in import fake_eval_fn
 from poetjax import ga, poet, terrain
 
-CFG = runner.build_config("poet", "smoke")
+CFG = presets.build_config("poet", "smoke")
 GCFG = CFG.ga
 P = GCFG.pop_size
 M = CFG.max_pairs

@@ -1,4 +1,5 @@
-"""experiments.study + experiments.report end to end on tiny fake-evaluation runs."""
+"""The study (``poetjax.run.study``) and the report (``poetjax.analysis.report``) end to end on
+tiny stand-in-evaluation runs."""
 
 import json
 
@@ -11,13 +12,13 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 
 def test_study_then_report_end_to_end(tmp_path):
-    from experiments import report as report_cli
-    from experiments import study
+    from poetjax.analysis import suites
+    from poetjax.run import study
 
     out = tmp_path / "study"
-    args = ["--seeds", "1", "--methods", "static,poet", "--preset", "smoke", "--generations", "3",
-            "--out", str(out), "--fake-eval"]
-    dirs = study.main(args)
+    args = dict(out=out, seeds=[0], methods=["static", "poet"], preset="smoke", generations=3,
+                evaluation="stand-in")
+    dirs = study.run(**args)
     assert [d.name for d in dirs] == ["static-seed0", "poet-seed0"]
     assert all(study.status(d) == "finished" for d in dirs)
     log = json.loads((out / "study.json").read_text())
@@ -25,13 +26,14 @@ def test_study_then_report_end_to_end(tmp_path):
     assert all(r["seconds"] > 0 and r["generations"] == 3 for r in log["runs"].values())
     # a second call skips finished runs; a longer cap resumes them
     mtime = (dirs[0] / "metrics.jsonl").stat().st_mtime
-    study.main(args)
+    study.run(**args)
     assert (dirs[0] / "metrics.jsonl").stat().st_mtime == mtime
     assert study.status(out / "rri-seed0") == "missing"
 
     rep = tmp_path / "report"
-    res = report_cli.main([str(out), "--out", str(rep), "--per-category", "3",
-                           "--local-per-class", "2", "--grid", "8"])
+    cfg = report.ReportConfig(suite=suites.SuiteConfig(per_category=3), local_per_class=2,
+                              grid_bins=8)
+    res = report.build(rundirs.expand([out]), rep, cfg=cfg)
     for name in report.FIGURES:
         data = (rep / name).read_bytes()
         assert data.startswith(PNG) and len(data) > 2000, name
@@ -87,21 +89,20 @@ def test_report_matches_generations_refuses_unequal_runs_and_names_the_tracked_s
     window 0-10 (report.md names it and flags the runs) and the suites are not measured. The smoke
     POET run evicts its root pair (4 pairs at most), and the report says from which generation the
     tracked pair is another one."""
-    from experiments import report as report_cli
-    from experiments import runner
-    from experiments.report import eval_fn_for
+    from poetjax.run import session
+    from poetjax.analysis.report import run_eval_fn as eval_fn_for
     from poetjax.analysis import diversity, matching
 
     poet_dir, static_dir = tmp_path / "poet-seed0", tmp_path / "static-seed0"
-    runner.main("poet", ["--preset", "smoke", "--fake-eval", "--out", str(poet_dir)])
-    runner.main("static", ["--preset", "smoke", "--fake-eval", "--generations", "10", "--out",
+    session.main("poet", ["--preset", "smoke", "--evaluation", "stand-in", "--out", str(poet_dir)])
+    session.main("static", ["--preset", "smoke", "--evaluation", "stand-in", "--generations", "10", "--out",
                            str(static_dir)])
     dirs = [static_dir, poet_dir]
     with pytest.raises(ValueError, match=r"comparing methods needs runs of equal length(.|\n)*"
                                          r"10 generations: .*static-seed0(.|\n)*16 generations"):
         report.build(dirs, tmp_path / "r0", eval_fn_for, strips=False)
-    with pytest.raises(SystemExit, match="--allow-unequal"):
-        report_cli.main([str(d) for d in dirs] + ["--out", str(tmp_path / "r1")])
+    with pytest.raises(ValueError, match="--allow-unequal"):
+        report.build(dirs, tmp_path / "r1")
     runs = [rundirs.load(d) for d in dirs]
     with pytest.raises(ValueError, match=r"the generalisation suites \(scored on final "
                                          r"populations\) needs runs of equal length"):

@@ -37,7 +37,7 @@ def test_batched_seeds_with_the_physics_equal_each_seed_alone():
     import jax
     import numpy as np
 
-    from experiments.runner import build_config
+    from poetjax.run.presets import build_config
     from poetjax import curricula, seeds
     from poetjax.evaluate import make_eval_fn
 
@@ -86,7 +86,7 @@ def test_two_processes_over_loopback_equal_one_process():
     import jax
     import numpy as np
 
-    from experiments.runner import fake_eval_fn
+    from poetjax.stand_in import fake_eval_fn
     from poetjax import ga, terrain
 
     cfg = ga.GAConfig(pop_size=8)
@@ -108,7 +108,7 @@ import pytest  # noqa: E402
 
 from runhelpers import assert_same_files, records, subprocess_env  # noqa: E402
 
-SMOKE = ["--preset", "smoke", "--fake-eval", "--budget", "1200"]  # seeds 0 and 1 end at 14 and 13
+SMOKE = ["--preset", "smoke", "--evaluation", "stand-in", "--budget", "1200"]  # seeds 0 and 1 end at 14 and 13
 
 
 def test_runner_seeds_batches_and_resumes_like_lone_runs(tmp_path, tmp_path_factory):
@@ -126,17 +126,17 @@ def test_runner_seeds_batches_and_resumes_like_lone_runs(tmp_path, tmp_path_fact
 
 
 def test_runner_seeds_flags_are_validated(tmp_path):
-    from experiments import runner
+    from poetjax.run import session
 
     for bad in ("", "a", "3-1", "1,1", "-1"):
         with pytest.raises(SystemExit, match="--seeds"):
-            runner.main("poet", SMOKE + ["--seeds", bad, "--out", str(tmp_path / "x")])
+            session.main("poet", SMOKE + ["--seeds", bad, "--out", str(tmp_path / "x")])
     with pytest.raises(SystemExit, match="--seed = 3 is invalid: must be omitted with --seeds"):
-        runner.main("poet", SMOKE + ["--seeds", "0-1", "--seed", "3", "--out", str(tmp_path / "y")])
+        session.main("poet", SMOKE + ["--seeds", "0-1", "--seed", "3", "--out", str(tmp_path / "y")])
     with pytest.raises(SystemExit, match="--num-processes, --process-id missing"):
-        runner.main("poet", SMOKE + ["--coordinator", "127.0.0.1:1", "--out", str(tmp_path / "z")])
+        session.main("poet", SMOKE + ["--coordinator", "127.0.0.1:1", "--out", str(tmp_path / "z")])
     with pytest.raises(SystemExit, match="--process-id = 2 is invalid: must be an int in"):
-        runner.main("poet", SMOKE + ["--coordinator", "127.0.0.1:1", "--num-processes", "2",
+        session.main("poet", SMOKE + ["--coordinator", "127.0.0.1:1", "--num-processes", "2",
                                      "--process-id", "2"])
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
 

@@ -12,10 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import runner
+from poetjax.run import session
 from poetjax import evaluate, morphology, policy, terrain
 
-FAKE = ["--preset", "smoke", "--fake-eval"]
+FAKE = ["--preset", "smoke", "--evaluation", "stand-in"]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -37,7 +37,7 @@ FAKE = ["--preset", "smoke", "--fake-eval"]
 def test_bad_flag_values_are_named(tmp_path, flags, message):
     out = tmp_path / "run"
     with pytest.raises(SystemExit) as e:
-        runner.main("poet", FAKE + ["--out", str(out)] + flags)
+        session.main("poet", FAKE + ["--out", str(out)] + flags)
     assert message in str(e.value)
     assert not out.exists()  # refused before anything was written
 
@@ -50,7 +50,7 @@ def test_bad_flag_values_are_named(tmp_path, flags, message):
 ])
 def test_bad_flag_types_and_choices_are_named(tmp_path, capsys, flags, message):
     with pytest.raises(SystemExit) as e:
-        runner.main("poet", FAKE + ["--out", str(tmp_path / "run")] + flags)
+        session.main("poet", FAKE + ["--out", str(tmp_path / "run")] + flags)
     assert e.value.code == 2
     assert message in capsys.readouterr().err
 
@@ -59,19 +59,19 @@ def test_bad_run_directories_are_named(tmp_path):
     missing = tmp_path / "missing"
     with pytest.raises(SystemExit, match=r"--resume = '.*missing' is invalid: must be an existing "
                                          r"run directory \(it does not exist\)"):
-        runner.main("poet", ["--resume", str(missing)])
+        session.main("poet", ["--resume", str(missing)])
     f = tmp_path / "file"
     f.write_text("x")
     with pytest.raises(SystemExit, match="--resume = .* is invalid: must be a run directory"):
-        runner.main("poet", ["--resume", str(f)])
+        session.main("poet", ["--resume", str(f)])
     with pytest.raises(SystemExit, match="--out = .* is invalid: must be a directory"):
-        runner.main("poet", FAKE + ["--out", str(f)])
+        session.main("poet", FAKE + ["--out", str(f)])
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(SystemExit, match="is not a run directory: config.json not found"):
-        runner.main("poet", ["--resume", str(empty)])
+        session.main("poet", ["--resume", str(empty)])
     with pytest.raises(SystemExit, match="--out = .* is invalid: must be omitted with --resume"):
-        runner.main("poet", ["--resume", str(empty), "--out", str(tmp_path / "elsewhere")])
+        session.main("poet", ["--resume", str(empty), "--out", str(tmp_path / "elsewhere")])
 
 
 # --------------------------------------------------------------------------------------------------
@@ -82,7 +82,7 @@ def test_bad_run_directories_are_named(tmp_path):
 @pytest.fixture(scope="module")
 def base_run(tmp_path_factory):
     run = tmp_path_factory.mktemp("validation") / "run"
-    runner.main("poet", FAKE + ["--generations", "0", "--out", str(run)])
+    session.main("poet", FAKE + ["--generations", "0", "--out", str(run)])
     return run
 
 
@@ -146,7 +146,7 @@ def test_bad_config_json_is_named(base_run, tmp_path, path, value, message):
     run = _tampered(base_run, tmp_path, _set(path, value))
     before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
     with pytest.raises(SystemExit) as e:
-        runner.main("poet", ["--resume", str(run)])
+        session.main("poet", ["--resume", str(run)])
     assert message in str(e.value)
     assert "config.json" in str(e.value)
     assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before  # untouched
@@ -156,13 +156,13 @@ def test_edited_or_foreign_config_json_is_refused(base_run, tmp_path):
     # a valid but edited config no longer matches the fingerprint of its checkpoints
     run = _tampered(base_run, tmp_path, _set("run.seed", 5))
     with pytest.raises(SystemExit, match=r"no usable checkpoint(.|\n)*different run config"):
-        runner.main("poet", ["--resume", str(run)])
+        session.main("poet", ["--resume", str(run)])
     # another method's run
     with pytest.raises(SystemExit, match="method: saved 'poet', requested 'rri'"):
-        runner.main("rri", ["--resume", str(base_run)])
+        session.main("rri", ["--resume", str(base_run)])
     (run / "config.json").write_text('{"format_version": 1, "method": "po')  # truncated
     with pytest.raises(SystemExit, match="unreadable or corrupted"):
-        runner.main("poet", ["--resume", str(run)])
+        session.main("poet", ["--resume", str(run)])
 
 
 # --------------------------------------------------------------------------------------------------

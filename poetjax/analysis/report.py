@@ -24,8 +24,9 @@ morphologies.bin, and the suites, which score final populations, are not measure
 
 and writes ``FIGURES`` (PNGs), ``report.md`` (one line per paper finding: what was measured and
 whether it holds) and ``results.json`` (every number). ``eval_fn_for(run)`` gives the EvalFn a
-run's populations are scored with (the runner's real one, or its fake one for ``--fake-eval``
-runs); the library itself never imports ``experiments``.
+run's populations are scored with: by default the run's own evaluation (``poetjax.stand_in``:
+the physics at the run's horizon and rollouts, or the stand-in for a stand-in run). The verdicts
+and report.md's text are ``poetjax.analysis.findings``.
 """
 
 from __future__ import annotations
@@ -38,8 +39,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from poetjax.analysis import (diversity, feature_maps, figures, matching, rundirs, scoring, stats,
-                              suites)
+from poetjax import stand_in
+from poetjax.analysis import (diversity, feature_maps, figures, findings, matching, rundirs,
+                              scoring, stats, suites)
+from poetjax.jsonable import jsonable
 
 FIGURES = ("diversity_over_generations.png", "final_diversity.png", "feature_maps.png",
            "generalisation.png", "local_generalisation.png", "morphology_strip.png")
@@ -152,105 +155,6 @@ def _best_per_generation(run, every: int, end: int | None = None):
 
 
 # --------------------------------------------------------------------------------------------------
-# Findings
-# --------------------------------------------------------------------------------------------------
-
-
-def _claim_greater(name, comps, a, b, what, paper, missing=None):
-    if missing is not None:
-        return {"finding": name, "paper": paper, "measured": f"not measured ({missing})",
-                "verdict": "not measured"}
-    try:
-        verdict, c = stats.greater(comps, a, b)
-    except KeyError:
-        return {"finding": name, "paper": paper, "measured": f"not measured (no {a} or {b} runs)",
-                "verdict": "not measured"}
-    la, lb = figures.LABELS.get(a, a), figures.LABELS.get(b, b)
-    sw = (c.a, c.b) != (a, b)
-    u = c.n_a * c.n_b - c.u if sw else c.u
-    med_a, med_b = (c.median_b, c.median_a) if sw else (c.median_a, c.median_b)
-    measured = (f"{what}: median {la} {med_a:.3g} vs {lb} {med_b:.3g}; U={u:.1f}, p={c.p:.3g}, "
-                f"Bonferroni p={c.p_adj:.3g} ({c.stars}), n={c.n_b if sw else c.n_a},"
-                f"{c.n_a if sw else c.n_b}")
-    return {"finding": name, "paper": paper, "measured": measured, "verdict": verdict}
-
-
-def _claim_similar(name, comps, what, paper, missing=None):
-    if missing is not None or not comps:
-        return {"finding": name, "paper": paper,
-                "measured": "not measured" + (f" ({missing})" if missing else ""),
-                "verdict": "not measured"}
-    sig = [c for c in comps if np.isfinite(c.p_adj) and c.p_adj < stats.ALPHA]
-    parts = "; ".join(f"{figures.LABELS.get(c.a, c.a)} vs {figures.LABELS.get(c.b, c.b)} "
-                      f"U={c.u:.1f}, p_bonf={c.p_adj:.3g} ({c.stars})" for c in comps)
-    verdict = "holds" if not sig else "does not hold"
-    return {"finding": name, "paper": paper, "measured": f"{what}: {parts}", "verdict": verdict}
-
-
-def findings(cmp: dict, suites_missing: str | None = None,
-             window: tuple[int, int] | None = None) -> list[dict]:
-    """The paper's findings (§4, §5) checked against this study's comparisons ``cmp``;
-    ``suites_missing``: why the suites were not measured (their findings say so), or None;
-    ``window``: (end, first late generation) of the matched window, named in the texts."""
-    d, dm = cmp["final_diversity"]["final"], cmp["mean_diversity"]["mean"]
-    g, lo = cmp["generalisation"], cmp["local_generalisation"]
-    sm = suites_missing
-    if window is None:
-        final_w, mean_w, late_w = ("final population diversity",
-                                   "diversity averaged over generations",
-                                   "feature-map coverage of the last quarter of the run")
-    else:
-        final_w = f"population diversity at generation {window[0]}"
-        mean_w = f"diversity averaged over generations 1-{window[0]}"
-        late_w = f"feature-map coverage of generations {window[1]}-{window[0]}"
-    qd, late = cmp["qd_good_cells"]["good cells"], cmp["late_coverage"]["late coverage"]
-    last = max(lo) if lo else 8
-    out = [
-        _claim_greater("POET final diversity > Static", d, "poet", "static",
-                       final_w, "Fig. 4 right, p < 0.01"),
-        _claim_greater("POET final diversity > RRI", d, "poet", "rri",
-                       final_w, "Fig. 4 right, p < 0.01"),
-        _claim_greater("POET diversity > Static throughout the run", dm, "poet", "static",
-                       mean_w, "Fig. 4 left"),
-        _claim_greater("POET diversity > RRI throughout the run", dm, "poet", "rri",
-                       mean_w, "Fig. 4 left"),
-        _claim_greater("RRI final diversity < Static", d, "static", "rri",
-                       final_w, "§5: RRI had decreased diversity"),
-        _claim_greater("POET > RRI in flat unseen environments", g.get("flat", []), "poet", "rri",
-                       "scores in the flat category", "Fig. 6, p < 0.0001", sm),
-        _claim_greater("Static > RRI in flat unseen environments", g.get("flat", []), "static",
-                       "rri", "scores in the flat category", "Fig. 6, p < 0.0001", sm),
-        _claim_similar("All three similar in simple unseen environments", g.get("simple", []),
-                       "scores in the simple category", "Fig. 6: no significant difference", sm),
-        _claim_greater("RRI > POET in the hardest (three features) environments",
-                       g.get("three", []), "rri", "poet", "scores in the three-feature category",
-                       "Fig. 6, p < 0.0001", sm),
-        _claim_greater("RRI > Static in the hardest (three features) environments",
-                       g.get("three", []), "rri", "static",
-                       "scores in the three-feature category", "Fig. 6, p < 0.0001", sm),
-        _claim_greater("POET > RRI in its own (original) environments", lo.get(0, []), "poet",
-                       "rri", "local scores, 0 mutations", "Fig. 7, p < 0.05", sm),
-        _claim_greater("POET > RRI after 1 mutation of its environments", lo.get(1, []), "poet",
-                       "rri", "local scores, 1 mutation", "Fig. 7, p < 0.05", sm),
-        _claim_greater(f"RRI > POET after {last} mutations of their environments",
-                       lo.get(last, []), "rri", "poet", f"local scores, {last} mutations",
-                       "Fig. 7, p < 0.05", sm),
-        _claim_greater("POET finds good controllers for more morphologies than Static", qd,
-                       "poet", "static", "fraction of QD cells with a good body",
-                       "Fig. 5 / §5 (visual)"),
-        _claim_greater("POET finds good controllers for more morphologies than RRI", qd, "poet",
-                       "rri", "fraction of QD cells with a good body", "Fig. 5 / §5 (visual)"),
-        _claim_greater("POET converges morphologically more slowly than Static", late, "poet",
-                       "static", late_w,
-                       "Fig. 5 / §5 (visual)"),
-        _claim_greater("POET converges morphologically more slowly than RRI", late, "poet",
-                       "rri", late_w,
-                       "Fig. 5 / §5 (visual)"),
-    ]
-    return out
-
-
-# --------------------------------------------------------------------------------------------------
 # Build
 # --------------------------------------------------------------------------------------------------
 
@@ -259,28 +163,21 @@ def _compare_groups(data: dict) -> dict:
     return {g: stats.compare(v) for g, v in data.items()}
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x) if np.isfinite(x) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    return x
-
-
 def _comparison_json(c: stats.Comparison) -> dict:
-    return _jsonable(c._asdict())
+    return jsonable(c._asdict())
 
 
-def build(run_dirs, out_dir, eval_fn_for, cfg: ReportConfig = ReportConfig(), log=print,
-          strips: bool = True) -> dict:
+def run_eval_fn(run: rundirs.Run):
+    """The EvalFn a run's populations are scored with: the run's own evaluation (its horizon and
+    rollouts; ``poetjax.stand_in``), its walkers split over every device."""
+    return stand_in.eval_fn_for(run.evaluation, run.rollouts, run.max_steps, jax.device_count())
+
+
+def build(run_dirs, out_dir, eval_fn_for=run_eval_fn, cfg: ReportConfig = ReportConfig(),
+          log=print, strips: bool = True) -> dict:
     """Write FIGURES, report.md and results.json for ``run_dirs`` to ``out_dir``; returns the
-    results dict (also with the matplotlib figures under ``"figures"``, for notebooks)."""
+    results dict (also with the matplotlib figures under ``"figures"``, for notebooks).
+    ``eval_fn_for(run) -> EvalFn`` (default ``run_eval_fn``)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     runs = [rundirs.load(d) for d in run_dirs]
@@ -288,7 +185,7 @@ def build(run_dirs, out_dir, eval_fn_for, cfg: ReportConfig = ReportConfig(), lo
         raise ValueError("report: no run directories given")
     fakes = {r.fake_eval for r in runs}
     if len(fakes) > 1:
-        raise ValueError("report: mixing --fake-eval runs with real ones: "
+        raise ValueError("report: mixing stand-in (--evaluation stand-in) runs with physics ones: "
                          + ", ".join(f"{r.path} (fake={r.fake_eval})" for r in runs))
     groups = rundirs.by_method(runs)
     log(f"[report] {len(runs)} runs: " + ", ".join(f"{figures.LABELS.get(m, m)} x {len(rs)}"
@@ -347,7 +244,7 @@ def build(run_dirs, out_dir, eval_fn_for, cfg: ReportConfig = ReportConfig(), lo
         "generalisation": _compare_groups(gen_data),
         "local_generalisation": _compare_groups(loc_data),
     }
-    found = findings(cmp, suites_missing, (end, matching.late_start(end, cfg.late_fraction)))
+    found = findings.findings(cmp, suites_missing, (end, matching.late_start(end, cfg.late_fraction)))
 
     # figures
     figs = {}
@@ -383,7 +280,7 @@ def build(run_dirs, out_dir, eval_fn_for, cfg: ReportConfig = ReportConfig(), lo
                  for r in runs],
         "window": {"start": 0, "end": end, "equal_length": window.equal,
                    "text": window.describe(), "suites_missing": suites_missing},
-        "config": _jsonable(dataclasses.asdict(cfg)),
+        "config": jsonable(dataclasses.asdict(cfg)),
         "final_diversity": final_div, "mean_diversity": mean_div,
         "qd_quality_threshold": quality, "qd_good_cells": good_cells,
         "late_coverage": late_cov,
@@ -394,8 +291,9 @@ def build(run_dirs, out_dir, eval_fn_for, cfg: ReportConfig = ReportConfig(), lo
         "findings": found, "strips": strip_info,
         "lineage": lineage_pics, "clips": clip_files,
     }
-    (out / "results.json").write_text(json.dumps(_jsonable(results), indent=1))
-    (out / "report.md").write_text(_markdown(results, runs, groups, cfg, list(figs)))
+    (out / "results.json").write_text(json.dumps(jsonable(results), indent=1))
+    (out / "report.md").write_text(findings.markdown(results, runs, groups, cfg,
+                                                          [n for n in FIGURES if n in figs]))
     log(f"[report] wrote {len(figs)} figures, report.md and results.json to {out}")
     results["figures"] = figs
     return results
@@ -484,108 +382,3 @@ def _strips(groups, cfg, end: int):
         info[m] = {"run": str(r.path), "every": every, "generations": [b[0] for b in best],
                    "legs": [b[1].tolist() for b in best], "fitness": [b[2] for b in best]}
     return figures.image_rows(images, labels), info
-
-
-def _markdown(results, runs, groups, cfg, figure_names) -> str:
-    fake = any(r.fake_eval for r in runs)
-    win = results["window"]
-    lines = ["# Study report", ""]
-    lines.append(f"Created {results['created']} from {len(runs)} run directories ("
-                 + ", ".join(f"{figures.LABELS.get(m, m)}: {len(rs)}" for m, rs in groups.items())
-                 + f"; presets {sorted({r.preset for r in runs})}).")
-    if fake:
-        lines += ["", "**These runs used the runner's FAKE evaluation (`--fake-eval`): the numbers "
-                  "test the pipeline, not the paper.**"]
-    lines += ["", "Statistics: two-sided Mann-Whitney U per pair of methods, Bonferroni-corrected "
-              "over the pairs of a panel; **** p < 0.0001, *** < 0.001, ** < 0.01, * < 0.05, ns. "
-              "A directional finding holds when the corrected p < 0.05 and the first method ranks "
-              "higher. Samples: one per run for diversity and feature-map measures; one per (run, "
-              "environment) for the suites. With few runs per method the per-run measures cannot "
-              "be significant (two runs vs two: the smallest two-sided p is 0.33); the pooled "
-              "suite "
-              "scores can, but then describe these few populations rather than the methods.", ""]
-    lines += [f"**Matched generation window: {win['text']}.** Every per-generation measure uses "
-              f"it: the diversity curves end at generation {win['end']}; \"throughout the run\" "
-              f"is the mean diversity over generations 1-{win['end']}; late coverage covers "
-              f"generations {matching.late_start(win['end'], cfg.late_fraction)}-{win['end']} "
-              f"(the last {cfg.late_fraction:.0%}); the feature maps hold the bodies of "
-              f"generations 0-{win['end']}; final diversity is that of generation {win['end']}.",
-              ""]
-    if not win["equal_length"]:
-        lines += ["**WARNING: the runs are of unequal length "
-                  + "(" + ", ".join(f"`{r['path']}`: {r['generations']}" for r in results["runs"])
-                  + " generations), so the populations compared at the end of the window are not "
-                  "every run's final ones; the generalisation suites, which score final "
-                  "populations, were not measured.**", ""]
-    evals = {m: sorted({int(r["evaluations_at_window_end"]) for r in results["runs"]
-                        if r["method"] == m}) for m in groups}
-    if len({b for v in evals.values() for b in v}) > 1:
-        lines += ["At generation " + str(win["end"]) + " the methods had spent different numbers "
-                  "of evaluations ("
-                  + ", ".join(f"{figures.LABELS.get(m, m)}: {'/'.join(map(str, v))}"
-                              for m, v in evals.items())
-                  + "): the populations compared have the same age, and POET paid for its extra "
-                  "pairs (transfers, minimal-criterion checks, their training); the diversity "
-                  "figure's right panel shows the curves against the evaluations.", ""]
-    switched = [(r, r["tracked_switch"]) for r in results["runs"] if r["tracked_switch"]]
-    for r, sw in switched:
-        inside = sw["generation"] <= win["end"]
-        lines += [f"**Tracked pair of `{r['path']}`: from generation {sw['generation']} on it is "
-                  f"environment {sw['env_id']}, not the root (flat) pair**, which was evicted as "
-                  f"the oldest pair past max_pairs; the curves and measures follow the oldest "
-                  f"active pair" + ("" if inside else f" (after the window's end, generation "
-                                                      f"{win['end']})") + ".", ""]
-    lines += ["## Findings of the paper", "", "| # | finding (paper) | measured here | verdict |",
-              "|---|---|---|---|"]
-    for i, f in enumerate(results["findings"], 1):
-        lines.append(f"| {i} | {f['finding']} ({f['paper']}) | {f['measured']} | "
-                     f"**{f['verdict']}** |")
-    lines += ["", "## Figures", ""]
-    for name in FIGURES:
-        if name in figure_names:
-            lines.append(f"![{name}]({name})")
-    if results.get("clips"):
-        lines += ["", "## The best walkers", "",
-                  "The best walker (highest stored fitness) of each population of each method's "
-                  "first run, rolled out on the real physics in its own environment"
-                  + (" (these runs were trained with the FAKE evaluation, so the walkers are "
-                     "not expected to walk)" if fake else "") + ":", ""]
-        for c in results["clips"]:
-            lines.append(f"**{figures.LABELS.get(c['method'], c['method'])}** "
-                         f"(`{c['run']}`; " + "; ".join(
-                             f"{s['label']}: return {s['return']:.1f}" for s in c["segments"])
-                         + f")\n\n![{c['file']}]({c['file']})\n")
-    if results.get("lineage"):
-        lines += ["", "## POET environment lineage", "",
-                  "Every environment a POET run admitted, from the tree of parents (depth first), "
-                  "with one terrain drawn from its parameters; the bar is its life in the run.",
-                  ""]
-        for p in results["lineage"]:
-            lines.append(f"`{p['run']}`: {p['environments']} environments, ANNECS {p['annecs']}"
-                         f"\n\n![{p['file']}]({p['file']})\n")
-    lines += ["", "## Runs", "", "| run | method | seed | preset | generations | evaluations | "
-              f"evaluations at generation {win['end']} | tracked pair |",
-              "|---|---|---|---|---|---|---|---|"]
-    for r in results["runs"]:
-        sw = r["tracked_switch"]
-        tracked = ("root throughout" if not sw else
-                   f"root until {sw['generation'] - 1}, then environment {sw['env_id']}")
-        lines.append(f"| `{r['path']}` | {r['method']} | {r['seed']} | {r['preset']} | "
-                     f"{r['generations']} | {r['evaluations']} | "
-                     f"{r['evaluations_at_window_end']} | {tracked} |")
-    lines += ["", "## Settings", "",
-              f"- global suite: {cfg.suite.per_category} environments x {len(suites.CATEGORIES)} "
-              f"categories {suites.CATEGORIES}, seed {cfg.suite.seed}, thresholds roughness "
-              f"{suites.THRESHOLDS[0]}, pit gap {suites.THRESHOLDS[1]}, stump height "
-              f"{suites.THRESHOLDS[2]} (upper bounds), above-threshold values up to "
-              f"{cfg.suite.above_factor} x threshold",
-              f"- local suites: {cfg.local_per_class} environments per class, mutations "
-              f"{tuple(cfg.local_counts)}, offsets roughness {suites.LOCAL_OFFSETS[0]}, others "
-              f"{suites.LOCAL_OFFSETS[1]}",
-              f"- QD grid {cfg.grid_bins} x {cfg.grid_bins}; good cell: best fitness >= "
-              f"{cfg.quality_fraction} x best cell of any run = "
-              f"{results['qd_quality_threshold']:.4g}",
-              f"- late coverage: the last {cfg.late_fraction:.0%} of the matched window "
-              f"(generations {matching.late_start(win['end'], cfg.late_fraction)}-{win['end']})",
-              ""]
-    return "\n".join(lines) + "\n"

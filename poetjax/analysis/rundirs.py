@@ -114,3 +114,24 @@ def by_method(runs) -> dict[str, list[Run]]:
         if rs:
             out[m] = rs
     return out
+
+
+def expand(paths) -> list[Path]:
+    """Run directories from ``paths``: each a run directory itself, or a folder of them, and
+    finished (with final_population.npz); SystemExit naming the first that is neither."""
+    out = []
+    for p in map(Path, paths):
+        if (p / rundir.CONFIG_FILE).exists():
+            out.append(p)
+        elif p.is_dir():
+            subs = sorted(q for q in p.iterdir() if (q / rundir.CONFIG_FILE).exists())
+            if not subs:
+                raise SystemExit(f"{p}: neither a run directory nor a folder of them")
+            out.extend(subs)
+        else:
+            raise SystemExit(f"{p}: no such run directory")
+    for d in out:
+        if not (d / rundir.FINAL_FILE).exists():
+            raise SystemExit(f"{d}: no final_population.npz (the run has not finished; resume "
+                             f"it with --resume {d})")
+    return out

@@ -1,0 +1,108 @@
+"""The paper's study as a library: N seeds of Static, RRI and POET, resumable, with a timing log.
+
+Each run goes to ``OUT/<method>-seed<s>`` through ``session.main`` (the same run directories as
+``python -m experiments.<method>``). Running the study again continues it: a finished run is
+skipped, an unfinished one is resumed from its latest checkpoint, a missing one is started. Runs go
+seed by seed (seed 0 of every method first), so a partial study already compares the methods.
+``OUT/study.json`` records every run's wall time (this process's time for it, compilation
+included), generations and evaluations. A method may carry an optimiser variant,
+``<method>-<optimizer>``: ``poet-es`` is POET with OpenAI-ES on the controller and a fixed body
+(``--optimizer es``), in ``OUT/poet-es-seed<s>``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import jax
+
+from poetjax import optimizers
+from poetjax.methods import METHODS
+from poetjax.run import rundir, session
+
+STUDY_METHODS = ("static", "rri", "poet")
+LOG_FILE = "study.json"
+
+
+def variant(m: str) -> tuple[str, str | None]:
+    """``"poet-es"`` -> ``("poet", "es")``; ``"poet"`` -> ``("poet", None)`` (the default GA)."""
+    base, _, opt = m.partition("-")
+    return base, (opt or None)
+
+
+def check_methods(methods) -> None:
+    """Each of ``methods`` is a method, optionally with ``-<optimizer>`` (SystemExit naming it)."""
+    for m in methods:
+        base, opt = variant(m)
+        if base not in METHODS:
+            raise SystemExit(f"--methods: unknown method {m!r} (one of {sorted(METHODS)}, "
+                             f"optionally with -<optimizer>, e.g. poet-es)")
+        if opt is not None and opt not in optimizers.NAMES:
+            raise SystemExit(f"--methods: unknown optimizer in {m!r} (one of "
+                             f"{optimizers.NAMES})")
+
+
+def run_dir(out, method: str, seed: int) -> Path:
+    return Path(out) / f"{method}-seed{seed}"
+
+
+status = rundir.status  # 'missing', 'finished' or 'unfinished'
+
+
+def _options(m: str, seed: int, d: Path, st: str, preset: str, budget, generations, devices,
+             sets, evaluation) -> list[str]:
+    """The run program's options of run ``d`` (a new run's identity, or ``--resume``)."""
+    if st == "missing":
+        opts = ["--preset", preset, "--seed", str(seed), "--out", str(d)]
+        opts += [] if budget is None else ["--budget", str(budget)]
+        opts += [] if evaluation is None else ["--evaluation", evaluation]
+        opts += [] if devices is None else ["--devices", str(devices)]
+        opts += [] if variant(m)[1] is None else ["--optimizer", variant(m)[1]]
+    else:
+        opts = ["--resume", str(d)]
+    opts += [] if generations is None else ["--generations", str(generations)]
+    for item in sets:
+        opts += ["--set", item]
+    return opts
+
+
+def run(out, seeds, methods=STUDY_METHODS, preset: str = "paper", budget: int | None = None,
+        generations: int | None = None, devices: int | None = None, sets=(),
+        evaluation: str | None = None) -> list[Path]:
+    """Run (or continue) every ``method`` x ``seed`` in ``out``; returns the run directories."""
+    check_methods(methods)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    log_path = out / LOG_FILE
+    log = json.loads(log_path.read_text()) if log_path.exists() else {"runs": {}}
+    dirs = []
+    t_study = time.perf_counter()
+    for seed in seeds:
+        for m in methods:
+            d = run_dir(out, m, seed)
+            dirs.append(d)
+            st = status(d)
+            if st == "finished":
+                print(f"[study] {d}: finished, skipped", flush=True)
+                continue
+            if st == "unfinished":
+                print(f"[study] {d}: unfinished, resuming", flush=True)
+            t0 = time.perf_counter()
+            session.main(variant(m)[0], _options(m, seed, d, st, preset, budget, generations,
+                                                 devices, sets, evaluation))
+            dt = time.perf_counter() - t0
+            metrics = rundir.read_metrics(d)
+            entry = log["runs"].get(d.name, {"seconds": 0.0})
+            entry.update(method=m, seed=seed, preset=rundir.read_config(d)["run"]["preset"],
+                         seconds=round(entry.get("seconds", 0.0) + dt, 2),
+                         backend=jax.default_backend(), device=str(jax.devices()[0].device_kind),
+                         generations=metrics[-1]["generation"] if metrics else 0,
+                         evaluations=metrics[-1]["evaluations"] if metrics else 0)
+            log["runs"][d.name] = entry
+            log_path.write_text(json.dumps(log, indent=1))
+            print(f"[study] {d}: {dt:.0f} s", flush=True)
+    print(f"[study] {len(dirs)} runs in {out} ({time.perf_counter() - t_study:.0f} s this call)",
+          flush=True)
+    return dirs
