@@ -60,20 +60,20 @@ def parser(method: str) -> argparse.ArgumentParser:
     a("--devices", type=int, default=None, metavar="N",
       help="devices every evaluation's walkers are split over (default: on a CPU one host device "
            "per core, elsewhere every device; a resume uses the run's recorded count)")
-    a("--allow-device-change", action="store_true",
-      help="resume on another --devices count than the run was made with (the continued run then "
-           "differs from an uninterrupted one by float32 round-off)")
-    a("--shard", action="store_true",
-      help="split every population's individuals over all devices (the same search; with the "
-           "real physics equal to one device up to float32 round-off); always on with several "
-           "processes")
+    for flag, text in (
+            ("--allow-device-change", "resume on another --devices count than the run was made "
+             "with (the continued run then differs from an uninterrupted one by float32 "
+             "round-off)"),
+            ("--shard", "split every population's individuals over all devices (the same search; "
+             "with the real physics equal to one device up to float32 round-off); always on with "
+             "several processes"),
+            ("--distributed", "join a jax.distributed run autodetected from SLURM / Open MPI")):
+        a(flag, action="store_true", help=text)
     a("--coordinator", type=str, default=None, metavar="HOST:PORT",
       help="jax.distributed coordinator (process 0's address); with --num-processes and "
            "--process-id")
     a("--num-processes", type=int, default=None, help="processes in the run")
     a("--process-id", type=int, default=None, help="this process's index")
-    a("--distributed", action="store_true",
-      help="join a jax.distributed run autodetected from SLURM / Open MPI")
     a("--set", action="append", default=None, metavar="FIELD=VALUE",
       help="set any config field by its config.json name (e.g. ga.pop_size=64, mc_high=250, "
            "es.sigma=0.05) or run option (max_steps=80, generations=5); repeatable; checked by "
