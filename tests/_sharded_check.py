@@ -41,7 +41,7 @@ out["ga_sharded"] = len(sharding.shard_population(pop, mesh).weights.sharding.de
 # 2. POET generations with the fake evaluation, sharded state
 pcfg = build_config("poet", "smoke")
 st0 = poet.init(jax.random.PRNGKey(1), pcfg)
-a, b = st0, sharding.shard_state(st0, mesh, pcfg.ga.pop_size)
+a, b = st0, sharding.shard_state(st0, mesh, pcfg.ga.pop_size, "poet")
 for _ in range(5):
     a, ma = poet.step(a, pcfg, fake_eval_fn)
     b, mb = poet.step(b, pcfg, fake_eval_fn)

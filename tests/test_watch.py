@@ -81,7 +81,7 @@ def test_render_one_pair_k_best_and_refusals(run, tmp_path):
         render_cli.main([str(run), "--out", str(tmp_path / "x.png")])
     with pytest.raises(SystemExit, match=r"--steps = 31 is invalid: must be an int in \[1, 30\]"):
         render_cli.main([str(run), "--steps", "31", "--out", str(tmp_path / "x.gif")])
-    with pytest.raises(SystemExit, match="no config.json \(not a run directory\)"):
+    with pytest.raises(SystemExit, match=r"no config.json \(not a run directory\)"):
         render_cli.main([str(tmp_path), "--out", str(tmp_path / "x.gif")])
     assert not (tmp_path / "x.gif").exists()
 
