@@ -130,6 +130,51 @@ def test_bad_config_file_is_refused(tmp_path):
 
 
 # --------------------------------------------------------------------------------------------------
+# The evaluation (--evaluation, recorded as run.evaluation; run.fake_eval before it)
+# --------------------------------------------------------------------------------------------------
+
+
+def test_evaluation_is_recorded_and_a_resume_must_match_it(tmp_path):
+    run = tmp_path / "run"
+    runner.main("static", ["--preset", "smoke", "--evaluation", "stand-in", "--generations", "1",
+                           "--out", str(run)])
+    assert _config(run)["run"]["evaluation"] == "stand-in" and "fake_eval" not in _config(run)["run"]
+    with pytest.raises(SystemExit, match=r"run\.evaluation: saved 'stand-in', requested 'physics'"):
+        runner.main("static", ["--resume", str(run), "--evaluation", "physics"])
+    with pytest.raises(SystemExit, match=r"--fake-eval = True is invalid: must be omitted with "
+                                         r"--evaluation physics"):
+        runner.main("static", FAKE + ["--evaluation", "physics", "--out", str(tmp_path / "x")])
+    runner.main("static", ["--resume", str(run), "--fake-eval", "--generations", "2"])
+    assert [r["generation"] for r in records(run)] == [1, 2]
+
+
+def test_a_run_directory_with_run_fake_eval_resumes_as_it_was_written(tmp_path, monkeypatch):
+    """A config.json written before run.evaluation records ``run.fake_eval`` (and its checkpoints
+    carry that config's fingerprint): it resumes with its own fields, bit-identical to a run
+    made in one go, and refuses the physics."""
+    from poetjax.analysis import rundirs
+    from poetjax.run import resume
+
+    def legacy(method, args, base_cfg=None, _new=resume.run_config):
+        config = _new(method, args, base_cfg)
+        run = {k: v for k, v in config["run"].items() if k != "evaluation"}
+        return dict(config, run=dict(run, fake_eval=config["run"]["evaluation"] == "stand-in"))
+
+    old, ref = tmp_path / "old", tmp_path / "ref"
+    with monkeypatch.context() as m:
+        m.setattr(resume, "run_config", legacy)
+        runner.main("static", FAKE + ["--generations", "2", "--out", str(old)])
+    assert _config(old)["run"]["fake_eval"] is True and "evaluation" not in _config(old)["run"]
+    with pytest.raises(SystemExit, match=r"run\.fake_eval: saved True, requested False"):
+        runner.main("static", ["--resume", str(old), "--evaluation", "physics"])
+    runner.main("static", ["--resume", str(old), "--evaluation", "stand-in", "--generations", "4"])
+    runner.main("static", FAKE + ["--generations", "4", "--out", str(ref)])
+    assert_same_files(old, ref)
+    assert _config(old)["run"]["fake_eval"] is True  # its config (and fingerprint) kept
+    assert rundirs.load(old).evaluation == "stand-in" and rundirs.load(old).fake_eval
+
+
+# --------------------------------------------------------------------------------------------------
 # Permissions
 # --------------------------------------------------------------------------------------------------
 
