@@ -1,4 +1,4 @@
-"""Helpers shared by the tests that drive the runner in subprocesses (kill / resume tests)."""
+"""Helpers shared by the tests that drive the run programs in subprocesses (kill / resume tests)."""
 
 from __future__ import annotations
 

@@ -133,7 +133,7 @@ def _cmd(*args):
 
 
 def _flags(*args):
-    """``_cmd``'s runner flags (for in-process ``runner.main``); later flags override."""
+    """``_cmd``'s run flags (for the in-process ``poetjax.run.session.main``); later flags override."""
     return _cmd(*args)[3:]
 
 

@@ -197,7 +197,7 @@ def _count(rows, real):
 
 
 def counting_eval(key, weights, legs, env):
-    """The runner's fake fitness; counts rows of calls on real pairs: padding slots hold an
+    """The stand-in fitness (poetjax.stand_in); counts rows of calls on real pairs: padding slots hold an
     environment with every presence flag False (every real POET environment has roughness present)
     and an agent with all-zero weights (its perturbations are not zero, but its environment is)."""
     real = env.has_roughness & jnp.any(weights != 0)
