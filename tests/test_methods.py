@@ -80,3 +80,21 @@ def test_entries_are_found_by_name_entry_or_namespace():
         entry("nsga")
     with pytest.raises(ValueError, match="mode = 'pmap' is invalid"):
         seeds.step("static", None, None, None, "pmap")
+
+
+def test_in_memory_loop_equals_the_run_program(tmp_path):
+    """``poetjax.run.loop.run`` (no files) gives the records a run program writes to metrics.jsonl
+    (without its wall time), and ``on_generation`` returning False stops it."""
+    from poetjax.run import loop, session
+    from runhelpers import records
+
+    d = tmp_path / "run"
+    session.main("rri", ["--preset", "smoke", "--evaluation", "stand-in", "--generations", "3",
+                         "--out", str(d)])
+    cfg = presets.build_config("rri", "smoke")
+    state = METHODS["rri"].init(presets.method_key("rri", 0), cfg)
+    seen = []
+    _, recs = loop.run("rri", cfg, state, stand_in.eval_fn, 3, seen.append)
+    assert recs == seen == records(d)
+    _, two = loop.run("rri", cfg, state, stand_in.eval_fn, 3, lambda r: r["generation"] < 2)
+    assert two == recs[:2]

@@ -1,10 +1,12 @@
 """The generation loop: step, records, progress line, checkpoints, signals, preemption.
 
-``loop`` runs generations until every run has reached its generations or spent its budget (either
-may be None, not both), writing each generation's records whole (``RunDir.record``), a progress line
-and, every ``checkpoint_every`` generations, a checkpoint. ``Hooks`` let a caller watch or pace it
-(in the style of brax's ``train(progress_fn=...)``): ``on_generation(generation, records)`` after
-every generation (its records, checkpoint and clip written), ``before_checkpoint(run, generation)``
+``run(method, cfg, state, eval_fn, generations, on_generation)`` is the loop in memory (no files:
+a notebook's or a test's). ``loop`` is a run program's, over run directories: generations until
+every run has reached its generations or spent its budget (either may be None, not both), each
+generation's records written whole (``RunDir.record``), a progress line and, every
+``checkpoint_every`` generations, a checkpoint. ``Hooks`` let a caller watch or pace it (in the
+style of brax's ``train(progress_fn=...)``): ``on_generation(generation, records)`` after every
+generation (its records, checkpoint and clip written), ``before_checkpoint(run, generation)``
 before every periodic save. SIGINT (Ctrl-C) and SIGTERM (a cluster's preemption) save a checkpoint
 of the last complete generation and exit with status 128 + the signal's number; with several
 processes SIGTERM is jax.distributed's preemption notice, so every process saves the same one.
@@ -20,7 +22,8 @@ from typing import Callable
 
 import jax
 
-from poetjax.run import processes
+from poetjax import methods
+from poetjax.run import processes, rundir
 
 LONG_RUN_S = 15 * 60
 
@@ -31,6 +34,20 @@ class Hooks:
 
     on_generation: Callable[[int, list], None] | None = None  # (generation, [metrics record])
     before_checkpoint: Callable[[object, int], None] | None = None  # (RunDir, generation)
+
+
+def run(method, cfg, state, eval_fn, generations: int, on_generation=None):
+    """In memory, no run files: ``generations`` more generations of ``method`` (a name, entry or
+    namespace, ``poetjax.methods``) from ``state``; returns (state, [metrics.jsonl record per
+    generation]). ``on_generation(record)`` after each; returning False stops early."""
+    mod = methods.entry(method)
+    records = []
+    for _ in range(int(generations)):
+        state, metrics = mod.step(state, cfg, eval_fn, mod.schedule(int(state.generation), cfg))
+        records.append(rundir.record_of(mod, state, metrics))
+        if on_generation is not None and on_generation(records[-1]) is False:
+            break
+    return state, records
 
 
 def reached(mod, state, budget, generations) -> str | None:

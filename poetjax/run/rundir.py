@@ -148,6 +148,15 @@ def check_new(run_dir: Path) -> None:
                          f"choose another --out")
 
 
+def record_of(mod, state, metrics: dict) -> dict:
+    """A generation's metrics.jsonl record (without its wall time, ``step_seconds``): the method's
+    ``to_json`` and the episodes whose physics went non-finite (contained, ``poetjax.env``)."""
+    rec = mod.to_json(state, metrics)
+    if "nonfinite" in metrics:
+        rec["nonfinite"] = int(metrics["nonfinite"])
+    return rec
+
+
 class RunDir:
     """The files of one run (one seed): config.json, checkpoints, metrics.jsonl, morphologies.bin,
     lineage.json, final_population.npz. ``name_seed``: progress lines name the seed (a batch)."""
@@ -240,9 +249,7 @@ class RunDir:
 
     def record(self, state, metrics, dt: float) -> dict:
         """Append the generation's metrics record and bodies; returns the record."""
-        rec = self.mod.to_json(state, metrics)
-        if "nonfinite" in metrics:  # episodes whose physics went non-finite (contained)
-            rec["nonfinite"] = int(metrics["nonfinite"])
+        rec = record_of(self.mod, state, metrics)
         rec["step_seconds"] = round(dt, 4)
         if self.write:
             self.mf.write(json.dumps(rec, allow_nan=False) + "\n")
