@@ -138,7 +138,7 @@ def _flags(*args):
 
 
 def test_kill_and_resume_is_bit_identical(tmp_path, tmp_path_factory, reference):
-    from poetjax.run import rundir, session
+    from poetjax.run import session
 
     env = subprocess_env(tmp_path_factory)
     ref, run = reference, tmp_path / "run"  # the uninterrupted reference: an in-process run
@@ -270,7 +270,7 @@ def test_no_usable_checkpoint_is_refused_and_nothing_changes(tmp_path):
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """An uninterrupted in-process run: 12 generations, fake evaluation."""
-    from poetjax.run import rundir, session
+    from poetjax.run import session
 
     ref = tmp_path_factory.mktemp("reference") / "ref"
     session.main("poet", _flags("--out", str(ref)))
@@ -307,7 +307,7 @@ def test_runner_falls_back_to_newest_good_checkpoint(tmp_path, reference, capsys
 
 
 def test_runner_resumes_a_run_killed_before_its_first_checkpoint(tmp_path, reference):
-    from poetjax.run import rundir, session
+    from poetjax.run import session
 
     run = tmp_path / "run"
     session.main("poet", _flags("--out", str(run), "--generations", "0"))
@@ -371,7 +371,7 @@ def test_random_kills_then_resume_are_bit_identical(tmp_path, tmp_path_factory, 
 
 
 def runner_steps(run):
-    from poetjax.run import rundir, session
+    from poetjax.run import rundir
 
     return rundir.committed_steps(run)
 
@@ -408,7 +408,7 @@ def test_disk_full_during_save_stops_cleanly_and_loses_nothing(tmp_path, referen
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_not_enough_free_space_is_refused_before_writing(tmp_path, monkeypatch):
-    from poetjax.run import rundir, session
+    from poetjax.run import session
 
     st = _state()
     with checkpoint.Checkpointer(tmp_path / "ck", FP) as ck:
@@ -438,7 +438,7 @@ def _deny_writes_under(monkeypatch, root):
 
 
 def test_read_only_run_directory_is_refused_before_any_work(tmp_path, monkeypatch):
-    from poetjax.run import rundir, session
+    from poetjax.run import session
 
     run = tmp_path / "run"
     session.main("poet", _flags("--generations", "3", "--out", str(run)))
@@ -457,7 +457,7 @@ def test_read_only_run_directory_is_refused_before_any_work(tmp_path, monkeypatc
 
 
 def test_disk_full_on_other_run_files_names_the_path(tmp_path, reference, monkeypatch):
-    from poetjax.run import rundir, session
+    from poetjax.run import session
 
     run = tmp_path / "run"
     real = checkpoint.write_json_atomic
