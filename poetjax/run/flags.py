@@ -89,7 +89,3 @@ def parser(method: str) -> argparse.ArgumentParser:
            "starts (to watch a run, or to interrupt it at a known point; default 0)")
     return p
 
-
-def defaults(method: str) -> argparse.Namespace:
-    """The options of a run given no flags (what ``parser(method).parse_args([])`` gives)."""
-    return parser(method).parse_args([])
