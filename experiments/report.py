@@ -38,6 +38,9 @@ INT_FLAGS = {"per_category": (10, 1, "environments per suite category"),
              "clip_steps": (None, 0, "env steps per walker clip, 0 for no clips"),
              "clip_populations": (3, 1, "populations per walker clip")}
 
+NONE_DEFAULTS = {"env_batch": "all at once", "devices": "on a CPU one per core",
+                 "clip_steps": "the run's horizon"}
+
 
 def check_args(args) -> None:
     """Every flag's value before any work: SystemExit naming the flag, the value and the range."""
@@ -58,7 +61,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", required=True, help="report directory")
     for name, (default, _, what) in INT_FLAGS.items():
         ap.add_argument("--" + name.replace("_", "-"), type=int, default=default,
-                        help=f"{what} (default {default})")
+                        help=f"{what} (default: {NONE_DEFAULTS.get(name, default)})")
     ap.add_argument("--allow-unequal", action="store_true",
                     help="report runs of unequal length anyway (flagged; every measure over the "
                          "common generation window; the suites are not measured)")
