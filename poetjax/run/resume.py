@@ -31,7 +31,7 @@ def run_config(method: str, args, base_cfg=None) -> dict:
     """The config.json dict of a run from its options (``base_cfg``: the config to apply ``--set``
     / ``--config`` to instead of the preset's, e.g. a resumed run's saved one)."""
     preset = args.preset or "paper"
-    cfg = (build_config(method, preset, args.budget, getattr(args, "optimizer", None))
+    cfg = (build_config(method, preset, args.budget, args.optimizer)
            if base_cfg is None else base_cfg)
     sources = getattr(args, "override_sources", None) or {}
     cfg = overrides.apply_to_config(cfg, getattr(args, "config_overrides", None) or {}, sources)
@@ -42,7 +42,7 @@ def run_config(method: str, args, base_cfg=None) -> dict:
     options = {"generations": int(GENERATIONS[preset] if args.generations is None
                                   else args.generations),
                "checkpoint_every": int(args.checkpoint_every or CHECKPOINT_EVERY[preset]),
-               "keep": int(args.keep or KEEP), "devices": int(getattr(args, "devices", None) or 1)}
+               "keep": int(args.keep or KEEP), "devices": int(args.devices or 1)}
     return checkpoint.make_run_config(method, run, cfg, options)
 
 
