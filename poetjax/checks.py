@@ -1,10 +1,15 @@
-"""Type predicates shared by the config validators (each names its field in its own error)."""
+"""Predicates and limits shared by the config validators (each names its field in its own error),
+and the two value tests the rest of poetjax shares: ``is_traced`` (inside a jax transformation?)
+and ``finite_or_none`` (a JSON number: JSON has no inf / NaN)."""
 
 from __future__ import annotations
 
 import math
 
+import jax
 import numpy as np
+
+BUDGET_MAX = 2_000_000_000  # evaluation counters are int32; keep room for one generation's overshoot
 
 
 def is_int(x) -> bool:
@@ -27,3 +32,22 @@ def field_error(cfg, name: str | None = None):
         raise ValueError(f"{name}.{field} = {getattr(cfg, field)!r} is invalid: must be {allowed}")
 
     return bad
+
+
+def check_budget(bad, budget) -> None:
+    """The ``budget`` field of every method config: None (no cap) or an int in [1, BUDGET_MAX]
+    (``bad`` from ``field_error``)."""
+    if budget is not None and (not is_int(budget) or not 1 <= budget <= BUDGET_MAX):
+        bad("budget", f"None (no cap) or an int in [1, {BUDGET_MAX}]")
+
+
+def is_traced(tree) -> bool:
+    """Whether any leaf of ``tree`` is a jax tracer (the value is abstract, inside jit / vmap /
+    eval_shape), so host-side checks and Python dispatch on it must be skipped."""
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
+
+
+def finite_or_none(x) -> float | None:
+    """``float(x)``, or None when it is inf or NaN (a JSON-writable number)."""
+    x = float(x)
+    return x if math.isfinite(x) else None
