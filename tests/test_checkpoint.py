@@ -168,7 +168,7 @@ def test_kill_and_resume_is_bit_identical(tmp_path, tmp_path_factory, reference)
     s_ref, g_ref = checkpoint.restore(ref, template)
     assert g_run == g_ref == 12
     _assert_equal(s_run, s_ref)
-    assert int(s_run.archive_count) > 1  # environments were created during the run
+    assert int(s_run.archive.count) > 1  # environments were created during the run
 
 
 # --------------------------------------------------------------------------------------------------

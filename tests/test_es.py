@@ -328,7 +328,7 @@ def test_es_run_killed_and_resumed_is_bit_identical(tmp_path, tmp_path_factory):
     s_ref, g_ref = checkpoint.restore(ref, template)
     assert g_run == g_ref == 12
     _assert_equal(s_run, s_ref)
-    assert int(s_run.archive_count) > 1 and int(s_ref.pop.opt_state[1][0].count.max()) > 0
+    assert int(s_run.archive.count) > 1 and int(s_ref.pop.opt_state[1][0].count.max()) > 0
 
 
 # ----------------------------------------------------------------------------- real physics

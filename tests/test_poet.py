@@ -9,6 +9,7 @@ runner's smoke preset.
 import dataclasses
 import functools
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -68,20 +69,19 @@ def _pop(w0, fitness=None):
 
 
 def _crafted(cfg, envs, pops, scores=None):
-    """A state whose first len(envs) slots are active pairs with ids 0.. in the archive."""
+    """A state whose first len(envs) slots are active pairs with ids 0.. in the archive (the
+    root envs[0], then children of the root admitted at generation 0)."""
     st = poet.init(jax.random.PRNGKey(0), cfg)
     n = min(len(envs), len(pops))
+    arch = poet.archive.new(cfg.archive_capacity, envs[0])
     for i, (e, p) in enumerate(zip(envs[:n], pops[:n])):
+        if i > 0:
+            arch = poet.archive.insert(arch, True, terrain.feature_vector(e), e, 0, 0, -jnp.inf)
         st = st.replace(
             env=poet._put(st.env, i, e), pop=poet._put(st.pop, i, p),
             active=st.active.at[i].set(True), env_id=st.env_id.at[i].set(i),
-            parent_id=st.parent_id.at[i].set(-1 if i == 0 else 0),
-            archive=st.archive.at[i].set(terrain.feature_vector(e)),
-            archive_mask=st.archive_mask.at[i].set(True),
-            archive_env=poet._put(st.archive_env, i, e),
-            lineage_admitted=st.lineage_admitted.at[i].set(0),
-            lineage_parent=st.lineage_parent.at[i].set(-1 if i == 0 else 0))
-    st = st.replace(archive_count=jnp.int32(n))
+            parent_id=st.parent_id.at[i].set(-1 if i == 0 else 0))
+    st = st.replace(archive=arch)
     if scores is not None:
         st = st.replace(score=st.score.at[: len(scores)].set(jnp.asarray(scores, jnp.float32)))
     return st
@@ -109,8 +109,9 @@ def test_config_validation_names_field():
 def test_init():
     st = poet.init(jax.random.PRNGKey(0), CFG)
     assert st.active.tolist() == [True, False, False, False]
-    assert int(st.archive_count) == 1 and bool(st.archive_mask[0])
-    np.testing.assert_array_equal(st.archive[0], terrain.feature_vector(terrain.flat()))
+    chex.assert_trees_all_equal(st.archive, poet.archive.new(CFG.archive_capacity, terrain.flat()))
+    assert int(st.archive.count) == 1 and bool(st.archive.mask[0])
+    np.testing.assert_array_equal(st.archive.features[0], terrain.feature_vector(terrain.flat()))
     assert int(poet.evaluations(st)) == 0 and int(st.generation) == 0
     assert st.env_id.tolist() == [0, -1, -1, -1]
 
@@ -164,18 +165,14 @@ def test_transfer_copies_whole_only_if_strictly_better():
     assert new.score.tolist() == [200.0, 200.0, -800.0, -np.inf]
     assert info["transfer_src"].tolist() == [1, -1, 1, -1]
     assert int(new.evals_transfer) == 3 * 3 * P
-    for slot in (0, 2):
-        for a, b in zip(jax.tree.leaves(poet._take(new.pop, slot)), jax.tree.leaves(pops[1])):
-            np.testing.assert_array_equal(a, b)
-    for a, b in zip(jax.tree.leaves(poet._take(new.pop, 1)), jax.tree.leaves(pops[1])):
-        np.testing.assert_array_equal(a, b)
+    for slot in (0, 1, 2):
+        chex.assert_trees_all_equal(poet._take(new.pop, slot), pops[1])
     # ties never replace the incumbent
     tie = _crafted(CFG, ENVS, [_pop([1.0] * 8), _pop([1.0] * 8, fitness=np.ones(8)),
                                _pop([1.0] * 8)])
     new, info = poet.transfer(tie, CFG, det_eval)
     assert int(info["transfers"]) == 0
-    for a, b in zip(jax.tree.leaves(new.pop), jax.tree.leaves(tie.pop)):
-        np.testing.assert_array_equal(a, b)
+    chex.assert_trees_all_equal(new.pop, tie.pop)
 
 
 def test_score_top_k_evaluates_only_the_best_stored():
@@ -195,10 +192,10 @@ def test_annecs_counts_admitted_envs_solved_later_once():
     st = _crafted(CFG, ENVS, [_pop([3.0] * 8)] * 3)
     new, _ = poet.transfer(st.replace(generation=jnp.int32(5)), CFG, det_eval)
     # env 1 solved (300 >= -90); env 2 (pits, -700) not; the root never counts
-    assert int(new.annecs) == 1
-    assert new.lineage_solved.tolist()[:3] == [-1, 5, -1]
+    assert int(new.archive.annecs) == 1
+    assert new.archive.solved.tolist()[:3] == [-1, 5, -1]
     again, _ = poet.transfer(new.replace(generation=jnp.int32(7)), CFG, det_eval)
-    assert int(again.annecs) == 1 and int(again.lineage_solved[1]) == 5
+    assert int(again.archive.annecs) == 1 and int(again.archive.solved[1]) == 5
 
 
 def _fake_children(cfg, feats_list, n_eligible=1):
@@ -229,7 +226,7 @@ def test_difficulty_criterion_is_strict():
     assert info["child_passed"].tolist() == [False, True, False, True]
     assert int(info["admitted"]) == 2 and int(info["removed"]) == 0
     assert new.env_id.tolist() == [0, 1, 2, -1]  # free slots are used first
-    assert set(new.lineage_score[1:3].tolist()) == {float(above), float(below)}
+    assert set(new.archive.score[1:3].tolist()) == {float(above), float(below)}
 
 
 def test_admission_most_novel_limit_and_oldest_removed():
@@ -244,13 +241,12 @@ def test_admission_most_novel_limit_and_oldest_removed():
     assert info["removed_ids"].tolist() == [0, 1]
     np.testing.assert_allclose(new.env.roughness[:2], [9.0, 6.0])
     for slot, c in ((0, 1), (1, 2)):
-        for a, b in zip(jax.tree.leaves(poet._take(new.pop, slot)), jax.tree.leaves(pops[c])):
-            np.testing.assert_array_equal(a, b)
-    assert new.lineage_removed.tolist()[:6] == [40, 40, -1, -1, -1, -1]
-    assert new.lineage_admitted.tolist()[4:6] == [40, 40]
-    assert new.lineage_parent.tolist()[4:6] == [0, 0]
-    assert int(new.archive_count) == 6 and int(new.active.sum()) == 4
-    np.testing.assert_allclose(new.archive[4:6, 0], [9.0, 6.0])
+        chex.assert_trees_all_equal(poet._take(new.pop, slot), pops[c])
+    assert new.archive.removed.tolist()[:6] == [40, 40, -1, -1, -1, -1]
+    assert new.archive.admitted.tolist()[4:6] == [40, 40]
+    assert new.archive.parent.tolist()[4:6] == [0, 0]
+    assert int(new.archive.count) == 6 and int(new.active.sum()) == 4
+    np.testing.assert_allclose(new.archive.features[4:6, 0], [9.0, 6.0])
     nov = np.asarray(info["child_novelty"])
     assert nov[1] > nov[2] > nov[3] > nov[0]
 
@@ -275,9 +271,10 @@ def test_reproduction_criterion_strict_and_duplicates_dropped():
     for i in np.flatnonzero(np.asarray(ch.valid)):
         assert not any(np.all(np.abs(f[i] - f[j]) <= 1e-4) for j in range(i))
     # an archive holding every child's features makes all of them duplicates
-    arch = up.archive.at[1:1 + len(f)].set(jnp.asarray(f))
-    dup = up.replace(archive=arch, archive_mask=up.archive_mask.at[1:1 + len(f)].set(True),
-                     archive_count=jnp.int32(1 + len(f)))
+    arch = up.archive
+    for i in range(len(f)):
+        arch = poet.archive.insert(arch, True, f[i], terrain.flat(), 0, 0, 0.0)
+    dup = up.replace(archive=arch)
     _, ch2, _ = poet._make_children_jit(dup, cfg=CFG)
     np.testing.assert_array_equal(ch2.features, ch.features)  # same key, same children
     assert not bool(ch2.valid.any())

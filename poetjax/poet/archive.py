@@ -69,14 +69,15 @@ def has_room(archive: Archive) -> jax.Array:
 
 
 def insert(archive: Archive, do, features, env: EnvParams, parent, generation, score) -> Archive:
-    """Append one environment as id ``archive.count`` where ``do`` (() bool; the caller checks
-    ``has_room``), else return the archive unchanged. features (8,); env one EnvParams; parent,
-    generation () int32; score () float32."""
+    """Append one environment as id ``archive.count`` where ``do`` and the archive has room
+    (``has_room``), else return the archive unchanged. do () bool; features (8,); env one
+    EnvParams; parent, generation () int32; score () float32."""
+    do = do & has_room(archive)
     row = jnp.where(do, archive.count, archive.capacity)  # out of bounds = dropped
     return archive.replace(
         features=archive.features.at[row].set(features, mode="drop"),
         mask=archive.mask.at[row].set(True, mode="drop"),
-        count=archive.count + jnp.asarray(do).astype(jnp.int32),
+        count=archive.count + do.astype(jnp.int32),
         env=jax.tree.map(lambda x, v: x.at[row].set(v, mode="drop"), archive.env, env),
         parent=archive.parent.at[row].set(parent, mode="drop"),
         admitted=archive.admitted.at[row].set(generation, mode="drop"),
