@@ -1,27 +1,31 @@
-"""Run directories and checkpoints (orbax) for POET / Static / RRI runs.
+"""Checkpoints (orbax) of a run directory's state pytree, for POET / Static / RRI runs.
 
 A run directory holds::
 
-    config.json       the run config (see ``write_config``) with a format/version tag
+    config.json       the run config (``poetjax.runfiles``: layout, fingerprint, atomic writes)
     checkpoints/<g>/  orbax checkpoints of the whole state pytree after g generations (last k kept)
     metrics.jsonl, lineage.json, final_population.npz   written by experiments/runner.py
 
-``config.json`` layout: ``{"format_version", "poetjax_version", "method", "run": {...},
-"config": {...}, "options": {...}}``. ``method``, ``run`` (seed, preset, horizon, ...) and ``config``
-(the method's config dataclass as a dict) define the run's trajectory; their SHA-256 (the
-*fingerprint*) is stored in every checkpoint, so a checkpoint can only be restored under the config
-that wrote it. ``options`` (e.g. the generation limit, checkpoint interval) may change on resume.
+Every checkpoint stores the SHA-256 *fingerprint* of the run's config.json identity (method, run,
+config), so a checkpoint can only be restored under the config that wrote it.
 
 Atomicity: checkpoints are saved synchronously by orbax, which writes a step into a temporary
 directory and renames it into place when complete; an interrupted save leaves only a temporary
 directory, which is ignored (and cleaned up), so the previous checkpoint stays the latest usable
-one. JSON files are written to a temporary file and ``os.replace``-d.
+one.
 
 Integrity: every checkpoint's metadata holds a SHA-256 digest of the state's arrays (names, dtypes,
 shapes, bytes), checked after restoring, so a bit flip in an array file is caught as well as a
 truncated or missing file. ``Checkpointer.restore_newest`` restores the newest checkpoint that
 passes every check and reports the refused newer ones; ``quarantine`` moves those out of the way
 (into ``run_dir/quarantine/``, never deleting them) so that a resumed run can save its own.
+
+Layout: a checkpoint restores only into a state of the same layout (array names, shapes, dtypes).
+A checkpoint of another layout is refused with an error naming the arrays only it has and the
+arrays only the expected state has (``LAYOUT_NOTES`` names known earlier layouts). Checkpoints of
+POET's 21-field ``POETState`` (commit 0edc97f and earlier, before the archive and lineage became
+the ``state.archive`` sub-pytree) are refused this way, not converted: finish such a run with that
+version or start a new run.
 
 Disk space and permissions: ``check_writable`` probes a directory before a run starts; ``save``
 checks the free space first and turns any failure (``ENOSPC``, ``EACCES``, ...) into a
@@ -30,218 +34,32 @@ checks the free space first and turns any failure (``ENOSPC``, ``EACCES``, ...) 
 
 from __future__ import annotations
 
-import dataclasses
-import errno
 import hashlib
-import json
 import os
-import shutil
-import tempfile
+import tempfile  # noqa: F401 (tests patch checkpoint.tempfile.mkstemp)
 import time
 from pathlib import Path
-from typing import Any
 
 import jax
 import numpy as np
 
 import poetjax
+from poetjax.runfiles import (CONFIG_FILE, FORMAT_VERSION, IDENTITY_KEYS,  # noqa: F401 re-exported
+                              CheckpointError, CheckpointSaveError, ConfigMismatchError,
+                              NoCheckpointError, check_config, check_writable, config_from_dict,
+                              config_to_dict, describe_os_error, diff_configs, file_mode,
+                              fingerprint, free_bytes, make_run_config, read_config, write_config,
+                              write_json_atomic)
 
-FORMAT_VERSION = 1
-CONFIG_FILE = "config.json"
 CHECKPOINT_DIR = "checkpoints"
 QUARANTINE_DIR = "quarantine"
 FREE_SPACE_MARGIN = 1 << 20  # bytes of free space kept beyond a checkpoint's size
-IDENTITY_KEYS = ("method", "run", "config")
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint or run directory is missing, corrupted, or does not match what is expected."""
-
-
-class NoCheckpointError(CheckpointError):
-    """A run directory holds no (committed) checkpoint at all."""
-
-
-class CheckpointSaveError(CheckpointError):
-    """A checkpoint (or another run file) could not be written: disk full, read-only, ..."""
-
-
-class ConfigMismatchError(CheckpointError):
-    """Resuming with a config that differs from the run's saved config.json."""
-
-    def __init__(self, run_dir, diffs):
-        self.diffs = diffs  # list of (field, saved, requested)
-        lines = "\n".join(f"  {f}: saved {s!r}, requested {r!r}" for f, s, r in diffs)
-        super().__init__(
-            f"refusing to resume {run_dir}: the requested config differs from its {CONFIG_FILE} in "
-            f"{len(diffs)} field(s) ({', '.join(d[0] for d in diffs)}):\n{lines}\n"
-            f"Resume without these flags to continue the saved run, or start a new run directory.")
-
-
-# --------------------------------------------------------------------------------------------------
-# Config <-> JSON
-# --------------------------------------------------------------------------------------------------
-
-
-def config_to_dict(cfg) -> dict:
-    """A (nested) config dataclass as a plain JSON-friendly dict."""
-    return json.loads(json.dumps(dataclasses.asdict(cfg)))
-
-
-def config_from_dict(cls, d: dict):
-    """Rebuild a (nested) frozen config dataclass ``cls`` from ``config_to_dict`` output.
-
-    Nested dataclass fields are recognised by their default (``default_factory``) type. Unknown keys
-    raise ``CheckpointError`` naming them; missing keys take the class default.
-    """
-    if not isinstance(d, dict):
-        raise CheckpointError(f"{cls.__name__}: the saved config must be an object of fields, got "
-                              f"{type(d).__name__} {d!r}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - set(fields))
-    if unknown:
-        raise CheckpointError(f"{cls.__name__}: unknown config field(s) {unknown} in saved config "
-                              f"(known fields: {sorted(fields)})")
-    kwargs = {}
-    for name, value in d.items():
-        f = fields[name]
-        default = (f.default_factory() if f.default_factory is not dataclasses.MISSING
-                   else f.default)
-        if dataclasses.is_dataclass(default) and isinstance(value, dict):
-            value = config_from_dict(type(default), value)
-        kwargs[name] = value
-    return cls(**kwargs)
-
-
-def _flatten(d: Any, prefix: str = "") -> dict:
-    if isinstance(d, dict):
-        out = {}
-        for k, v in d.items():
-            out.update(_flatten(v, f"{prefix}{k}."))
-        return out
-    return {prefix[:-1]: d}
-
-
-def diff_configs(saved: dict, requested: dict) -> list:
-    """Dotted field names whose values differ: [(field, saved value, requested value)]."""
-    a, b = _flatten(saved), _flatten(requested)
-    missing = object()
-    diffs = []
-    for k in sorted(set(a) | set(b)):
-        va, vb = a.get(k, missing), b.get(k, missing)
-        if va is missing or vb is missing or va != vb:
-            diffs.append((k, None if va is missing else va, None if vb is missing else vb))
-    return diffs
-
-
-def fingerprint(config: dict) -> str:
-    """SHA-256 of the identity part (method, run, config) of a config.json dict."""
-    ident = {k: config.get(k) for k in IDENTITY_KEYS}
-    return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()
-
-
-def file_mode() -> int:
-    """The permission bits a plain ``open(path, "w")`` gives a new file: 0o666 less the umask
-    (``tempfile.mkstemp``, used for atomic writes, makes files 0o600, owner-only)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-def write_json_atomic(path, obj) -> None:
-    """Write JSON to ``path`` atomically (temporary file in the same directory, then replace),
-    with the permissions of a plain ``open`` under the user's umask (``file_mode``)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, file_mode())
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2, sort_keys=True, allow_nan=False)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def make_run_config(method: str, run: dict, config, options: dict | None = None) -> dict:
-    """The config.json dict for a run (``config``: the method's config dataclass)."""
-    return {"format_version": FORMAT_VERSION, "poetjax_version": poetjax.__version__,
-            "method": method, "run": dict(run), "config": config_to_dict(config),
-            "options": dict(options or {})}
-
-
-def write_config(run_dir, config: dict) -> None:
-    """Write ``run_dir/config.json`` atomically."""
-    write_json_atomic(Path(run_dir) / CONFIG_FILE, config)
-
-
-def read_config(run_dir) -> dict:
-    """Read and check ``run_dir/config.json``; raises CheckpointError if missing or unreadable."""
-    path = Path(run_dir) / CONFIG_FILE
-    if not path.is_file():
-        raise CheckpointError(f"{run_dir} is not a run directory: {CONFIG_FILE} not found")
-    try:
-        config = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise CheckpointError(f"{path} is unreadable or corrupted: {e}") from e
-    if not isinstance(config, dict) or any(k not in config for k in IDENTITY_KEYS):
-        raise CheckpointError(f"{path}: not a poetjax run config (needs keys {IDENTITY_KEYS})")
-    if config.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{path}: format_version {config.get('format_version')!r} is not "
-                              f"supported (this poetjax writes {FORMAT_VERSION})")
-    return config
-
-
-def check_config(run_dir, requested: dict) -> dict:
-    """Compare the identity part of a requested config.json dict with the saved one.
-
-    Returns the saved config; raises ``ConfigMismatchError`` naming every differing field.
-    """
-    saved = read_config(run_dir)
-    diffs = diff_configs({k: saved.get(k) for k in IDENTITY_KEYS},
-                         {k: requested.get(k) for k in IDENTITY_KEYS})
-    if diffs:
-        raise ConfigMismatchError(run_dir, diffs)
-    return saved
-
-
-def check_writable(directory) -> None:
-    """Create ``directory`` if needed and prove it is writable (a probe file is written, synced and
-    removed); raises ``CheckpointSaveError`` naming the path and the OS error otherwise."""
-    directory = Path(directory)
-    try:
-        directory.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=directory, prefix=".write-probe.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(b"poetjax")
-                f.flush()
-                os.fsync(f.fileno())
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-    except OSError as e:
-        raise CheckpointSaveError(
-            f"{directory} is not writable ({describe_os_error(e)}); a run needs a writable run "
-            f"directory for its checkpoints, metrics and results") from e
-
-
-def describe_os_error(e: OSError) -> str:
-    name = errno.errorcode.get(e.errno, "") if e.errno else ""
-    return f"{type(e).__name__}{' ' + name if name else ''}: {e.strerror or e}"
-
-
-def free_bytes(directory) -> int:
-    """Free bytes on the file system holding ``directory`` (its nearest existing parent)."""
-    d = Path(directory).absolute()
-    while not d.exists() and d != d.parent:
-        d = d.parent
-    return int(shutil.disk_usage(d).free)
+# an array name that only an earlier state layout has -> what that layout was
+LAYOUT_NOTES = {
+    "archive_mask": "POET's 21-field POETState of poetjax at commit 0edc97f and earlier, before "
+                    "the archive and lineage became the state.archive sub-pytree; this poetjax "
+                    "does not convert it: finish that run with that version or start a new run",
+}
 
 
 def state_nbytes(tree) -> int:
@@ -275,6 +93,26 @@ def _leaf_specs(tree) -> dict:
                         for p in path)
         out[name] = (tuple(leaf.shape), str(np.dtype(leaf.dtype)))
     return out
+
+
+def _layout_mismatch(where: str, saved: dict, expected: dict) -> str:
+    """The refusal of a checkpoint whose arrays (``_leaf_specs``) differ from the template's."""
+    only_saved = sorted(set(saved) - set(expected))
+    only_expected = sorted(set(expected) - set(saved))
+    if not (only_saved or only_expected):
+        problems = [f"{k}: checkpoint {saved[k]}, expected {expected[k]}"
+                    for k in sorted(saved) if saved[k] != expected[k]]
+        return (f"{where} does not match the expected state layout:\n  "
+                + "\n  ".join(problems[:20]))
+
+    def names(keys):
+        return ", ".join(keys[:6]) + (f", ... ({len(keys)} in all)" if len(keys) > 6 else "")
+
+    notes = [note for name, note in LAYOUT_NOTES.items() if name in saved and name not in expected]
+    return (f"{where} was written with another state layout: arrays only in the checkpoint: "
+            f"{names(only_saved) or 'none'}; only in this poetjax's state: "
+            f"{names(only_expected) or 'none'}"
+            + "".join(f"; it is {note}" for note in notes))
 
 
 class Checkpointer:
@@ -396,12 +234,7 @@ class Checkpointer:
                                   f"{type(e).__name__}: {e}); {hint}") from e
         expected = _leaf_specs(template)
         if saved != expected:
-            problems = []
-            for k in sorted(set(saved) | set(expected)):
-                if saved.get(k) != expected.get(k):
-                    problems.append(f"{k}: checkpoint {saved.get(k)}, expected {expected.get(k)}")
-            raise CheckpointError(f"{where} does not match the expected state layout:\n  "
-                                  + "\n  ".join(problems[:20]))
+            raise CheckpointError(_layout_mismatch(where, saved, expected))
         try:
             restored = self._mngr.restore(step, args=ocp.args.Composite(
                 state=ocp.args.StandardRestore(template)))["state"]

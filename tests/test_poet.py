@@ -293,3 +293,21 @@ def test_proposal_transfer_accounting():
     st = _crafted(cfg, ENVS[:2], [ga.init(jax.random.PRNGKey(i), GCFG) for i in range(2)])
     (new, _), rows = _counted(lambda: poet.transfer(st, cfg, counting_eval))
     assert rows == int(new.evals_transfer) == 2 * 2 * (2 * P * 1 + 4 + 4)
+
+
+def test_checkpoint_of_the_21_field_state_is_refused_by_name(tmp_path):
+    """A checkpoint of POETState before the archive sub-pytree (top-level ``archive_mask``, ...,
+    commit 0edc97f) is refused with an error naming that layout, not restored into the new one."""
+    from poetjax import checkpoint
+
+    st = poet.init(jax.random.PRNGKey(0), CFG)
+    a = st.archive
+    old = {"env_id": st.env_id, "archive": a.features, "archive_mask": a.mask,
+           "archive_count": a.count, "lineage_solved": a.solved, "annecs": a.annecs}
+    with checkpoint.Checkpointer(tmp_path, "0" * 64) as ck:
+        ck.save(2, old)
+        with pytest.raises(checkpoint.CheckpointError,
+                           match=r"another state layout: arrays only in the checkpoint: annecs, "
+                                 r"archive, archive_count.*21-field POETState.*0edc97f"):
+            ck.restore(st)
+        chex.assert_trees_all_equal(ck.restore(old), old)

@@ -1,0 +1,216 @@
+"""A run directory's config.json and the checked, atomic writing of its files.
+
+``config.json`` layout: ``{"format_version", "poetjax_version", "method", "run": {...},
+"config": {...}, "options": {...}}``. ``method``, ``run`` (seed, preset, horizon, ...) and ``config``
+(the method's config dataclass as a dict) define the run's trajectory; their SHA-256 (the
+*fingerprint*) is stored in every checkpoint, so a checkpoint can only be restored under the config
+that wrote it. ``options`` (e.g. the generation limit, checkpoint interval) may change on resume.
+
+JSON files are written to a temporary file and ``os.replace``-d (``write_json_atomic``);
+``check_writable`` probes a directory before a run starts; ``free_bytes`` is what ``Checkpointer``
+checks before a save. The errors of run directories and checkpoints are defined here
+(``poetjax.checkpoint`` re-exports every name).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import errno
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import poetjax
+
+FORMAT_VERSION = 1
+CONFIG_FILE = "config.json"
+IDENTITY_KEYS = ("method", "run", "config")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint or run directory is missing, corrupted, or does not match what is expected."""
+
+
+class NoCheckpointError(CheckpointError):
+    """A run directory holds no (committed) checkpoint at all."""
+
+
+class CheckpointSaveError(CheckpointError):
+    """A checkpoint (or another run file) could not be written: disk full, read-only, ..."""
+
+
+class ConfigMismatchError(CheckpointError):
+    """Resuming with a config that differs from the run's saved config.json."""
+
+    def __init__(self, run_dir, diffs):
+        self.diffs = diffs  # list of (field, saved, requested)
+        lines = "\n".join(f"  {f}: saved {s!r}, requested {r!r}" for f, s, r in diffs)
+        super().__init__(
+            f"refusing to resume {run_dir}: the requested config differs from its {CONFIG_FILE} in "
+            f"{len(diffs)} field(s) ({', '.join(d[0] for d in diffs)}):\n{lines}\n"
+            f"Resume without these flags to continue the saved run, or start a new run directory.")
+
+
+def config_to_dict(cfg) -> dict:
+    """A (nested) config dataclass as a plain JSON-friendly dict."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def config_from_dict(cls, d: dict):
+    """Rebuild a (nested) frozen config dataclass ``cls`` from ``config_to_dict`` output.
+
+    Nested dataclass fields are recognised by their default (``default_factory``) type. Unknown keys
+    raise ``CheckpointError`` naming them; missing keys take the class default.
+    """
+    if not isinstance(d, dict):
+        raise CheckpointError(f"{cls.__name__}: the saved config must be an object of fields, got "
+                              f"{type(d).__name__} {d!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(fields))
+    if unknown:
+        raise CheckpointError(f"{cls.__name__}: unknown config field(s) {unknown} in saved config "
+                              f"(known fields: {sorted(fields)})")
+    kwargs = {}
+    for name, value in d.items():
+        f = fields[name]
+        default = (f.default_factory() if f.default_factory is not dataclasses.MISSING
+                   else f.default)
+        if dataclasses.is_dataclass(default) and isinstance(value, dict):
+            value = config_from_dict(type(default), value)
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def _flatten(d: Any, prefix: str = "") -> dict:
+    if isinstance(d, dict):
+        out = {}
+        for k, v in d.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: d}
+
+
+def diff_configs(saved: dict, requested: dict) -> list:
+    """Dotted field names whose values differ: [(field, saved value, requested value)]."""
+    a, b = _flatten(saved), _flatten(requested)
+    missing = object()
+    diffs = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k, missing), b.get(k, missing)
+        if va is missing or vb is missing or va != vb:
+            diffs.append((k, None if va is missing else va, None if vb is missing else vb))
+    return diffs
+
+
+def fingerprint(config: dict) -> str:
+    """SHA-256 of the identity part (method, run, config) of a config.json dict."""
+    ident = {k: config.get(k) for k in IDENTITY_KEYS}
+    return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()
+
+
+def file_mode() -> int:
+    """The permission bits a plain ``open(path, "w")`` gives a new file: 0o666 less the umask
+    (``tempfile.mkstemp``, used for atomic writes, makes files 0o600, owner-only)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def write_json_atomic(path, obj) -> None:
+    """Write JSON to ``path`` atomically (temporary file in the same directory, then replace),
+    with the permissions of a plain ``open`` under the user's umask (``file_mode``)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        os.fchmod(fd, file_mode())
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=2, sort_keys=True, allow_nan=False)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def make_run_config(method: str, run: dict, config, options: dict | None = None) -> dict:
+    """The config.json dict for a run (``config``: the method's config dataclass)."""
+    return {"format_version": FORMAT_VERSION, "poetjax_version": poetjax.__version__,
+            "method": method, "run": dict(run), "config": config_to_dict(config),
+            "options": dict(options or {})}
+
+
+def write_config(run_dir, config: dict) -> None:
+    """Write ``run_dir/config.json`` atomically."""
+    write_json_atomic(Path(run_dir) / CONFIG_FILE, config)
+
+
+def read_config(run_dir) -> dict:
+    """Read and check ``run_dir/config.json``; raises CheckpointError if missing or unreadable."""
+    path = Path(run_dir) / CONFIG_FILE
+    if not path.is_file():
+        raise CheckpointError(f"{run_dir} is not a run directory: {CONFIG_FILE} not found")
+    try:
+        config = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise CheckpointError(f"{path} is unreadable or corrupted: {e}") from e
+    if not isinstance(config, dict) or any(k not in config for k in IDENTITY_KEYS):
+        raise CheckpointError(f"{path}: not a poetjax run config (needs keys {IDENTITY_KEYS})")
+    if config.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{path}: format_version {config.get('format_version')!r} is not "
+                              f"supported (this poetjax writes {FORMAT_VERSION})")
+    return config
+
+
+def check_config(run_dir, requested: dict) -> dict:
+    """Compare the identity part of a requested config.json dict with the saved one.
+
+    Returns the saved config; raises ``ConfigMismatchError`` naming every differing field.
+    """
+    saved = read_config(run_dir)
+    diffs = diff_configs({k: saved.get(k) for k in IDENTITY_KEYS},
+                         {k: requested.get(k) for k in IDENTITY_KEYS})
+    if diffs:
+        raise ConfigMismatchError(run_dir, diffs)
+    return saved
+
+
+def check_writable(directory) -> None:
+    """Create ``directory`` if needed and prove it is writable (a probe file is written, synced and
+    removed); raises ``CheckpointSaveError`` naming the path and the OS error otherwise."""
+    directory = Path(directory)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=directory, prefix=".write-probe.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(b"poetjax")
+                f.flush()
+                os.fsync(f.fileno())
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    except OSError as e:
+        raise CheckpointSaveError(
+            f"{directory} is not writable ({describe_os_error(e)}); a run needs a writable run "
+            f"directory for its checkpoints, metrics and results") from e
+
+
+def describe_os_error(e: OSError) -> str:
+    name = errno.errorcode.get(e.errno, "") if e.errno else ""
+    return f"{type(e).__name__}{' ' + name if name else ''}: {e.strerror or e}"
+
+
+def free_bytes(directory) -> int:
+    """Free bytes on the file system holding ``directory`` (its nearest existing parent)."""
+    d = Path(directory).absolute()
+    while not d.exists() and d != d.parent:
+        d = d.parent
+    return int(shutil.disk_usage(d).free)
