@@ -31,27 +31,21 @@ on both height bounds or +1 step (1/2 each), clipped to the bounds. So an enviro
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from poetjax.checks import field_error, is_int as _is_int
+from poetjax.checks import check_budget, field_error, is_int as _is_int
+from poetjax.checks import finite_or_none as _num, is_real as _is_real
 
 from poetjax import env_mutation, ga, optimizers, terrain
 from poetjax.es import ESConfig
 from poetjax.ga import EvalFn, GAConfig
 from poetjax.terrain import EnvParams
 
-BUDGET_MAX = 2_000_000_000
 RRI_ENV_NAMES = ("flat", "pits", "roughness", "stumps", "stairs")
-
-
-def _num(x):
-    x = float(x)
-    return x if math.isfinite(x) else None
 
 
 def _check_common(name, cfg):
@@ -60,8 +54,7 @@ def _check_common(name, cfg):
     if not isinstance(cfg.ga, GAConfig):
         bad("ga", "a poetjax.ga.GAConfig")
     optimizers.check(cfg.optimizer, cfg, name)
-    if cfg.budget is not None and (not _is_int(cfg.budget) or not 1 <= cfg.budget <= BUDGET_MAX):
-        bad("budget", f"None (no cap) or an int in [1, {BUDGET_MAX}]")
+    check_budget(bad, cfg.budget)
     return bad
 
 
@@ -191,8 +184,7 @@ class RRIConfig:
         bad = _check_common("RRIConfig", self)
         if not _is_int(self.block) or self.block < 1:
             bad("block", "an int >= 1")
-        if not (isinstance(self.harden_threshold, (int, float, np.integer, np.floating))
-                and math.isfinite(float(self.harden_threshold))):
+        if not _is_real(self.harden_threshold):
             bad("harden_threshold", "a finite number")
         lo, hi = terrain.ROUGHNESS_BOUNDS
         if not (isinstance(self.roughness_first, (int, float, np.integer, np.floating))

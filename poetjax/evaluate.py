@@ -27,6 +27,7 @@ import numpy as np
 
 from poetjax import devices as devices_
 from poetjax import env, morphology, policy, terrain
+from poetjax.checks import is_traced
 from poetjax.ordered import ordered_mean
 
 ROLLOUTS = 4
@@ -62,10 +63,6 @@ def _run(states: env.WalkerState, weights: jax.Array, max_steps: int) -> env.Wal
     return jax.lax.while_loop(cond, body, states)
 
 
-def _is_traced(tree) -> bool:
-    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
-
-
 def check_inputs(weights, legs, env_params, rollouts=ROLLOUTS, max_steps=env.MAX_STEPS) -> None:
     """Validate concrete ``episodes`` inputs; ValueError naming the field, value and allowed range.
 
@@ -75,7 +72,7 @@ def check_inputs(weights, legs, env_params, rollouts=ROLLOUTS, max_steps=env.MAX
     for name, v, lo in (("rollouts", rollouts, 1), ("max_steps", max_steps, 0)):
         if isinstance(v, (bool, np.bool_)) or (isinstance(v, (int, np.integer)) and v < lo):
             raise ValueError(f"{name} = {v!r} is invalid: must be an int >= {lo}")
-    if _is_traced((weights, legs, env_params)):
+    if is_traced((weights, legs, env_params)):
         return
     w = np.asarray(weights)
     if w.ndim != 2 or w.shape[1] != policy.NUM_WEIGHTS:

@@ -10,7 +10,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-SCALE = 30.0  # pixels per metre, as in Box2D's BipedalWalker
+from poetjax.units import SCALE  # noqa: F401 (pixels per metre; walker and render import it here)
+
 NUM_LEG_PARAMS = 8
 NAMES = ("l_up_w", "l_up_h", "l_low_w", "l_low_h", "r_up_w", "r_up_h", "r_low_w", "r_low_h")
 

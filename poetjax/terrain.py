@@ -12,7 +12,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-SCALE = 30.0
+from poetjax.units import SCALE
+
 TERRAIN_STEP = 14.0 / SCALE  # TS, metres
 TERRAIN_LENGTH = 200  # grid points
 TERRAIN_STARTPAD = 20  # flat grid points at the start
@@ -184,10 +185,6 @@ class Terrain:
     def obs_mask(self) -> jax.Array:
         """(..., MAX_OBSTACLES) bool: entry holds an obstacle."""
         return self.obs_kind > 0
-
-    @property
-    def num_obstacles(self) -> jax.Array:
-        return jnp.sum(self.obs_mask, axis=-1)
 
 
 def _step(params: EnvParams, carry, inp):
