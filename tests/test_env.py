@@ -109,7 +109,8 @@ def test_joint_limits_hold_under_full_torque(sign):
             over = np.maximum(qh - walker.LIMIT_HI, walker.LIMIT_LO - qh) * live
             worst = np.maximum(worst, over.max(1))
     # every body holds its limits, the lightest legs (0.015 kg under a 5.4 kg hull) included:
-    # before the exact limit/motor pairs and the welded warm start they overshot by 0.28 rad
+    # the plain-PGS solver of d20f02c^ (no exact limit/motor pairs, no welded warm start) let them
+    # overshoot by 0.28 rad
     assert worst.max() < 0.05, worst
     np.testing.assert_array_equal(s.max_limit >= worst - 1e-6, True)  # the episode stat sees it
 
