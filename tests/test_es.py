@@ -14,6 +14,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -38,12 +39,8 @@ def toy_eval(key, weights, legs, env):
 
 
 def _assert_equal(a, b):
-    la, ta = jax.tree.flatten(a)
-    lb, tb = jax.tree.flatten(b)
-    assert ta == tb
-    for x, y in zip(la, lb):
-        assert np.asarray(x).dtype == np.asarray(y).dtype
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    """Same tree structure, shapes, dtypes and bits."""
+    chex.assert_trees_all_equal(a, b, strict=True)
 
 
 # ------------------------------------------------------------------------------------------- config
@@ -168,8 +165,8 @@ def test_generation_state_stats_vmap_and_reset():
     vnew, vs = jax.jit(jax.vmap(lambda k, p: es.generation(k, p, None, CFG, toy_eval)))(keys, sts)
     for i in range(3):
         ni, si = gen(keys[i], jax.tree.map(lambda x: x[i], sts), None)
-        for x, y in zip(jax.tree.leaves((vnew, vs)), jax.tree.leaves((ni, si))):
-            np.testing.assert_allclose(x[i], y, rtol=1e-5, atol=1e-6)
+        chex.assert_trees_all_close(jax.tree.map(lambda x: x[i], (vnew, vs)), (ni, si),
+                                    rtol=1e-5, atol=1e-6)
     # reset: fresh optimiser, same agent
     r = es.reset(new, CFG)
     _assert_equal(r.opt_state, st.opt_state)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -345,8 +346,7 @@ def test_generation_deterministic(gen_small):
     r1 = gen_small(jax.random.key(19), pop, TARGET)
     r2 = gen_small(jax.random.key(19), pop, TARGET)
     r3 = gen_small(jax.random.key(20), pop, TARGET)
-    for x, y in zip(jax.tree.leaves(r1), jax.tree.leaves(r2)):
-        assert np.array_equal(x, y)
+    chex.assert_trees_all_equal(r1, r2)
     assert not np.array_equal(r1[0].weights, r3[0].weights)
     assert not np.array_equal(r1[0].fitness, r3[0].fitness)
 
@@ -356,8 +356,7 @@ def test_generation_matches_static_argnames_jit(gen_small):
     f = jax.jit(ga.generation, static_argnames=("cfg", "eval_fn"))
     r1 = f(jax.random.key(22), pop, TARGET, cfg=SMALL, eval_fn=fake_eval)
     r2 = gen_small(jax.random.key(22), pop, TARGET)
-    for x, y in zip(jax.tree.leaves(r1), jax.tree.leaves(r2)):
-        assert np.array_equal(x, y)
+    chex.assert_trees_all_equal(r1, r2)
 
 
 def test_generation_vmapped_over_pairs_equals_separate(gen_small):
@@ -368,8 +367,8 @@ def test_generation_vmapped_over_pairs_equals_separate(gen_small):
     vpop, vst = vgen(keys, pops, targets)
     for i in range(3):
         pop_i, st_i = gen_small(keys[i], jax.tree.map(lambda x: x[i], pops), targets[i])
-        for x, y in zip(jax.tree.leaves((vpop, vst)), jax.tree.leaves((pop_i, st_i))):
-            np.testing.assert_allclose(x[i], y, rtol=1e-6, atol=1e-6)
+        chex.assert_trees_all_close(jax.tree.map(lambda x: x[i], (vpop, vst)), (pop_i, st_i),
+                                    rtol=1e-6, atol=1e-6)
         np.testing.assert_array_equal(vpop.weights[i], pop_i.weights)  # genes bit-identical
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import functools
 
+import chex
 import hypothesis.extra.numpy as hnp
 import hypothesis.strategies as st
 import jax
@@ -182,8 +183,7 @@ def test_generation_keeps_size_and_bounds_counts_2p_and_is_deterministic(seed):
     assert np.isfinite(np.asarray(new.fitness)).all()
     assert float(stats.best_fitness) == float(np.max(np.asarray(new.fitness)))
     again, _ = _generation(_key(seed + 1), pop, terrain.flat())
-    for x, y in zip(jax.tree.leaves(new), jax.tree.leaves(again)):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    chex.assert_trees_all_equal(new, again)
 
 
 # --------------------------------------------------------------------------------------------------
