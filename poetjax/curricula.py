@@ -93,6 +93,19 @@ class StaticState:
     key: jax.Array
 
 
+def _fresh_population(key: jax.Array, cfg):
+    """(the optimiser's initial population, the state's key) of a one-population curriculum."""
+    k_pop, k_state = jax.random.split(key)
+    opt, ocfg = optimizers.of(cfg)
+    return opt.init(k_pop, ocfg), k_state
+
+
+def _population_arrays(pop) -> dict:
+    """final_population.npz's weights (P, 2720), legs (P, 8) and fitness (P,) of ``pop``."""
+    p = jax.tree.map(np.asarray, pop)
+    return {"weights": p.weights, "legs": p.legs, "fitness": p.fitness}
+
+
 def _generation_metrics(state, stats, extra=None) -> dict:
     """The per-generation metrics of a one-population curriculum; ``extra`` entries (method-specific)
     follow ``active_pairs``."""
@@ -123,10 +136,9 @@ class Static:
 
     @staticmethod
     def init(key: jax.Array, cfg: StaticConfig) -> StaticState:
-        k_pop, k_state = jax.random.split(key)
-        opt, ocfg = optimizers.of(cfg)
-        return StaticState(env=terrain.flat(), pop=opt.init(k_pop, ocfg),
-                           generation=jnp.int32(0), evals_train=jnp.int32(0), key=k_state)
+        pop, k_state = _fresh_population(key, cfg)
+        return StaticState(env=terrain.flat(), pop=pop, generation=jnp.int32(0),
+                           evals_train=jnp.int32(0), key=k_state)
 
     @staticmethod
     def step(state: StaticState, cfg: StaticConfig, eval_fn: EvalFn):
@@ -154,8 +166,7 @@ class Static:
 
     @staticmethod
     def final_arrays(state: StaticState) -> dict:
-        p = jax.tree.map(np.asarray, state.pop)
-        return {"weights": p.weights, "legs": p.legs, "fitness": p.fitness,
+        return {**_population_arrays(state.pop),
                 "env_features": np.asarray(terrain.feature_vector(state.env))}
 
     @staticmethod
@@ -251,9 +262,8 @@ class RRI:
 
     @staticmethod
     def init(key: jax.Array, cfg: RRIConfig) -> RRIState:
-        k_pop, k_state = jax.random.split(key)
-        opt, ocfg = optimizers.of(cfg)
-        return RRIState(envs=rri_environments(cfg), pop=opt.init(k_pop, ocfg),
+        pop, k_state = _fresh_population(key, cfg)
+        return RRIState(envs=rri_environments(cfg), pop=pop,
                         hardenings=jnp.zeros((5,), jnp.int32), generation=jnp.int32(0),
                         evals_train=jnp.int32(0), key=k_state)
 
@@ -292,8 +302,7 @@ class RRI:
 
     @staticmethod
     def final_arrays(state: RRIState) -> dict:
-        p = jax.tree.map(np.asarray, state.pop)
-        return {"weights": p.weights, "legs": p.legs, "fitness": p.fitness,
+        return {**_population_arrays(state.pop),
                 "env_features": np.asarray(terrain.feature_vector(state.envs)),
                 "hardenings": np.asarray(state.hardenings)}
 
