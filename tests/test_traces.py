@@ -3,14 +3,13 @@ generation, POET's step (jitted per schedule, as the runner's stored programs ar
 the runner's lone runs call it) and the Static and RRI steps, each called for several generations
 whose state values change (generation counter, environment index, hardening, transfers) but whose
 avals must not (a weak type or dtype drifting between generations would retrace: the assertion
-fails). Small sizes and a stand-in fitness, no physics."""
+fails). Small sizes and a stand-in fitness (``fake_eval_fn`` below), no physics."""
 
 import chex
 import jax
 import jax.numpy as jnp
 import pytest
 
-from experiments.runner import fake_eval_fn
 from poetjax import curricula, es, ga, poet, terrain
 from poetjax.poet import generation as poet_generation
 
@@ -18,6 +17,13 @@ GCFG = ga.GAConfig(pop_size=8)
 FLAT = terrain.flat()
 POET_CFG = poet.POETConfig(max_pairs=2, transfer_every=2, create_every=40, num_children=2,
                            max_admitted=1, archive_capacity=4, repro_threshold=-1e9, ga=GCFG)
+
+
+def fake_eval_fn(key, weights, legs, env):
+    """A cheap stand-in fitness (P,): closeness of the weights to 0.1, the roughness and a little
+    noise, so that selection, transfers and scores have something to act on."""
+    noise = 0.01 * jax.random.normal(key, weights.shape[:1])
+    return -jnp.mean((weights - 0.1) ** 2, axis=-1) - 0.1 * env.roughness + noise
 
 
 @pytest.fixture(autouse=True)
