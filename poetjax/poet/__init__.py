@@ -76,6 +76,11 @@ evaluation is skipped by ``lax.cond``. ``evaluations(state)`` is the sum of the 
 
 from __future__ import annotations
 
+# every name the single-module poetjax/poet.py of 0edc97f defined (its imported modules aside)
+from poetjax.checks import finite_or_none as _num, is_int as _is_int, is_real as _is_real
+from poetjax.checks import is_traced as _is_traced
+from poetjax.es import ESConfig
+from poetjax.ga import EvalFn, GAConfig
 from poetjax.poet import archive
 from poetjax.poet.archive import Archive
 from poetjax.poet.config import BUDGET_MAX, POETConfig
@@ -83,13 +88,15 @@ from poetjax.poet.creation import (INT32_MAX, _admit, _admit_jit, _Children, _em
                                    _make_children, _make_children_jit, create_environments)
 from poetjax.poet.generation import (_due, _summary, _summary_jit, _train_step_jit, schedule, step,
                                      train_step)
-from poetjax.poet.records import final_arrays, lineage, progress, to_json
-from poetjax.poet.scoring import CrossResult, _cross_score, _cross_score_jit, score
+from poetjax.poet.records import _env_at, final_arrays, lineage, progress, to_json
+from poetjax.poet.scoring import (CrossResult, _cross_score, _cross_score_jit, _train_generations,
+                                  score)
 from poetjax.poet.slots import (broadcast as _broadcast, pad_env, pad_population, put as _put,
                                 take as _take, where as _where)
 from poetjax.poet.state import POETState, _init, _init_jit, evaluations, init
 from poetjax.poet.transfers import (_empty_transfer_info, _mark_solved, _transfer_apply,
                                     _transfer_apply_jit, transfer)
+from poetjax.terrain import EnvParams
 
 Config = POETConfig
 name = "poet"
