@@ -4,7 +4,7 @@ A run directory holds::
 
     config.json       the run config (``poetjax.runfiles``: layout, fingerprint, atomic writes)
     checkpoints/<g>/  orbax checkpoints of the whole state pytree after g generations (last k kept)
-    metrics.jsonl, lineage.json, final_population.npz   written by experiments/runner.py
+    metrics.jsonl, lineage.json, final_population.npz   the run's records (the run library writes them)
 
 Every checkpoint stores the SHA-256 *fingerprint* of the run's config.json identity (method, run,
 config), so a checkpoint can only be restored under the config that wrote it.

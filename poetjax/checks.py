@@ -1,6 +1,5 @@
 """Predicates and limits shared by the config validators (each names its field in its own error),
-and the two value tests the rest of poetjax shares: ``is_traced`` (inside a jax transformation?)
-and ``finite_or_none`` (a JSON number: JSON has no inf / NaN)."""
+and ``is_traced`` (inside a jax transformation?), which host-side checks and dispatch share."""
 
 from __future__ import annotations
 
@@ -45,9 +44,3 @@ def is_traced(tree) -> bool:
     """Whether any leaf of ``tree`` is a jax tracer (the value is abstract, inside jit / vmap /
     eval_shape), so host-side checks and Python dispatch on it must be skipped."""
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
-
-
-def finite_or_none(x) -> float | None:
-    """``float(x)``, or None when it is inf or NaN (a JSON-writable number)."""
-    x = float(x)
-    return x if math.isfinite(x) else None

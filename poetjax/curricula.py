@@ -38,7 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from poetjax.checks import check_budget, field_error, is_int as _is_int
-from poetjax.checks import finite_or_none as _num, is_real as _is_real
+from poetjax.checks import is_real as _is_real
+from poetjax.jsonable import finite_or_none as _num
 
 from poetjax import env_mutation, ga, optimizers, terrain
 from poetjax.es import ESConfig

@@ -77,10 +77,10 @@ evaluation is skipped by ``lax.cond``. ``evaluations(state)`` is the sum of the 
 from __future__ import annotations
 
 # every name the single-module poetjax/poet.py of 0edc97f defined (its imported modules aside)
-from poetjax.checks import finite_or_none as _num, is_int as _is_int, is_real as _is_real
-from poetjax.checks import is_traced as _is_traced
+from poetjax.checks import is_int as _is_int, is_real as _is_real, is_traced as _is_traced
 from poetjax.es import ESConfig
 from poetjax.ga import EvalFn, GAConfig
+from poetjax.jsonable import finite_or_none as _num
 from poetjax.poet import archive
 from poetjax.poet.archive import Archive
 from poetjax.poet.config import BUDGET_MAX, POETConfig

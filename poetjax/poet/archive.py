@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from poetjax import terrain
-from poetjax.checks import finite_or_none
+from poetjax.jsonable import finite_or_none
 from poetjax.poet.slots import broadcast, pad_env, put
 from poetjax.terrain import EnvParams
 

@@ -8,7 +8,7 @@ import jax
 import numpy as np
 
 from poetjax import terrain
-from poetjax.checks import finite_or_none as _num
+from poetjax.jsonable import finite_or_none as _num
 from poetjax.poet import archive as archive_lib
 from poetjax.poet.state import POETState
 from poetjax.terrain import EnvParams
