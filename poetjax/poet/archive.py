@@ -19,7 +19,7 @@ import numpy as np
 
 from poetjax import terrain
 from poetjax.jsonable import finite_or_none
-from poetjax.poet.slots import broadcast, pad_env, put
+from poetjax.poet.slots import broadcast, pad_env, put, take
 from poetjax.terrain import EnvParams
 
 
@@ -115,5 +115,5 @@ def to_json(archive: Archive) -> list:
     return [{"env_id": i, "parent_id": opt(a.parent[i]), "admitted": int(a.admitted[i]),
              "removed": opt(a.removed[i]), "solved": opt(a.solved[i]),
              "admission_score": finite_or_none(a.score[i]),
-             "env": terrain.describe(jax.tree.map(lambda x: x[i], a.env))}
+             "env": terrain.describe(take(a.env, i))}
             for i in range(int(a.count))]

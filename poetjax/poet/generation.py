@@ -92,7 +92,7 @@ def schedule(generation: int, cfg: POETConfig) -> tuple[bool, bool]:
 
 def step(state: POETState, cfg: POETConfig, eval_fn: EvalFn,
          dispatch: tuple[bool, bool] | None = None) -> tuple[POETState, dict]:
-    """One POET generation (see the module docstring for the order); returns (state, metrics).
+    """One POET generation (the order: ``poetjax.poet``'s docstring); returns (state, metrics).
 
     Called with a concrete state it dispatches in Python on ``state.generation`` to separately
     jitted pieces (a creation compiles only when it first happens); under ``jax.jit`` it uses

@@ -10,12 +10,14 @@ import numpy as np
 from poetjax import terrain
 from poetjax.jsonable import finite_or_none as _num
 from poetjax.poet import archive as archive_lib
+from poetjax.poet.slots import take
 from poetjax.poet.state import POETState
 from poetjax.terrain import EnvParams
 
 
 def _env_at(env_np: EnvParams, i: int) -> dict:
-    return terrain.describe(jax.tree.map(lambda x: x[i], env_np))
+    """``terrain.describe`` of slot ``i`` of a batched EnvParams."""
+    return terrain.describe(take(env_np, i))
 
 
 def to_json(state: POETState, metrics: dict) -> dict:
