@@ -31,27 +31,22 @@ on both height bounds or +1 step (1/2 each), clipped to the bounds. So an enviro
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from poetjax.checks import field_error, is_int as _is_int
+from poetjax.checks import check_budget, field_error, is_int as _is_int
+from poetjax.checks import is_real as _is_real
+from poetjax.jsonable import finite_or_none as _num
 
 from poetjax import env_mutation, ga, optimizers, terrain
 from poetjax.es import ESConfig
 from poetjax.ga import EvalFn, GAConfig
 from poetjax.terrain import EnvParams
 
-BUDGET_MAX = 2_000_000_000
 RRI_ENV_NAMES = ("flat", "pits", "roughness", "stumps", "stairs")
-
-
-def _num(x):
-    x = float(x)
-    return x if math.isfinite(x) else None
 
 
 def _check_common(name, cfg):
@@ -60,8 +55,7 @@ def _check_common(name, cfg):
     if not isinstance(cfg.ga, GAConfig):
         bad("ga", "a poetjax.ga.GAConfig")
     optimizers.check(cfg.optimizer, cfg, name)
-    if cfg.budget is not None and (not _is_int(cfg.budget) or not 1 <= cfg.budget <= BUDGET_MAX):
-        bad("budget", f"None (no cap) or an int in [1, {BUDGET_MAX}]")
+    check_budget(bad, cfg.budget)
     return bad
 
 
@@ -100,6 +94,19 @@ class StaticState:
     key: jax.Array
 
 
+def _fresh_population(key: jax.Array, cfg):
+    """(the optimiser's initial population, the state's key) of a one-population curriculum."""
+    k_pop, k_state = jax.random.split(key)
+    opt, ocfg = optimizers.of(cfg)
+    return opt.init(k_pop, ocfg), k_state
+
+
+def _population_arrays(pop) -> dict:
+    """final_population.npz's weights (P, 2720), legs (P, 8) and fitness (P,) of ``pop``."""
+    p = jax.tree.map(np.asarray, pop)
+    return {"weights": p.weights, "legs": p.legs, "fitness": p.fitness}
+
+
 def _generation_metrics(state, stats, extra=None) -> dict:
     """The per-generation metrics of a one-population curriculum; ``extra`` entries (method-specific)
     follow ``active_pairs``."""
@@ -130,10 +137,9 @@ class Static:
 
     @staticmethod
     def init(key: jax.Array, cfg: StaticConfig) -> StaticState:
-        k_pop, k_state = jax.random.split(key)
-        opt, ocfg = optimizers.of(cfg)
-        return StaticState(env=terrain.flat(), pop=opt.init(k_pop, ocfg),
-                           generation=jnp.int32(0), evals_train=jnp.int32(0), key=k_state)
+        pop, k_state = _fresh_population(key, cfg)
+        return StaticState(env=terrain.flat(), pop=pop, generation=jnp.int32(0),
+                           evals_train=jnp.int32(0), key=k_state)
 
     @staticmethod
     def step(state: StaticState, cfg: StaticConfig, eval_fn: EvalFn):
@@ -161,8 +167,7 @@ class Static:
 
     @staticmethod
     def final_arrays(state: StaticState) -> dict:
-        p = jax.tree.map(np.asarray, state.pop)
-        return {"weights": p.weights, "legs": p.legs, "fitness": p.fitness,
+        return {**_population_arrays(state.pop),
                 "env_features": np.asarray(terrain.feature_vector(state.env))}
 
     @staticmethod
@@ -191,8 +196,7 @@ class RRIConfig:
         bad = _check_common("RRIConfig", self)
         if not _is_int(self.block) or self.block < 1:
             bad("block", "an int >= 1")
-        if not (isinstance(self.harden_threshold, (int, float, np.integer, np.floating))
-                and math.isfinite(float(self.harden_threshold))):
+        if not _is_real(self.harden_threshold):
             bad("harden_threshold", "a finite number")
         lo, hi = terrain.ROUGHNESS_BOUNDS
         if not (isinstance(self.roughness_first, (int, float, np.integer, np.floating))
@@ -259,9 +263,8 @@ class RRI:
 
     @staticmethod
     def init(key: jax.Array, cfg: RRIConfig) -> RRIState:
-        k_pop, k_state = jax.random.split(key)
-        opt, ocfg = optimizers.of(cfg)
-        return RRIState(envs=rri_environments(cfg), pop=opt.init(k_pop, ocfg),
+        pop, k_state = _fresh_population(key, cfg)
+        return RRIState(envs=rri_environments(cfg), pop=pop,
                         hardenings=jnp.zeros((5,), jnp.int32), generation=jnp.int32(0),
                         evals_train=jnp.int32(0), key=k_state)
 
@@ -300,8 +303,7 @@ class RRI:
 
     @staticmethod
     def final_arrays(state: RRIState) -> dict:
-        p = jax.tree.map(np.asarray, state.pop)
-        return {"weights": p.weights, "legs": p.legs, "fitness": p.fitness,
+        return {**_population_arrays(state.pop),
                 "env_features": np.asarray(terrain.feature_vector(state.envs)),
                 "hardenings": np.asarray(state.hardenings)}
 
