@@ -4,8 +4,11 @@ The default lives in the user's cache folder (``~/.cache/poetjax/jax``), not in 
 fresh clone on a machine that ran the tests before reuses the compiled programs.
 """
 
+import gc
 import os
 import resource
+
+import pytest
 
 # XLA's compile passes recurse over deep expressions (the unrolled solver): give the main thread room
 _soft, _hard = resource.getrlimit(resource.RLIMIT_STACK)
@@ -16,9 +19,19 @@ if _soft != resource.RLIM_INFINITY and (_hard == resource.RLIM_INFINITY or _hard
 os.environ.setdefault("POETJAX_DEVICES", "1")  # the suite runs one device (in-process programs
 # would otherwise give this process one host device per core); tests of the split set their own
 
+import jax  # noqa: E402
+
 from poetjax import compile_cache  # noqa: E402
 
-# Read-only in this process: jaxlib 0.10's CPU executable serialisation (the cache write) segfaulted
-# in a long suite process after a few hundred compiles (never in a short one). The programs the
-# CLI tests start as subprocesses still write the cache, and this process reads what they wrote.
-compile_cache.enable(write=False)
+compile_cache.enable()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop every compiled program after each test file. Each CPU executable holds a few memory
+    mappings; a whole suite in one process otherwise piles up thousands of them and jaxlib 0.10
+    segfaulted compiling or serialising late in the run (never in a file run alone). Programs a
+    later file needs again come back from the persistent cache."""
+    yield
+    jax.clear_caches()
+    gc.collect()
