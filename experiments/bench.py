@@ -57,6 +57,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from poetjax.jsonable import jsonable
 from poetjax import compile_cache, devices, env, evaluate, ga, morphology, policy, sharding, terrain
 from poetjax import walker
 
@@ -523,7 +524,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="host devices on a CPU (default one per core): the all-core section")
     p.add_argument("--host-devices", type=int, default=4,
                    help="forced host devices of the CPU device section (default 4; 0 skips it)")
-    p.add_argument("--sharded-only", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--sharded-only", action="store_true",
+                   help="only the all-device throughput at --devices-batch, as one JSON line (the "
+                        "forced-host-devices measurement runs the bench so in a subprocess)")
     p.add_argument("--seed", type=int, default=0)
     return p
 
@@ -711,17 +714,6 @@ def table(res: dict) -> str:
     return "\n".join(lines)
 
 
-def _jsonable(v):
-    """Non-finite floats become None (strict JSON)."""
-    if isinstance(v, dict):
-        return {k: _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
-
-
 def main(argv: list[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
     devices.use_all_cores(args.devices)  # before jax starts: one host device per core on a CPU
@@ -729,13 +721,13 @@ def main(argv: list[str] | None = None) -> dict:
     if args.sharded_only:  # the subprocess of bench_host_devices: one JSON line
         r = bench_sharded(jax.random.split(jax.random.PRNGKey(args.seed), 4)[0],
                           args.devices_batch or RATIO_BATCH, args.steps or 200)
-        print(json.dumps(_jsonable(r)), flush=True)
+        print(json.dumps(jsonable(r)), flush=True)
         return r
     res = run(args)
     print(table(res), flush=True)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(_jsonable(res), f, indent=2, allow_nan=False)
+            json.dump(jsonable(res), f, indent=2, allow_nan=False)
             f.write("\n")
     return res
 

@@ -28,9 +28,8 @@ from typing import Iterable, Sequence
 import numpy as np
 from gymnasium.envs.box2d import bipedal_walker as bw
 
-OBS_DIM, HIDDEN, ACT_DIM = 24, (40, 40), 4
-SHAPES = ((OBS_DIM, HIDDEN[0]), (HIDDEN[0], HIDDEN[1]), (HIDDEN[1], ACT_DIM))
-NUM_WEIGHTS = sum(a * b for a, b in SHAPES)  # 2720
+from poetjax.layout import ACT_DIM, HIDDEN, NUM_WEIGHTS, OBS_DIM, SHAPES  # noqa: F401 (no JAX)
+from poetjax import layout
 MAX_STEPS = 1000
 TERRAINS = ("flat", "grass")
 FINISH_X = (bw.TERRAIN_LENGTH - bw.TERRAIN_GRASS) * bw.TERRAIN_STEP
@@ -41,11 +40,7 @@ def unflatten(weights: np.ndarray) -> tuple[np.ndarray, ...]:
     w = np.asarray(weights, np.float32)
     if w.shape != (NUM_WEIGHTS,):
         raise ValueError(f"weights: shape {w.shape} is invalid: must be ({NUM_WEIGHTS},)")
-    mats, off = [], 0
-    for a, b in SHAPES:
-        mats.append(w[off:off + a * b].reshape(a, b))
-        off += a * b
-    return tuple(mats)
+    return layout.unflatten(w)
 
 
 def policy_apply(weights: np.ndarray, obs: np.ndarray) -> np.ndarray:

@@ -45,6 +45,7 @@ from experiments import box2d_walker as b2
 from experiments import es_numpy
 from poetjax import es, evaluate, morphology, terrain
 from poetjax.checkpoint import write_json_atomic
+from poetjax.jsonable import jsonable
 from poetjax.ordered import ordered_mean
 
 SIDES = ("poetjax", "gymnasium")
@@ -277,16 +278,6 @@ def plot(results: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def _finite(obj):
-    if isinstance(obj, float):
-        return obj if np.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_finite(v) for v in obj]
-    return obj
-
-
 def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", required=True, help="output folder (state/, learn.json, learn.png)")
@@ -370,7 +361,7 @@ def main(argv=None) -> dict:
            "parity": parity_check(summaries),
            "history": {str(s): {side: {k: v for k, v in h.items() if k != "final_theta"}
                                 for side, h in per.items()} for s, per in results.items()}}
-    write_json_atomic(out / "learn.json", _finite(doc))
+    write_json_atomic(out / "learn.json", jsonable(doc))
     np.savez(out / "final_theta.npz", **{f"{side}_seed{s}": np.asarray(h["final_theta"], np.float32)
                                          for s, per in results.items() for side, h in per.items()})
     plot(results, out / "learn.png")

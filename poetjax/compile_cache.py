@@ -13,8 +13,6 @@ from pathlib import Path
 
 ENV = "JAX_COMPILATION_CACHE_DIR"
 MIN_COMPILE_SECS = 1.0  # programs that compile faster are not worth a disk entry
-NEVER_SECS = 1e9  # a compile-time floor no program reaches: the cache is read, never written
-_read_only = False  # latched by enable(write=False): a later enable() in this process keeps it
 
 
 def directory() -> Path:
@@ -25,19 +23,14 @@ def directory() -> Path:
     return base / "poetjax" / "jax"
 
 
-def enable(path: str | os.PathLike | None = None, *, write: bool = True) -> Path:
+def enable(path: str | os.PathLike | None = None) -> Path:
     """Point jax's persistent compilation cache at ``path`` (default ``directory()``); returns it.
-    ``write=False`` only reads entries other processes wrote, for the rest of this process (a
-    program's own ``enable()`` started in-process keeps it; see tests/conftest.py for why).
     Safe to call more than once and after jax has started."""
     import jax
 
-    global _read_only
-    _read_only = _read_only or not write
     where = Path(path) if path is not None else directory()
     os.environ.setdefault(ENV, str(where))
     jax.config.update("jax_compilation_cache_dir", str(where))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs",
-                      NEVER_SECS if _read_only else MIN_COMPILE_SECS)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_SECS)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return where

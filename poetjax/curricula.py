@@ -101,6 +101,14 @@ def _fresh_population(key: jax.Array, cfg):
     return opt.init(k_pop, ocfg), k_state
 
 
+def _fresh_state(state_cls, key: jax.Array, cfg, **environments):
+    """Generation 0 of a curriculum: a fresh population (``_fresh_population``), zero counters and
+    the method's own environment fields."""
+    pop, k_state = _fresh_population(key, cfg)
+    return state_cls(pop=pop, generation=jnp.int32(0), evals_train=jnp.int32(0), key=k_state,
+                     **environments)
+
+
 def _population_arrays(pop) -> dict:
     """final_population.npz's weights (P, 2720), legs (P, 8) and fitness (P,) of ``pop``."""
     p = jax.tree.map(np.asarray, pop)
@@ -126,6 +134,17 @@ def _static_step(state: StaticState, cfg: StaticConfig, eval_fn: EvalFn):
     return state, _generation_metrics(state, stats)
 
 
+def _record(m: dict, pairs: list, **extra) -> dict:
+    """One metrics.jsonl record of a one-environment curriculum (host arrays ``m``): the counters,
+    ``extra`` (RRI's environment fields), the population's scores and diversity, then ``pairs``."""
+    return {"generation": int(m["generation"]), "evaluations": int(m["evaluations"]),
+            "evaluations_by_kind": {"training": int(m["evals_train"]), "transfer": 0, "mc": 0},
+            "active_pairs": 1, **extra, "best_fitness": _num(m["best_fitness"]),
+            "mean_fitness": _num(m["mean_fitness"]), "median_fitness": _num(m["median_fitness"]),
+            "diversity": _num(m["diversity"]), "annecs": 0,
+            "best_legs": [float(v) for v in m["best_legs"]], "pairs": pairs}
+
+
 _static_step_jit = jax.jit(_static_step, static_argnames=("cfg", "eval_fn"))
 
 
@@ -137,9 +156,7 @@ class Static:
 
     @staticmethod
     def init(key: jax.Array, cfg: StaticConfig) -> StaticState:
-        pop, k_state = _fresh_population(key, cfg)
-        return StaticState(env=terrain.flat(), pop=pop, generation=jnp.int32(0),
-                           evals_train=jnp.int32(0), key=k_state)
+        return _fresh_state(StaticState, key, cfg, env=terrain.flat())
 
     @staticmethod
     def step(state: StaticState, cfg: StaticConfig, eval_fn: EvalFn):
@@ -151,14 +168,8 @@ class Static:
     @staticmethod
     def to_json(state: StaticState, metrics: dict) -> dict:
         m = jax.tree.map(np.asarray, metrics)
-        return {"generation": int(m["generation"]), "evaluations": int(m["evaluations"]),
-                "evaluations_by_kind": {"training": int(m["evals_train"]), "transfer": 0, "mc": 0},
-                "active_pairs": 1, "best_fitness": _num(m["best_fitness"]),
-                "mean_fitness": _num(m["mean_fitness"]), "median_fitness": _num(m["median_fitness"]),
-                "diversity": _num(m["diversity"]), "annecs": 0,
-                "best_legs": [float(v) for v in m["best_legs"]],
-                "pairs": [{"env": terrain.describe(state.env), "train_best": _num(m["best_fitness"]),
-                           "diversity": _num(m["diversity"])}]}
+        return _record(m, [{"env": terrain.describe(state.env), "train_best": _num(m["best_fitness"]),
+                            "diversity": _num(m["diversity"])}])
 
     @staticmethod
     def lineage(state: StaticState) -> dict:
@@ -263,10 +274,8 @@ class RRI:
 
     @staticmethod
     def init(key: jax.Array, cfg: RRIConfig) -> RRIState:
-        pop, k_state = _fresh_population(key, cfg)
-        return RRIState(envs=rri_environments(cfg), pop=pop,
-                        hardenings=jnp.zeros((5,), jnp.int32), generation=jnp.int32(0),
-                        evals_train=jnp.int32(0), key=k_state)
+        return _fresh_state(RRIState, key, cfg, envs=rri_environments(cfg),
+                            hardenings=jnp.zeros((5,), jnp.int32))
 
     @staticmethod
     def step(state: RRIState, cfg: RRIConfig, eval_fn: EvalFn):
@@ -280,16 +289,12 @@ class RRI:
         m = jax.tree.map(np.asarray, metrics)
         envs = jax.tree.map(np.asarray, state.envs)
         i = int(m["env_index"])
-        return {"generation": int(m["generation"]), "evaluations": int(m["evaluations"]),
-                "evaluations_by_kind": {"training": int(m["evals_train"]), "transfer": 0, "mc": 0},
-                "active_pairs": 1, "env_index": i, "env_name": RRI_ENV_NAMES[i],
-                "hardened": bool(m["hardened"]), "hardenings": [int(v) for v in m["hardenings"]],
-                "best_fitness": _num(m["best_fitness"]), "mean_fitness": _num(m["mean_fitness"]),
-                "median_fitness": _num(m["median_fitness"]), "diversity": _num(m["diversity"]),
-                "annecs": 0, "best_legs": [float(v) for v in m["best_legs"]],
-                "pairs": [{"env": terrain.describe(jax.tree.map(lambda x: x[i], envs)),
-                           "env_name": RRI_ENV_NAMES[i], "train_best": _num(m["best_fitness"]),
-                           "diversity": _num(m["diversity"])}],
+        pairs = [{"env": terrain.describe(jax.tree.map(lambda x: x[i], envs)),
+                  "env_name": RRI_ENV_NAMES[i], "train_best": _num(m["best_fitness"]),
+                  "diversity": _num(m["diversity"])}]
+        return {**_record(m, pairs, env_index=i, env_name=RRI_ENV_NAMES[i],
+                          hardened=bool(m["hardened"]),
+                          hardenings=[int(v) for v in m["hardenings"]]),
                 "environments": [terrain.describe(jax.tree.map(lambda x: x[j], envs))
                                  for j in range(5)]}
 

@@ -8,12 +8,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-OBS_DIM = 24
-HIDDEN = (40, 40)
-ACT_DIM = 4
-LAYER_SIZES = (OBS_DIM, *HIDDEN, ACT_DIM)
-SHAPES = tuple(zip(LAYER_SIZES[:-1], LAYER_SIZES[1:]))  # ((24,40),(40,40),(40,4))
-NUM_WEIGHTS = sum(a * b for a, b in SHAPES)  # 2720
+from poetjax.layout import (ACT_DIM, HIDDEN, LAYER_SIZES, NUM_WEIGHTS, OBS_DIM,  # noqa: F401
+                            SHAPES, unflatten)
+
 WEIGHT_BOUND = 30.0  # weights are clipped to [-30, 30] after mutation
 INIT_BOUND = 1.0  # weights are initialised U(-1, 1)
 
@@ -22,15 +19,6 @@ def init(key: jax.Array, n: int | None = None) -> jax.Array:
     """Initial weights U(-1, 1): shape (2720,) or (n, 2720)."""
     shape = (NUM_WEIGHTS,) if n is None else (n, NUM_WEIGHTS)
     return jax.random.uniform(key, shape, jnp.float32, -INIT_BOUND, INIT_BOUND)
-
-
-def unflatten(weights: jax.Array) -> tuple[jax.Array, ...]:
-    """Split flat weights (2720,) into the three matrices (24,40), (40,40), (40,4)."""
-    mats, off = [], 0
-    for a, b in SHAPES:
-        mats.append(weights[off:off + a * b].reshape(a, b))
-        off += a * b
-    return tuple(mats)
 
 
 def apply(weights: jax.Array, obs: jax.Array) -> jax.Array:

@@ -111,9 +111,9 @@ def test_settled_stance_runs_and_box2d_stands_on_the_hold(stance):
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "issue 14 parity target not met by the sphere-ended legs: on round feet the held stance tips "
-    "backwards and the hull lands (measured poetjax 0.86 m, -0.77 rad vs Box2D 2.559 m, -0.007 rad "
-    "at step 60). Box-shaped legs should make this pass: then remove this marker."))
+    "issue 14 parity target not met: the held stance tips backwards and the hull lands, with the "
+    "sphere-ended legs of 2ccec7a (poetjax 0.86 m, -0.77 rad vs Box2D 2.559 m, -0.007 rad at step "
+    "60) and with the box legs of f2edc6a (0.825 m). When it passes, remove this marker."))
 def test_held_stance_height_within_1cm_of_box2d(stance):
     assert abs(stance["held"]["gap"]["height"]) < 0.01, stance["held"]
     assert abs(stance["held"]["gap"]["angle"]) < 0.05, stance["held"]
