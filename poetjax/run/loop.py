@@ -210,8 +210,8 @@ def _loop_body(b: Batch, state, step, budget, generations, options, render_every
                           f"({rate * len(recs):.0f} evaluations/s after compilation, backend "
                           f"{jax.default_backend()})", flush=True)
                     if eta > LONG_RUN_S and jax.default_backend() == "cpu":
-                        print(f"[{method}] this is a long run on a CPU; for a quick look use "
-                              f"--preset quick (or --preset smoke)", flush=True)
+                        print(f"[{method}] this is a long run on a CPU; a GPU, a smaller preset "
+                              f"(quick, smoke) or --generations shortens it", flush=True)
             if runs[0].write:
                 print(progress_line(b, metrics, recs, budget, generations, dt, eta), flush=True)
             if gen % int(options["checkpoint_every"]) == 0:
