@@ -43,7 +43,7 @@ import numpy as np
 
 from experiments import box2d_walker as b2
 from experiments import es_numpy
-from poetjax import es, evaluate, morphology, terrain
+from poetjax import devices, es, evaluate, morphology, terrain
 from poetjax.checkpoint import write_json_atomic
 from poetjax.jsonable import jsonable
 from poetjax.ordered import ordered_mean
@@ -79,10 +79,10 @@ class PoetjaxSide:
 
     name = "poetjax"
 
-    def __init__(self, cfg: es.ESConfig, rollouts: int, horizon: int):
+    def __init__(self, cfg: es.ESConfig, rollouts: int, horizon: int, devices: int = 1):
         self.cfg = cfg
         self.episodes = jax.jit(functools.partial(evaluate.episodes, rollouts=rollouts,
-                                                  max_steps=horizon))
+                                                  max_steps=horizon, devices=devices))
         self.params = terrain.flat()
         self._compiled = None  # the episode program, compiled ahead of time on first use
 
@@ -295,6 +295,9 @@ def parse(argv=None):
     ap.add_argument("--sides", default=",".join(SIDES), help="poetjax,gymnasium or one of them")
     ap.add_argument("--processes", type=int, default=None,
                     help="gymnasium worker processes (default: one per core)")
+    ap.add_argument("--devices", type=int, default=None, metavar="N",
+                    help="poetjax's host devices (default: one per core; the episodes of a generation "
+                         "are split over them; recorded, a resume must use the same count)")
     ap.add_argument("--resume", action="store_true", help="continue from OUT/state")
     a = ap.parse_args(argv)
     try:
@@ -312,6 +315,8 @@ def parse(argv=None):
             ap.error(f"--{name} = {getattr(a, name)} is invalid: must be an int >= {lo}")
     if a.horizon > b2.MAX_STEPS:
         ap.error(f"--horizon = {a.horizon} is invalid: must be <= {b2.MAX_STEPS}")
+    if a.devices is not None and a.devices < 1:
+        ap.error(f"--devices = {a.devices} is invalid: must be an int >= 1")
     if a.processes is not None and a.processes < 1:
         ap.error(f"--processes = {a.processes} is invalid: must be >= 1")
     try:
@@ -323,15 +328,19 @@ def parse(argv=None):
 
 def main(argv=None) -> dict:
     a = parse(argv)
+    a.devices = devices.use_all_cores(a.devices)  # before jax starts: one host device per core
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     settings = {k: getattr(a, k) for k in FIXED}
+    if "poetjax" in a.sides:  # the float32 round-off of poetjax's episodes depends on the split
+        settings["devices"] = a.devices
     cfg_path = out / "config.json"
     if cfg_path.exists():
         saved = json.loads(cfg_path.read_text())
         if not a.resume:
             raise SystemExit(f"{out} holds a run: pass --resume to continue it, or use another --out")
-        diff = {k: (saved.get(k), v) for k, v in settings.items() if saved.get(k) != v}
+        diff = {k: (saved.get(k), v) for k, v in settings.items()
+                if saved.get(k) != v and not (k == "devices" and k not in saved)}
         if diff:
             raise SystemExit(f"--resume with different settings (saved, requested): {diff}")
     write_json_atomic(cfg_path, settings)
@@ -341,7 +350,7 @@ def main(argv=None) -> dict:
     try:
         sides = []
         if "poetjax" in a.sides:
-            sides.append(PoetjaxSide(cfg, a.rollouts, a.horizon))
+            sides.append(PoetjaxSide(cfg, a.rollouts, a.horizon, a.devices))
         if "gymnasium" in a.sides:
             sides.append(GymnasiumSide(cfg, a.rollouts, a.horizon, pool))
         for seed in a.seeds:
