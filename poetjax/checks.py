@@ -33,6 +33,23 @@ def field_error(cfg, name: str | None = None):
     return bad
 
 
+def each(cfg, bad, fields, ok, allowed: str) -> None:
+    """``bad(field, allowed)`` for the first of ``fields`` of ``cfg`` whose value fails ``ok``."""
+    for field in fields:
+        if not ok(getattr(cfg, field)):
+            bad(field, allowed)
+
+
+def int_at_least(lo: int):
+    """``ok`` for ``each``: an int (``is_int``) >= lo."""
+    return lambda v: is_int(v) and v >= lo
+
+
+def real_in(lo: float = -math.inf, hi: float = math.inf, lo_open: bool = False):
+    """``ok`` for ``each``: a finite real in [lo, hi] (or (lo, hi] when ``lo_open``)."""
+    return lambda v: is_real(v) and (lo < float(v) if lo_open else lo <= float(v)) and float(v) <= hi
+
+
 def check_budget(bad, budget) -> None:
     """The ``budget`` field of every method config: None (no cap) or an int in [1, BUDGET_MAX]
     (``bad`` from ``field_error``)."""

@@ -31,6 +31,7 @@ on both height bounds or +1 step (1/2 each), clipped to the bounds. So an enviro
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import flax.struct
 import jax
@@ -148,22 +149,30 @@ def _record(m: dict, pairs: list, **extra) -> dict:
 _static_step_jit = jax.jit(_static_step, static_argnames=("cfg", "eval_fn"))
 
 
-class Static:
-    """Namespace implementing the method protocol for the Static curriculum."""
+class _Curriculum:
+    """What the two hand-made curricula share in the method protocol: a step is one jitted GA
+    generation (the subclass's ``_step_jit``, cfg and eval_fn static) costing ``_evaluations``."""
+
+    _step_jit: Callable
+    evaluations = staticmethod(_evaluations)
+
+    @classmethod
+    def step(cls, state, cfg, eval_fn: EvalFn):
+        """One generation of the curriculum (see the subclass); jittable (cfg, eval_fn static)."""
+        return cls._step_jit(state, cfg=cfg, eval_fn=eval_fn)
+
+
+class Static(_Curriculum):
+    """Namespace implementing the method protocol for the Static curriculum: one GA generation on
+    the flat environment per step."""
 
     name = "static"
     Config = StaticConfig
+    _step_jit = staticmethod(_static_step_jit)
 
     @staticmethod
     def init(key: jax.Array, cfg: StaticConfig) -> StaticState:
         return _fresh_state(StaticState, key, cfg, env=terrain.flat())
-
-    @staticmethod
-    def step(state: StaticState, cfg: StaticConfig, eval_fn: EvalFn):
-        """One GA generation on the flat environment; jittable (cfg, eval_fn static)."""
-        return _static_step_jit(state, cfg=cfg, eval_fn=eval_fn)
-
-    evaluations = staticmethod(_evaluations)
 
     @staticmethod
     def to_json(state: StaticState, metrics: dict) -> dict:
@@ -266,23 +275,18 @@ def _rri_step(state: RRIState, cfg: RRIConfig, eval_fn: EvalFn):
 _rri_step_jit = jax.jit(_rri_step, static_argnames=("cfg", "eval_fn"))
 
 
-class RRI:
-    """Namespace implementing the method protocol for the RRI curriculum."""
+class RRI(_Curriculum):
+    """Namespace implementing the method protocol for the RRI curriculum: one GA generation in the
+    current environment per step, then hardening."""
 
     name = "rri"
     Config = RRIConfig
+    _step_jit = staticmethod(_rri_step_jit)
 
     @staticmethod
     def init(key: jax.Array, cfg: RRIConfig) -> RRIState:
         return _fresh_state(RRIState, key, cfg, envs=rri_environments(cfg),
                             hardenings=jnp.zeros((5,), jnp.int32))
-
-    @staticmethod
-    def step(state: RRIState, cfg: RRIConfig, eval_fn: EvalFn):
-        """One GA generation in the current RRI environment, then hardening; jittable."""
-        return _rri_step_jit(state, cfg=cfg, eval_fn=eval_fn)
-
-    evaluations = staticmethod(_evaluations)
 
     @staticmethod
     def to_json(state: RRIState, metrics: dict) -> dict:

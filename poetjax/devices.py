@@ -24,6 +24,11 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
 FLAG = "--xla_force_host_platform_device_count"
+# A device whose share of an evaluation ends early waits for the others at the program's next
+# collective; XLA:CPU warns after 20 s and aborts the process (a check failure) a little later. On a
+# loaded machine or with a large share that wait is legitimate, so it gets a day (see design.md).
+COLLECTIVE_FLAGS = {"--xla_cpu_collective_call_warn_stuck_timeout_seconds": 600,
+                    "--xla_cpu_collective_call_terminate_timeout_seconds": 86400}
 AXIS = "walkers"
 ENV = "POETJAX_DEVICES"  # overrides the default device count of the programs (e.g. tests: 1)
 
@@ -53,6 +58,8 @@ def use_all_cores(n: int | None = None) -> int:
     starts; returns the host device count in force. A count already in XLA_FLAGS is kept (the
     user's choice), and so is everything once jax has started (a warning-free no-op then: the
     count in force is returned). Only the CPU platform reads the flag; accelerators are unaffected.
+    It also lengthens XLA:CPU's collective timeouts (``COLLECTIVE_FLAGS``, each unless XLA_FLAGS
+    sets it): an uneven split would otherwise abort a run whose shares finish > 40 s apart.
 
     In a notebook: ``import poetjax.devices; poetjax.devices.use_all_cores()`` as the first cell.
     """
@@ -61,13 +68,15 @@ def use_all_cores(n: int | None = None) -> int:
     have = forced_host_devices()
     if _started():
         return len(jax.devices("cpu")) if have is None else have
-    if have is not None:
-        return have
-    if n is None:
-        env = os.environ.get(ENV)
-        n = _env_count(env) if env else cores()
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {FLAG}={n}").strip()
-    return n
+    flags = os.environ.get("XLA_FLAGS", "")
+    add = [f"{k}={v}" for k, v in COLLECTIVE_FLAGS.items() if k not in flags]
+    if have is None:
+        if n is None:
+            env = os.environ.get(ENV)
+            n = _env_count(env) if env else cores()
+        add.append(f"{FLAG}={n}")
+    os.environ["XLA_FLAGS"] = " ".join([flags, *add]).strip()
+    return n if have is None else have
 
 
 def _env_count(text: str) -> int:

@@ -53,8 +53,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from poetjax.checks import field_error, is_int as _is_int, is_real as _is_real
 import optax
+from poetjax.checks import each, field_error, int_at_least, real_in
 
 from poetjax import morphology, policy
 from poetjax.ga import EvalFn, GenStats, eval_with_nonfinite
@@ -72,37 +72,36 @@ class ESConfig:
     decays off.
     """
 
-    antithetic_pairs: int = 256  # K: 2K = 512 perturbations per step
+    antithetic_pairs: int = 256
+    """K: 2K = 512 perturbations per step, drawn in antithetic pairs (+eps, -eps)."""
     sigma: float = 0.1
+    """Initial perturbation scale (standard deviation of eps)."""
     sigma_decay: float = 0.999
+    """sigma is multiplied by this after every step, down to ``sigma_limit``."""
     sigma_limit: float = 0.01
     learning_rate: float = 0.01
+    """Adam's initial step size; multiplied by ``lr_decay`` every step, down to ``lr_limit``."""
     lr_decay: float = 0.9999
     lr_limit: float = 0.001
-    weight_decay: float = 0.01  # POET's l2_coeff, added to the gradient before Adam
-    init_std: float = 0.1  # initial theta ~ N(0, init_std^2)
+    weight_decay: float = 0.01
+    """POET's l2_coeff: ``weight_decay * theta`` is added to the gradient before Adam."""
+    init_std: float = 0.1
+    """The initial theta ~ N(0, init_std^2)."""
     legs: tuple | None = None
     reset_on_transfer: bool = True
+    """A transferred theta starts a fresh Adam state and schedule step (POET's behaviour)."""
 
     def __post_init__(self):
         bad = field_error(self)
 
-        if not _is_int(self.antithetic_pairs) or self.antithetic_pairs < 1:
-            bad("antithetic_pairs", "an int >= 1")
-        for field in ("sigma", "learning_rate"):
-            if not _is_real(getattr(self, field)) or float(getattr(self, field)) <= 0.0:
-                bad(field, "a finite float > 0")
+        each(self, bad, ("antithetic_pairs",), int_at_least(1), "an int >= 1")
+        each(self, bad, ("sigma", "learning_rate"), real_in(0.0, lo_open=True), "a finite float > 0")
         for field, top in (("sigma_limit", "sigma"), ("lr_limit", "learning_rate")):
-            v = getattr(self, field)
-            if not _is_real(v) or not 0.0 <= float(v) <= float(getattr(self, top)):
+            if not real_in(0.0, float(getattr(self, top)))(getattr(self, field)):
                 bad(field, f"a float in [0, {top} = {getattr(self, top)}]")
-        for field in ("sigma_decay", "lr_decay"):
-            v = getattr(self, field)
-            if not _is_real(v) or not 0.0 < float(v) <= 1.0:
-                bad(field, "a float in (0, 1]")
-        for field in ("weight_decay", "init_std"):
-            if not _is_real(getattr(self, field)) or float(getattr(self, field)) < 0.0:
-                bad(field, "a finite float >= 0")
+        each(self, bad, ("sigma_decay", "lr_decay"), real_in(0.0, 1.0, lo_open=True),
+             "a float in (0, 1]")
+        each(self, bad, ("weight_decay", "init_std"), real_in(0.0), "a finite float >= 0")
         if not isinstance(self.reset_on_transfer, (bool, np.bool_)):
             bad("reset_on_transfer", "a bool")
         if self.legs is not None:

@@ -33,7 +33,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from poetjax.checks import field_error, is_int as _is_int, is_real as _is_real
+from poetjax.checks import each, field_error, int_at_least, real_in
+from poetjax.checks import is_int as _is_int, is_real as _is_real
 
 from poetjax import morphology, policy
 from poetjax.ordered import ordered_mean, ordered_sum
@@ -77,14 +78,10 @@ class GAConfig:
 
         if not _is_int(self.pop_size) or self.pop_size < 2 or self.pop_size % 2:
             bad("pop_size", "an even int >= 2")
-        if not _is_int(self.rollouts) or self.rollouts < 1:
-            bad("rollouts", "an int >= 1")
+        each(self, bad, ("rollouts",), int_at_least(1), "an int >= 1")
         if not _is_int(self.tournament_size) or not 1 <= self.tournament_size <= self.pop_size:
             bad("tournament_size", f"an int in [1, pop_size={self.pop_size}]")
-        for field in ("replace_rate", "modify_rate"):
-            v = getattr(self, field)
-            if not _is_real(v) or not 0.0 <= float(v) <= 1.0:
-                bad(field, "a float in [0, 1]")
+        each(self, bad, ("replace_rate", "modify_rate"), real_in(0.0, 1.0), "a float in [0, 1]")
         if not _is_real(self.weight_offset) or float(self.weight_offset) < 0.0:
             bad("weight_offset", "a finite float >= 0")
         if not _is_real(self.leg_offset_frac) or not 0.0 <= float(self.leg_offset_frac) <= 1.0:

@@ -7,8 +7,8 @@ import dataclasses
 import numpy as np
 
 from poetjax import optimizers
-from poetjax.checks import BUDGET_MAX, check_budget, field_error
-from poetjax.checks import is_int as _is_int, is_real as _is_real
+from poetjax.checks import BUDGET_MAX, check_budget, each, field_error, int_at_least, real_in
+from poetjax.checks import is_int as _is_int
 from poetjax.es import ESConfig
 from poetjax.ga import GAConfig
 
@@ -59,13 +59,9 @@ class POETConfig:
         if not isinstance(self.ga, GAConfig):
             bad("ga", "a poetjax.ga.GAConfig")
         optimizers.check(self.optimizer, self, "POETConfig")
-        for field in ("max_pairs", "transfer_every", "create_every", "num_children", "novelty_k",
-                      "proposal_generations"):
-            if not _is_int(getattr(self, field)) or getattr(self, field) < 1:
-                bad(field, "an int >= 1")
-        for field in ("repro_threshold", "mc_low", "mc_high"):
-            if not _is_real(getattr(self, field)):
-                bad(field, "a finite number")
+        each(self, bad, ("max_pairs", "transfer_every", "create_every", "num_children", "novelty_k",
+                         "proposal_generations"), int_at_least(1), "an int >= 1")
+        each(self, bad, ("repro_threshold", "mc_low", "mc_high"), real_in(), "a finite number")
         if not float(self.mc_low) < float(self.mc_high):
             bad("mc_high", f"greater than mc_low = {self.mc_low}")
         hi = min(self.num_children, self.max_pairs)
