@@ -31,7 +31,7 @@ class Method(Protocol):
 
     def init(self, key: jax.Array, cfg) -> Any: ...
 
-    def schedule(self, generation: int, cfg) -> Hashable | None: ...
+    def schedule(self, state, cfg) -> Hashable | None: ...
 
     def step(self, state, cfg, eval_fn: EvalFn, dispatch: Hashable | None = None) -> tuple: ...
 
@@ -62,9 +62,10 @@ class MethodEntry:
     def init(self, key, cfg):
         return self.impl.init(key, cfg)
 
-    def schedule(self, generation: int, cfg):
-        """POET: which periodic pieces (transfer, creation) run this generation; else None."""
-        return self.impl.schedule(generation, cfg) if self.scheduled else None
+    def schedule(self, state, cfg):
+        """POET: the dispatch of the step from concrete ``state`` (which periodic pieces run, how
+        many pair slots are computed; a leading seed axis allowed); else None."""
+        return self.impl.schedule(state, cfg) if self.scheduled else None
 
     def step(self, state, cfg, eval_fn, dispatch=None):
         """One generation (jittable with ``cfg``, ``eval_fn`` and ``dispatch`` static)."""

@@ -167,7 +167,7 @@ def generation_step(method, cfg, eval_fn, key: str):
     method = methods.entry(method)
 
     def step(state):
-        dispatch = method.schedule(int(state.generation), cfg)
+        dispatch = method.schedule(state, cfg)
 
         def make():
             return lambda s: method.step(s, cfg, eval_fn, dispatch)
@@ -176,7 +176,7 @@ def generation_step(method, cfg, eval_fn, key: str):
 
     def stored(state) -> bool:
         """Whether the program of ``state``'s next generation is stored (a start that loads)."""
-        dispatch = method.schedule(int(state.generation), cfg)
+        dispatch = method.schedule(state, cfg)
         k = f"{key}|{getattr(eval_fn, '__name__', eval_fn)}|{dispatch}"
         leaves, tree = jax.tree.flatten((state,))
         return (_MEMO[k].status is not None if k in _MEMO

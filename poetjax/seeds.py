@@ -54,7 +54,7 @@ def step(method, states, cfg, eval_fn, mode: str = "map"):
         axes = jax.tree.map(lambda _: 0, states).replace(generation=None)
         return jax.vmap(lambda s: method.step(s, cfg, eval_fn), in_axes=(axes,),
                         out_axes=(axes, 0))(states)
-    fn = _mapped_step(method, cfg, eval_fn, method.schedule(gen, cfg))
+    fn = _mapped_step(method, cfg, eval_fn, method.schedule(states, cfg))
     n = jax.tree.leaves(states)[0].shape[0]
     return fn(states.replace(generation=jnp.broadcast_to(gen, (n,))))
 

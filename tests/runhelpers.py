@@ -76,3 +76,20 @@ def signal_at(cmd: list[str], marker: str, env: dict, signum: int,
             proc.kill()
         proc.wait(timeout=60)
     return proc.returncode, "".join(lines)
+
+
+def restored_pair(run, ref, generations: int):
+    """The final POET states of a resumed run and its uninterrupted reference, restored from their
+    checkpoints with the config the reference saved; asserts both stopped at ``generations`` and
+    are equal leaf for leaf (tree, dtype, bits)."""
+    import chex
+    import jax
+
+    from poetjax import checkpoint, poet
+
+    cfg = checkpoint.config_from_dict(poet.POETConfig, checkpoint.read_config(ref)["config"])
+    template = poet.init(jax.random.PRNGKey(0), cfg)
+    (s_run, g_run), (s_ref, g_ref) = (checkpoint.restore(d, template) for d in (run, ref))
+    assert g_run == g_ref == generations
+    chex.assert_trees_all_equal(s_run, s_ref, strict=True)
+    return s_run, s_ref

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from poetjax import checkpoint, curricula, ga, poet
-from runhelpers import assert_same_files, kill_at, records, subprocess_env
+from runhelpers import assert_same_files, kill_at, records, restored_pair, subprocess_env
 
 ROOT = Path(__file__).resolve().parents[1]
 GCFG = ga.GAConfig(pop_size=8)
@@ -161,13 +161,7 @@ def test_kill_and_resume_is_bit_identical(tmp_path, tmp_path_factory, reference)
     assert "resumed" in out.stdout
 
     _assert_same_run(run, ref)
-    saved = checkpoint.read_config(run)
-    cfg = checkpoint.config_from_dict(poet.POETConfig, saved["config"])
-    template = poet.init(jax.random.PRNGKey(0), cfg)
-    s_run, g_run = checkpoint.restore(run, template)
-    s_ref, g_ref = checkpoint.restore(ref, template)
-    assert g_run == g_ref == 12
-    _assert_equal(s_run, s_ref)
+    s_run, _ = restored_pair(run, ref, 12)
     assert int(s_run.archive.count) > 1  # environments were created during the run
 
 

@@ -24,7 +24,7 @@ import pytest
 from poetjax.run import presets, session
 from poetjax.stand_in import fake_eval_fn
 from poetjax import checkpoint, curricula, es, morphology, optimizers, poet, policy, terrain
-from runhelpers import kill_at, records, subprocess_env
+from runhelpers import kill_at, records, restored_pair, subprocess_env
 
 ROOT = Path(__file__).resolve().parents[1]
 K = 8
@@ -319,12 +319,7 @@ def test_es_run_killed_and_resumed_is_bit_identical(tmp_path, tmp_path_factory):
     a, b = np.load(run / "final_population.npz"), np.load(ref / "final_population.npz")
     for k in b.files:
         np.testing.assert_array_equal(a[k], b[k])
-    cfg = checkpoint.config_from_dict(poet.POETConfig, saved["config"])
-    template = poet.init(jax.random.PRNGKey(0), cfg)
-    s_run, g_run = checkpoint.restore(run, template)
-    s_ref, g_ref = checkpoint.restore(ref, template)
-    assert g_run == g_ref == 12
-    _assert_equal(s_run, s_ref)
+    s_run, s_ref = restored_pair(run, ref, 12)
     assert int(s_run.archive.count) > 1 and int(s_ref.pop.opt_state[1][0].count.max()) > 0
 
 

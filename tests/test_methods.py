@@ -28,9 +28,9 @@ def test_every_method_and_optimizer_init_step_checkpoint(tmp_path, method, optim
     state = m.init(presets.method_key(method, 0), cfg)
     assert int(state.generation) == 0 and int(m.evaluations(state)) == 0
     def step(s):  # the next generation, dispatched by the method's schedule
-        return m.step(s, cfg, stand_in.eval_fn, m.schedule(int(s.generation), cfg))
+        return m.step(s, cfg, stand_in.eval_fn, m.schedule(s, cfg))
 
-    s1, metrics = m.step(state, cfg, stand_in.eval_fn, m.schedule(0, cfg))
+    s1, metrics = m.step(state, cfg, stand_in.eval_fn, m.schedule(state, cfg))
     rec = m.to_json(s1, metrics)
     per_generation = opt.evaluations_per_generation(optimizers.of(cfg)[1])
     assert rec["generation"] == 1 and rec["evaluations"] == int(m.evaluations(s1)) >= per_generation
@@ -74,7 +74,7 @@ def test_entries_are_found_by_name_entry_or_namespace():
 
     assert entry("poet") is entry(poet) is entry(METHODS["poet"]) is METHODS["poet"]
     assert entry(curricula.RRI).pop_axis == 0 and METHODS["poet"].pop_axis == 1
-    assert METHODS["static"].schedule(4, presets.build_config("static", "smoke")) is None
+    assert METHODS["static"].schedule(None, presets.build_config("static", "smoke")) is None
     assert isinstance(METHODS["rri"], MethodEntry)
     with pytest.raises(ValueError, match=r"method = 'nsga' is invalid: must be one of"):
         entry("nsga")

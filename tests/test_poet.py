@@ -311,3 +311,29 @@ def test_checkpoint_of_the_21_field_state_is_refused_by_name(tmp_path):
                                  r"archive, archive_count.*21-field POETState.*0edc97f"):
             ck.restore(st)
         chex.assert_trees_all_equal(ck.restore(old), old)
+
+
+def test_capacity_computes_only_active_slots_with_the_full_values():
+    """Slots 0 and 2 of 4 active: training, transfer and creation on capacity 2 (the active slots
+    compacted, each with its own slot's key) give the full computation's state and info; the
+    schedule asks for the active count (plus max_admitted on a creation) rounded up to a power of 2,
+    and a dispatch below the active count is refused by name."""
+    pops = [ga.init(jax.random.PRNGKey(i), GCFG) for i in range(3)]
+    st = _crafted(CFG, ENVS[:3], pops, scores=[50.0, 0.0, 60.0])
+    st = st.replace(active=st.active.at[1].set(False))
+    assert [poet.capacity_for(n, CFG) for n in (1, 2, 3, 4, 9)] == [1, 2, 4, 4, 4]
+    for cap in (2, 3):
+        full, f_stats = poet._train_step_jit(st, cfg=CFG, eval_fn=fake_eval_fn)
+        part, p_stats = poet._train_step_jit(st, cfg=CFG, eval_fn=fake_eval_fn, capacity=cap)
+        chex.assert_trees_all_equal(part, full)
+        act = np.asarray(st.active)
+        np.testing.assert_array_equal(np.asarray(p_stats.best_fitness)[act],
+                                      np.asarray(f_stats.best_fitness)[act])
+        chex.assert_trees_all_equal(poet.transfer(st, CFG, fake_eval_fn, capacity=cap),
+                                    poet.transfer(st, CFG, fake_eval_fn))
+        chex.assert_trees_all_equal(poet.create_environments(st, CFG, fake_eval_fn, capacity=cap),
+                                    poet.create_environments(st, CFG, fake_eval_fn))
+    assert poet.schedule(st, CFG) == (False, False, 2)
+    assert poet.schedule(st.replace(generation=jnp.int32(4)), CFG) == (True, True, 4)
+    with pytest.raises(ValueError, match="dispatch capacity = 1 is below the 2 active pairs"):
+        poet.step(st, CFG, fake_eval_fn, dispatch=(False, False, 1))

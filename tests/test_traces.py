@@ -58,8 +58,8 @@ def test_es_generation_traces_once():
 
 
 def test_poet_step_traces_once_per_schedule():
-    """Generations 0..3 (a transfer at 2): one program per schedule, as the runner's stored
-    programs; the plain one serves 0, 1 and 3. chex counts the traces of ``one`` over both
+    """Generations 0..3 (a transfer at 2, the root pair alone: capacity 1): one program per
+    schedule, as the runner's stored programs; the plain one serves 0, 1 and 3. chex counts the traces of ``one`` over both
     programs together, and each is traced at least once, so at most 2 means once each."""
     programs = {}
 
@@ -73,10 +73,10 @@ def test_poet_step_traces_once_per_schedule():
     st = poet.init(jax.random.PRNGKey(0), POET_CFG)
     seen = []
     for _ in range(4):
-        dispatch = poet.schedule(int(st.generation), POET_CFG)
+        dispatch = poet.schedule(st, POET_CFG)
         seen.append(dispatch)
         st, _ = program(dispatch)(st)
-    assert seen == [(False, False), (False, False), (True, False), (False, False)]
+    assert seen == [(False, False, 1), (False, False, 1), (True, False, 1), (False, False, 1)]
     assert int(st.generation) == 4 and len(programs) == 2
 
 
@@ -84,7 +84,7 @@ def test_eager_poet_steps_train_and_summarise_with_one_trace(monkeypatch):
     """The eager step's jitted training and metrics pieces keep one trace over 4 generations,
     a transfer generation included (its info has the avals of the empty one)."""
     monkeypatch.setattr(poet_generation, "_train_step_jit", jax.jit(
-        chex.assert_max_traces(poet.train_step, n=1), static_argnames=("cfg", "eval_fn")))
+        chex.assert_max_traces(poet.train_step, n=1), static_argnames=("cfg", "eval_fn", "capacity")))
     monkeypatch.setattr(poet_generation, "_summary_jit", jax.jit(
         chex.assert_max_traces(poet._summary, n=1), static_argnames=("cfg",)))
     st = _run(lambda s: poet.step(s, POET_CFG, fake_eval_fn), poet.init(jax.random.PRNGKey(0),

@@ -86,8 +86,8 @@ from poetjax.poet.archive import Archive
 from poetjax.poet.config import BUDGET_MAX, POETConfig
 from poetjax.poet.creation import (INT32_MAX, _admit, _admit_jit, _Children, _empty_create_info,
                                    _make_children, _make_children_jit, create_environments)
-from poetjax.poet.generation import (_due, _summary, _summary_jit, _train_step_jit, schedule, step,
-                                     train_step)
+from poetjax.poet.generation import (_due, _summary, _summary_jit, _train_step_jit, capacity_for,
+                                     schedule, step, train_step)
 from poetjax.poet.records import _env_at, final_arrays, lineage, progress, to_json
 from poetjax.poet.scoring import (CrossResult, _cross_score, _cross_score_jit, _train_generations,
                                   score)
@@ -104,6 +104,6 @@ name = "poet"
 __all__ = [
     "Archive", "BUDGET_MAX", "Config", "CrossResult", "INT32_MAX", "POETConfig", "POETState",
     "archive", "create_environments", "evaluations", "final_arrays", "init", "lineage", "name",
-    "pad_env", "pad_population", "progress", "schedule", "score", "step", "to_json", "train_step",
+    "capacity_for", "pad_env", "pad_population", "progress", "schedule", "score", "step", "to_json", "train_step",
     "transfer",
 ]

@@ -122,8 +122,8 @@ def _admit(state: POETState, children: _Children, cross: CrossResult, cfg: POETC
 _admit_jit = jax.jit(_admit, static_argnames=("cfg",))
 
 
-def create_environments(state: POETState, cfg: POETConfig,
-                        eval_fn: EvalFn) -> tuple[POETState, dict]:
+def create_environments(state: POETState, cfg: POETConfig, eval_fn: EvalFn,
+                        capacity: int | None = None) -> tuple[POETState, dict]:
     """POET's environment-creation step; returns (state, info).
 
     1. Eligible parents: active pairs with ``score > repro_threshold``; none -> nothing happens (no
@@ -140,10 +140,11 @@ def create_environments(state: POETState, cfg: POETConfig,
        the archive has room. Each goes into a free slot, or else replaces the oldest active pair
        (smallest env id, which may be the root), whose lineage records its removal generation.
     7. Admitted children are appended to the archive (new env id = archive row).
-    info holds per-child arrays (N,) and counts (see ``_empty_create_info``).
+    info holds per-child arrays (N,) and counts (see ``_empty_create_info``). ``capacity``:
+    population slots computed in step 4 (``_cross_score``).
     """
     state, children, k_eval = _make_children_jit(state, cfg=cfg)
     cross = _cross_score_jit(k_eval, state.pop, state.active, children.env, children.valid,
                              jnp.full((cfg.num_children,), -1, jnp.int32), cfg=cfg,
-                             eval_fn=eval_fn, proposal=False)
+                             eval_fn=eval_fn, proposal=False, capacity=capacity)
     return _admit_jit(state, children, cross, cfg=cfg)

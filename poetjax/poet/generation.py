@@ -1,14 +1,16 @@
 """One POET generation (``step``): the periodic transfer and creation, then one optimiser
 generation for every active pair (``train_step``), and the generation's metrics (``_summary``).
 
-``schedule(g, cfg)`` says which periodic pieces run in the step from ``g`` completed generations;
-the caller that knows ``g`` outside any trace passes it to ``step`` as ``dispatch``.
+``schedule(state, cfg)`` says which periodic pieces run in the step from ``state`` and how many pair
+slots it computes (the active ones, rounded up to a power of two: ``capacity_for``); the caller that
+knows the state outside any trace passes it to ``step`` as ``dispatch``.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from poetjax import ga, optimizers, terrain
 from poetjax.checks import is_traced
@@ -16,23 +18,29 @@ from poetjax.ga import EvalFn
 from poetjax.ordered import ordered_sum
 from poetjax.poet.config import POETConfig
 from poetjax.poet.creation import INT32_MAX, _empty_create_info, create_environments
-from poetjax.poet.slots import where as _where
+from poetjax.poet.slots import compact, expand, take as _take, where as _where
 from poetjax.poet.state import POETState, evaluations
 from poetjax.poet.transfers import _empty_transfer_info, transfer
 
 
-def train_step(state: POETState, cfg: POETConfig, eval_fn: EvalFn) -> tuple[POETState, ga.GenStats]:
-    """One GA (or ES) generation for every active pair, one vmapped ``generation`` over all M slots.
+def train_step(state: POETState, cfg: POETConfig, eval_fn: EvalFn,
+               capacity: int | None = None) -> tuple[POETState, ga.GenStats]:
+    """One GA (or ES) generation for every active pair: one vmapped ``generation`` over
+    ``capacity`` slots (static, >= the active count; default all M), the active ones first
+    (``slots.compact``), each with its slot's key, so any capacity gives the same values.
 
-    Inactive slots are computed (fixed shapes) but their population is left unchanged and their
-    evaluations are not counted. Increments ``generation``. Returns the GenStats batched [M]
-    (meaningless on inactive slots).
+    Computed inactive slots (fixed shapes) keep their population and their evaluations are not
+    counted. Increments ``generation``. Returns the GenStats batched [M] (meaningless on inactive
+    slots).
     """
     key, sub = jax.random.split(state.key)
-    keys = jax.random.split(sub, cfg.max_pairs)
+    m = cfg.max_pairs
+    idx = compact(state.active, m if capacity is None else capacity)
     opt, ocfg = optimizers.of(cfg)
-    new_pop, stats = jax.vmap(lambda k, p, e: opt.generation(k, p, e, ocfg, eval_fn))(
-        keys, state.pop, state.env)
+    part, stats = jax.vmap(lambda k, p, e: opt.generation(k, p, e, ocfg, eval_fn))(
+        jax.random.split(sub, m)[idx], _take(state.pop, idx), _take(state.env, idx))
+    new_pop = jax.tree.map(lambda full, x: full.at[idx].set(x), state.pop, part)
+    stats = expand(stats, idx, m)
     act = state.active
     n = jnp.sum(jnp.where(act, stats.evaluations, 0), dtype=jnp.int32)
     return state.replace(
@@ -44,7 +52,7 @@ def train_step(state: POETState, cfg: POETConfig, eval_fn: EvalFn) -> tuple[POET
     ), stats
 
 
-_train_step_jit = jax.jit(train_step, static_argnames=("cfg", "eval_fn"))
+_train_step_jit = jax.jit(train_step, static_argnames=("cfg", "eval_fn", "capacity"))
 
 
 def _summary(state: POETState, stats: ga.GenStats, t_info: dict, c_info: dict, did_transfer,
@@ -85,34 +93,56 @@ def _due(g, cfg: POETConfig):
     return (g > 0) & (g % cfg.transfer_every == 0), (g > 0) & (g % cfg.create_every == 0)
 
 
-def schedule(generation: int, cfg: POETConfig) -> tuple[bool, bool]:
-    """(transfer, create): which of the periodic pieces run in the step from ``generation``."""
-    return tuple(bool(v) for v in _due(int(generation), cfg))
+def capacity_for(n: int, cfg: POETConfig) -> int:
+    """Pair slots a step computes for ``n`` active pairs: the next power of two >= n, at most
+    ``max_pairs`` (a few programs per run instead of one per count)."""
+    c = 1
+    while c < n:
+        c *= 2
+    return min(c, cfg.max_pairs)
+
+
+def schedule(state: POETState, cfg: POETConfig) -> tuple[bool, bool, int]:
+    """The ``dispatch`` of the step from concrete ``state`` (a leading seed axis allowed):
+    (transfer, create, capacity): which periodic pieces run, and how many pair slots the step
+    computes (``capacity_for`` the active count, plus ``max_admitted`` when a creation may admit)."""
+    g = int(np.asarray(state.generation).reshape(-1)[0])
+    do_t, do_c = (bool(v) for v in _due(g, cfg))
+    n = int(np.asarray(state.active).sum(axis=-1).max())
+    return do_t, do_c, capacity_for(min(cfg.max_pairs, n + (cfg.max_admitted if do_c else 0)), cfg)
 
 
 def step(state: POETState, cfg: POETConfig, eval_fn: EvalFn,
-         dispatch: tuple[bool, bool] | None = None) -> tuple[POETState, dict]:
+         dispatch: tuple[bool, bool, int] | None = None) -> tuple[POETState, dict]:
     """One POET generation (the order: ``poetjax.poet``'s docstring); returns (state, metrics).
 
-    Called with a concrete state it dispatches in Python on ``state.generation`` to separately
+    Called with a concrete state it dispatches in Python (``schedule(state, cfg)``) to separately
     jitted pieces (a creation compiles only when it first happens); under ``jax.jit`` it uses
-    ``lax.cond``, unless ``dispatch`` (``schedule(generation, cfg)``, known outside the trace)
-    says which pieces run. metrics: a dict of arrays (scalars and per-slot (M,) / (M, 8) arrays,
-    plus the transfer and creation info, zeros when they did not happen).
+    ``lax.cond`` and computes all M slots, unless ``dispatch`` (``schedule`` of the state, known
+    outside the trace) says which pieces run and how many slots. metrics: a dict of arrays
+    (scalars and per-slot (M,) / (M, 8) arrays, plus the transfer and creation info, zeros when
+    they did not happen).
     """
     g = state.generation
-    if dispatch is None and not is_traced(g):
-        dispatch = schedule(g, cfg)
+    if dispatch is None and not is_traced(state):
+        dispatch = schedule(state, cfg)
     traced = dispatch is None
-    do_t, do_c = _due(g, cfg) if traced else (bool(v) for v in dispatch)
+    if traced:
+        (do_t, do_c), cap = _due(g, cfg), None
+    else:
+        do_t, do_c, cap = bool(dispatch[0]), bool(dispatch[1]), int(dispatch[2])
+        if not is_traced(state.active) and int(state.active.sum()) > cap:
+            raise ValueError(f"dispatch capacity = {cap} is below the {int(state.active.sum())} "
+                             "active pairs: use schedule(state, cfg)")
 
     def branch(pred, fn, empty, st):
         if not traced:
             return fn(st) if pred else (st, empty)
         return jax.lax.cond(pred, fn, lambda s: (s, empty), st)
 
-    state, t_info = branch(do_t, lambda s: transfer(s, cfg, eval_fn), _empty_transfer_info(cfg), state)
-    state, c_info = branch(do_c, lambda s: create_environments(s, cfg, eval_fn),
+    state, t_info = branch(do_t, lambda s: transfer(s, cfg, eval_fn, cap),
+                           _empty_transfer_info(cfg), state)
+    state, c_info = branch(do_c, lambda s: create_environments(s, cfg, eval_fn, cap),
                            _empty_create_info(cfg), state)
-    state, stats = _train_step_jit(state, cfg=cfg, eval_fn=eval_fn)
+    state, stats = _train_step_jit(state, cfg=cfg, eval_fn=eval_fn, capacity=cap)
     return state, _summary_jit(state, stats, t_info, c_info, do_t, do_c, cfg=cfg)

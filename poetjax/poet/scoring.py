@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from poetjax import ga, optimizers
 from poetjax.ga import EvalFn
 from poetjax.poet.config import POETConfig
-from poetjax.poet.slots import take as _take, where as _where
+from poetjax.poet.slots import compact, expand, take as _take, where as _where
 from poetjax.terrain import EnvParams
 
 
@@ -58,7 +58,7 @@ def _train_generations(key, pop, env, n, cfg, eval_fn):
 
 
 def _cross_score(key, pops, pop_mask, envs, env_mask, incumbent, cfg: POETConfig, eval_fn: EvalFn,
-                 proposal: bool) -> CrossResult:
+                 proposal: bool, capacity: int | None = None) -> CrossResult:
     """Score every population slot (``pops`` [Mp], masked by ``pop_mask``) in every environment slot
     (``envs`` [Ne], masked by ``env_mask``); ``incumbent`` (Ne,) is the slot whose direct score is the
     environment's incumbent (-1: none).
@@ -67,30 +67,38 @@ def _cross_score(key, pops, pop_mask, envs, env_mask, incumbent, cfg: POETConfig
     one vmapped scoring of all population slots, so the work is ``n_env x Mp`` scorings, not
     ``Ne x Mp``. The best candidate is picked per environment (first maximum: direct before
     proposal, lower slot first), so only one population per environment is returned.
+    ``capacity`` (static, >= the active population count; default Mp): only that many population
+    slots, the active ones first (``slots.compact``), are computed; each keeps its slot's key, so
+    the scores are those of the full computation.
     """
     ne, mp = env_mask.shape[0], pop_mask.shape[0]
     neg = jnp.full((mp,), -jnp.inf, jnp.float32)
+    idx = compact(pop_mask, mp if capacity is None else capacity)
+    sub, sub_mask = _take(pops, idx), pop_mask[idx]
+    pos = jnp.zeros((mp,), jnp.int32).at[idx].set(jnp.arange(idx.shape[0], dtype=jnp.int32))
+
+    def scores(k, ps, env):
+        """(Mp,) scores of the computed slots ``ps`` (slot keys from ``k``), -inf elsewhere."""
+        s = jax.vmap(lambda kk, p: score(kk, p, env, cfg, eval_fn)[0])(
+            jax.random.split(k, mp)[idx], ps)
+        return expand(jnp.where(sub_mask, s, -jnp.inf), idx, mp, -jnp.inf)
 
     def one_env(args):
         kj, env, on, inc = args
 
         def run(_):
             k_dir, k_train, k_prop = jax.random.split(kj, 3)
-            s = jax.vmap(lambda kk, p: score(kk, p, env, cfg, eval_fn)[0])(
-                jax.random.split(k_dir, mp), pops)
-            s = jnp.where(pop_mask, s, -jnp.inf)
+            s = scores(k_dir, sub, env)
             if proposal:
                 trained = jax.vmap(lambda kk, p: _train_generations(
                     kk, p, env, cfg.proposal_generations, cfg, eval_fn))(
-                    jax.random.split(k_train, mp), pops)
-                sp = jax.vmap(lambda kk, p: score(kk, p, env, cfg, eval_fn)[0])(
-                    jax.random.split(k_prop, mp), trained)
-                sp = jnp.where(pop_mask, sp, -jnp.inf)
+                    jax.random.split(k_train, mp)[idx], sub)
+                sp = scores(k_prop, trained, env)
                 allv = jnp.concatenate([s, sp])
                 b = jnp.argmax(allv).astype(jnp.int32)
                 is_prop = b >= mp
                 src = jnp.where(is_prop, b - mp, b)
-                best_pop = _where(is_prop, _take(trained, src), _take(pops, src))
+                best_pop = _where(is_prop, _take(trained, pos[src]), _take(pops, src))
                 best = allv[b]
             else:
                 src = jnp.argmax(s).astype(jnp.int32)
@@ -117,4 +125,4 @@ def _cross_score(key, pops, pop_mask, envs, env_mask, incumbent, cfg: POETConfig
                        best_pop=best_pop, incumbent_score=inc_s, evaluations=n_evals)
 
 
-_cross_score_jit = jax.jit(_cross_score, static_argnames=("cfg", "eval_fn", "proposal"))
+_cross_score_jit = jax.jit(_cross_score, static_argnames=("cfg", "eval_fn", "proposal", "capacity"))

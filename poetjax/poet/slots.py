@@ -1,7 +1,7 @@
 """Fixed-capacity rows of pytrees: POET's pair slots and archive rows never change shape.
 
 Row helpers over pytrees whose leaves share leading axes (``take``, ``put``, ``where``,
-``broadcast``) and the padding values of unused rows (``pad_env``, ``pad_population``).
+``broadcast``; ``compact`` / ``expand``: compute on the active slots only, see ``generation.capacity``) and the padding values of unused rows (``pad_env``, ``pad_population``).
 """
 
 from __future__ import annotations
@@ -30,6 +30,20 @@ def put(tree, idx, value, do=True):
     """Set row ``idx`` of every leaf to ``value``'s leaf where ``do`` (a no-op otherwise)."""
     return jax.tree.map(lambda x, v: x.at[idx].set(jnp.where(do, jnp.asarray(v, x.dtype), x[idx])),
                         tree, value)
+
+
+def compact(mask: jax.Array, capacity: int) -> jax.Array:
+    """(capacity,) int32 slot indices, the ``True`` slots of ``mask`` (M,) first in slot order;
+    ``arange(M)`` when ``capacity`` is M. Every True slot is included iff capacity >= mask.sum()."""
+    m = mask.shape[0]
+    if capacity >= m:
+        return jnp.arange(m, dtype=jnp.int32)
+    return jnp.argsort(~mask, stable=True)[:capacity].astype(jnp.int32)
+
+
+def expand(part, idx: jax.Array, m: int, fill=0):
+    """Rows ``part`` [len(idx)] placed at slots ``idx`` of an [m] pytree filled with ``fill``."""
+    return jax.tree.map(lambda x: jnp.full((m,) + x.shape[1:], fill, x.dtype).at[idx].set(x), part)
 
 
 def broadcast(tree, n: int):

@@ -44,7 +44,8 @@ def _transfer_apply(state: POETState, cross: CrossResult, cfg: POETConfig):
 _transfer_apply_jit = jax.jit(_transfer_apply, static_argnames=("cfg",))
 
 
-def transfer(state: POETState, cfg: POETConfig, eval_fn: EvalFn) -> tuple[POETState, dict]:
+def transfer(state: POETState, cfg: POETConfig, eval_fn: EvalFn,
+             capacity: int | None = None) -> tuple[POETState, dict]:
     """Direct (optionally also proposal) transfer; returns (state, info).
 
     Every active population is scored in every active environment (one ``_cross_score`` call).
@@ -55,11 +56,11 @@ def transfer(state: POETState, cfg: POETConfig, eval_fn: EvalFn) -> tuple[POETSt
     id of the source population (-1: kept), transfer_proposal (M,) bool.
     Jittable (cfg and eval_fn static); called eagerly it runs as two jitted pieces so that the
     expensive scoring compiles once and is shared with ``create_environments`` when
-    ``num_children == max_pairs``.
+    ``num_children == max_pairs``. ``capacity``: population slots computed (``_cross_score``).
     """
     key, sub = jax.random.split(state.key)
     m = cfg.max_pairs
     cross = _cross_score_jit(sub, state.pop, state.active, state.env, state.active,
                              jnp.arange(m, dtype=jnp.int32), cfg=cfg, eval_fn=eval_fn,
-                             proposal=bool(cfg.proposal_transfer))
+                             proposal=bool(cfg.proposal_transfer), capacity=capacity)
     return _transfer_apply_jit(state.replace(key=key), cross, cfg=cfg)

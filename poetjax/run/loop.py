@@ -43,7 +43,7 @@ def run(method, cfg, state, eval_fn, generations: int, on_generation=None):
     mod = methods.entry(method)
     records = []
     for _ in range(int(generations)):
-        state, metrics = mod.step(state, cfg, eval_fn, mod.schedule(int(state.generation), cfg))
+        state, metrics = mod.step(state, cfg, eval_fn, mod.schedule(state, cfg))
         records.append(rundir.record_of(mod, state, metrics))
         if on_generation is not None and on_generation(records[-1]) is False:
             break
