@@ -299,6 +299,9 @@ def parse(argv=None):
                     help="poetjax's host devices (default: one per core; the episodes of a generation "
                          "are split over them; recorded, a resume must use the same count)")
     ap.add_argument("--resume", action="store_true", help="continue from OUT/state")
+    ap.add_argument("--report", action="store_true",
+                    help="run nothing: write learn.json / learn.png from OUT/state as it is (an "
+                         "unfinished run's seeds and sides so far)")
     a = ap.parse_args(argv)
     try:
         a.seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
@@ -335,6 +338,13 @@ def main(argv=None) -> dict:
     if "poetjax" in a.sides:  # the float32 round-off of poetjax's episodes depends on the split
         settings["devices"] = a.devices
     cfg_path = out / "config.json"
+    if a.report:  # the saved settings, whatever the command line says
+        if not cfg_path.exists():
+            raise SystemExit(f"--report: {out} holds no run (no config.json)")
+        for k, v in json.loads(cfg_path.read_text()).items():
+            setattr(a, k, v)
+        settings = {k: getattr(a, k) for k in settings}
+        a.resume = True
     if cfg_path.exists():
         saved = json.loads(cfg_path.read_text())
         if not a.resume:
@@ -346,7 +356,7 @@ def main(argv=None) -> dict:
     write_json_atomic(cfg_path, settings)
     cfg = es_config(a)
     results: dict = {}
-    pool = b2.make_pool(a.processes) if "gymnasium" in a.sides else None
+    pool = b2.make_pool(a.processes) if "gymnasium" in a.sides and not a.report else None
     try:
         sides = []
         if "poetjax" in a.sides:
@@ -354,15 +364,22 @@ def main(argv=None) -> dict:
         if "gymnasium" in a.sides:
             sides.append(GymnasiumSide(cfg, a.rollouts, a.horizon, pool))
         for seed in a.seeds:
-            results[seed] = {}
+            per = {}
             for side in sides:
-                results[seed][side.name] = run_side(side, seed, a.generations, out, a.resume)
+                if a.report and not _state_path(out, side.name, seed).exists():
+                    continue
+                per[side.name] = run_side(side, seed, 0 if a.report else a.generations, out,
+                                          a.resume)
+            if per:
+                results[seed] = per
     finally:
         if pool is not None:
             pool.close()
             pool.join()
     summaries = {s: {side: summarise(h) for side, h in per.items()} for s, per in results.items()}
-    doc = {"config": {**settings, "generations": a.generations, "seeds": a.seeds,
+    done = [len(h["theta_return"]) for per in results.values() for h in per.values()]
+    doc = {"config": {**settings, "generations": max(done) if a.report and done else a.generations,
+                      "seeds": a.seeds, "report_only": bool(a.report),
                       "body": morphology.DEFAULT_LEGS.tolist(), "terrain": "flat",
                       "episodes_per_generation": (2 * a.pairs + 1) * a.rollouts,
                       "es_config": dataclasses.asdict(cfg)},

@@ -98,6 +98,18 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path):
                     "--pairs", "3", "--horizon", "30", "--sides", "gymnasium", "--processes", "1",
                     "--resume"])
 
+    # --report runs nothing: an unfinished run (1 of 3 generations) reported with its own
+    # settings, whatever the command line says; a folder without a run is refused
+    _run(tmp_path / "part", 1)
+    rep = learn.main(["--out", str(tmp_path / "part"), "--seeds", "0,1", "--pairs", "7",
+                      "--sides", "gymnasium", "--report"])
+    assert rep["config"]["pairs"] == 2 and rep["config"]["report_only"] is True
+    assert list(rep["history"]) == ["0"]  # seed 1 has no state: left out
+    assert rep["history"]["0"]["gymnasium"]["theta_return"] == hw["theta_return"][:1]
+    assert rep["config"]["generations"] == 1
+    with pytest.raises(SystemExit, match="holds no run"):
+        learn.main(["--out", str(tmp_path / "none"), "--report"])
+
 
 def test_bad_arguments_name_the_flag(capsys):
     for args, flag in ((["--seeds", "a"], "--seeds"), (["--horizon", "2000"], "--horizon"),
