@@ -235,17 +235,20 @@ def summarise(hist: dict, last: int = 5) -> dict:
 
 def parity_check(summaries: dict) -> dict:
     """Issue 18's learning-parity criterion on the median over seeds of the final mean-controller
-    return: poetjax within 20% of gymnasium, or within 10 points where both are below 50."""
-    med = {s: float(np.median([v[s]["final_mean_controller"] for v in summaries.values()]))
-           for s in SIDES if all(s in v for v in summaries.values())}
+    return: poetjax within 20% of gymnasium, or within 10 points where both are below 50. Only the
+    seeds whose two sides ran the same number of generations count (an unfinished run's report)."""
+    seeds = [k for k, v in summaries.items() if all(s in v for s in SIDES)
+             and len({v[s].get("generations") for s in SIDES}) == 1]
+    med = {s: float(np.median([summaries[k][s]["final_mean_controller"] for k in seeds]))
+           for s in SIDES if seeds}
     if len(med) < 2:
-        return {"median_final_mean_controller": med, "met": None}
+        return {"median_final_mean_controller": med, "seeds": seeds, "met": None}
     g, p = med["gymnasium"], med["poetjax"]
     if g < 50 and p < 50:
         met, rule = abs(p - g) <= 10.0, "both below 50: within 10 points"
     else:
         met, rule = abs(p - g) <= 0.2 * abs(g), "within 20% of gymnasium"
-    return {"median_final_mean_controller": med, "rule": rule, "met": bool(met)}
+    return {"median_final_mean_controller": med, "seeds": seeds, "rule": rule, "met": bool(met)}
 
 
 def plot(results: dict, path: Path) -> None:

@@ -127,3 +127,7 @@ def test_parity_rule():
     assert not learn.parity_check({0: s(-100.0, 8.0)})["met"]
     assert learn.parity_check({0: s(220.0, 250.0), 1: s(210.0, 240.0), 2: s(0.0, 260.0)})["met"]
     assert not learn.parity_check({0: s(150.0, 250.0)})["met"]
+    unequal = {0: s(220.0, 250.0), 1: s(0.0, 260.0)}
+    unequal[1]["gymnasium"]["generations"], unequal[1]["poetjax"]["generations"] = 3, 9
+    assert learn.parity_check(unequal)["seeds"] == [0] and learn.parity_check(unequal)["met"]
+    assert learn.parity_check({1: unequal[1]})["met"] is None  # no seed with equal generations
