@@ -43,7 +43,7 @@ import numpy as np
 
 from experiments import box2d_walker as b2
 from experiments import es_numpy
-from poetjax import devices, es, evaluate, morphology, terrain
+from poetjax import devices, env, es, evaluate, morphology, terrain
 from poetjax.checkpoint import write_json_atomic
 from poetjax.jsonable import jsonable
 from poetjax.ordered import ordered_mean
@@ -53,7 +53,19 @@ FIELDS = ("theta_return", "pop_best", "pop_mean", "pop_median", "episodes", "env
           "compile_s")
 # settings that must not change on --resume (generations may grow)
 FIXED = ("pairs", "sigma", "learning_rate", "rollouts", "horizon", "sigma_decay", "lr_decay",
-         "weight_decay", "init_std")
+         "weight_decay", "init_std", "fall_penalty")
+# what a config.json written before a setting existed meant by it
+OLD_DEFAULTS = {"fall_penalty": -env.FALL_REWARD}
+
+
+def training_fitness(ret, fell, fall_penalty: float):
+    """The fitness the ES ranks, per episode: the return with the fall's -100 replaced by
+    ``-fall_penalty`` (100: the return itself). With a small penalty a controller that moves
+    forward and then falls ranks above one that stands still, while falling at once still ranks
+    below standing. Works on numpy and jax arrays."""
+    if fall_penalty == -env.FALL_REWARD:
+        return ret
+    return ret + (-env.FALL_REWARD - fall_penalty) * fell
 
 
 def es_config(a) -> es.ESConfig:
@@ -79,8 +91,9 @@ class PoetjaxSide:
 
     name = "poetjax"
 
-    def __init__(self, cfg: es.ESConfig, rollouts: int, horizon: int, devices: int = 1):
-        self.cfg = cfg
+    def __init__(self, cfg: es.ESConfig, rollouts: int, horizon: int, devices: int = 1,
+                 fall_penalty: float = -env.FALL_REWARD):
+        self.cfg, self.fall_penalty = cfg, fall_penalty
         self.episodes = jax.jit(functools.partial(evaluate.episodes, rollouts=rollouts,
                                                   max_steps=horizon, devices=devices))
         self.params = terrain.flat()
@@ -99,13 +112,13 @@ class PoetjaxSide:
                 seen["compile_s"] = time.perf_counter() - t0
             st = self._compiled(key, weights, legs, env_params)
             seen["length"] = st.length
-            seen["f"] = ordered_mean(st.ret)
-            return seen["f"]
+            seen["f"] = ordered_mean(st.ret)  # the true return, recorded
+            return ordered_mean(training_fitness(st.ret, st.fell, self.fall_penalty))
 
-        state, stats = es.generation(generation_key(seed, gen), state, self.params, self.cfg, eval_fn)
+        state, _ = es.generation(generation_key(seed, gen), state, self.params, self.cfg, eval_fn)
         f = np.asarray(seen["f"], np.float64)
         k2 = 2 * self.cfg.antithetic_pairs
-        return state, {"theta_return": float(stats.best_fitness), "pop_best": float(f[:k2].max()),
+        return state, {"theta_return": float(f[k2]), "pop_best": float(f[:k2].max()),
                        "pop_mean": float(f[:k2].mean()), "pop_median": float(np.median(f[:k2])),
                        "env_steps": int(np.asarray(seen["length"]).sum()),
                        "episodes": int(np.asarray(seen["length"]).size),
@@ -126,8 +139,10 @@ class GymnasiumSide:
 
     name = "gymnasium"
 
-    def __init__(self, cfg: es.ESConfig, rollouts: int, horizon: int, pool):
+    def __init__(self, cfg: es.ESConfig, rollouts: int, horizon: int, pool,
+                 fall_penalty: float = -env.FALL_REWARD):
         self.cfg, self.rollouts, self.horizon, self.pool = cfg, rollouts, horizon, pool
+        self.fall_penalty = fall_penalty
 
     def init(self, seed: int):
         theta = es.init(jax.random.PRNGKey(seed), self.cfg).weights[0]  # the poetjax side's start
@@ -144,8 +159,10 @@ class GymnasiumSide:
                   "max_steps": self.horizon} for i in range(len(rows)) for j in range(r)]
         res = b2.episodes(tasks, pool=self.pool)
         ret = np.array([x["ret"] for x in res], np.float32).reshape(len(rows), r)
-        f = ret.mean(1, dtype=np.float32)
-        new = es_numpy.update(state, eps, f[:2 * k], self.cfg)
+        fell = np.array([x["fell"] for x in res], np.float32).reshape(len(rows), r)
+        f = ret.mean(1, dtype=np.float32)  # the true return, recorded
+        fit = training_fitness(ret, fell, self.fall_penalty).mean(1, dtype=np.float32)
+        new = es_numpy.update(state, eps, fit[:2 * k], self.cfg)
         return new, {"theta_return": float(f[2 * k]), "pop_best": float(f[:2 * k].max()),
                      "pop_mean": float(f[:2 * k].mean()), "pop_median": float(np.median(f[:2 * k])),
                      "env_steps": int(sum(x["length"] for x in res)), "episodes": len(res),
@@ -295,6 +312,9 @@ def parse(argv=None):
     ap.add_argument("--init-std", type=float, default=es.ESConfig.init_std)
     ap.add_argument("--rollouts", type=int, default=1, help="episodes per evaluation")
     ap.add_argument("--horizon", type=int, default=1000, help="steps per episode (<= 1000)")
+    ap.add_argument("--fall-penalty", type=float, default=-env.FALL_REWARD, metavar="P",
+                    help="the ES ranks returns whose fall costs -P instead of -100 (default 100: "
+                         "the return; recorded returns are always the true ones)")
     ap.add_argument("--sides", default=",".join(SIDES), help="poetjax,gymnasium or one of them")
     ap.add_argument("--processes", type=int, default=None,
                     help="gymnasium worker processes (default: one per core)")
@@ -323,6 +343,8 @@ def parse(argv=None):
         ap.error(f"--horizon = {a.horizon} is invalid: must be <= {b2.MAX_STEPS}")
     if a.devices is not None and a.devices < 1:
         ap.error(f"--devices = {a.devices} is invalid: must be an int >= 1")
+    if not 0.0 <= a.fall_penalty <= -env.FALL_REWARD:
+        ap.error(f"--fall-penalty = {a.fall_penalty} is invalid: must be in [0, {-env.FALL_REWARD:g}]")
     if a.processes is not None and a.processes < 1:
         ap.error(f"--processes = {a.processes} is invalid: must be >= 1")
     try:
@@ -348,24 +370,25 @@ def main(argv=None) -> dict:
             setattr(a, k, v)
         settings = {k: getattr(a, k) for k in settings}
         a.resume = True
+    saved: dict = {}
     if cfg_path.exists():
         saved = json.loads(cfg_path.read_text())
         if not a.resume:
             raise SystemExit(f"{out} holds a run: pass --resume to continue it, or use another --out")
-        diff = {k: (saved.get(k), v) for k, v in settings.items()
-                if saved.get(k) != v and not (k == "devices" and k not in saved)}
+        diff = {k: (saved.get(k, OLD_DEFAULTS.get(k)), v) for k, v in settings.items()
+                if saved.get(k, OLD_DEFAULTS.get(k)) != v and not (k == "devices" and k not in saved)}
         if diff:
             raise SystemExit(f"--resume with different settings (saved, requested): {diff}")
-    write_json_atomic(cfg_path, settings)
+    write_json_atomic(cfg_path, {**saved, **settings})  # a one-side resume keeps the other's
     cfg = es_config(a)
     results: dict = {}
     pool = b2.make_pool(a.processes) if "gymnasium" in a.sides and not a.report else None
     try:
         sides = []
         if "poetjax" in a.sides:
-            sides.append(PoetjaxSide(cfg, a.rollouts, a.horizon, a.devices))
+            sides.append(PoetjaxSide(cfg, a.rollouts, a.horizon, a.devices, a.fall_penalty))
         if "gymnasium" in a.sides:
-            sides.append(GymnasiumSide(cfg, a.rollouts, a.horizon, pool))
+            sides.append(GymnasiumSide(cfg, a.rollouts, a.horizon, pool, a.fall_penalty))
         for seed in a.seeds:
             per = {}
             for side in sides:

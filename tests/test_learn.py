@@ -114,7 +114,7 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path):
 def test_bad_arguments_name_the_flag(capsys):
     for args, flag in ((["--seeds", "a"], "--seeds"), (["--horizon", "2000"], "--horizon"),
                        (["--sides", "mujoco"], "--sides"), (["--pairs", "0"], "--pairs"),
-                       (["--sigma", "-1"], "sigma")):
+                       (["--sigma", "-1"], "sigma"), (["--fall-penalty", "-1"], "--fall-penalty")):
         with pytest.raises(SystemExit):
             learn.parse(["--out", "/tmp/unused"] + args)
         assert flag in capsys.readouterr().err
@@ -131,3 +131,24 @@ def test_parity_rule():
     unequal[1]["gymnasium"]["generations"], unequal[1]["poetjax"]["generations"] = 3, 9
     assert learn.parity_check(unequal)["seeds"] == [0] and learn.parity_check(unequal)["met"]
     assert learn.parity_check({1: unequal[1]})["met"] is None  # no seed with equal generations
+
+
+def test_training_fitness_and_configs_written_before_a_setting(tmp_path):
+    ret, fell = np.array([-77.0, -7.0, -100.0]), np.array([True, False, True])
+    np.testing.assert_array_equal(learn.training_fitness(ret, fell, 100.0), ret)
+    # a fall costs 10: after 23 points of progress (return -77) it ranks above standing (-7), a
+    # fall at once (-100) does not
+    np.testing.assert_array_equal(learn.training_fitness(ret, fell, 10.0), [13.0, -7.0, -10.0])
+    out = tmp_path / "old"
+    _run(out, 1)
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["fall_penalty"] == 100.0
+    del cfg["fall_penalty"]  # a run made before --fall-penalty existed, with a poetjax device count
+    (out / "config.json").write_text(json.dumps({**cfg, "devices": 2}))
+    with pytest.raises(SystemExit, match="fall_penalty"):
+        learn.main(["--out", str(out), "--seeds", "0", "--generations", "2", "--pairs", "2",
+                    "--horizon", "30", "--sides", "gymnasium", "--processes", "1", "--resume",
+                    "--fall-penalty", "10"])
+    _run(out, 2, resume=True)  # its missing setting meant 100, the return
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["fall_penalty"] == 100.0 and saved["devices"] == 2  # the other side's count kept
