@@ -242,6 +242,35 @@ def scripted_gait(gym_env: b2.ParityWalker | None = None, steps: int = GAIT_STEP
                           "poetjax": int(p["length"][0]) if bool(p["fell"][0]) else None}}
 
 
+@functools.partial(jax.jit, static_argnames="max_steps")
+def _step_one(s: env.WalkerState, a: jax.Array, max_steps: int = env.MAX_STEPS) -> env.WalkerState:
+    return jax.vmap(functools.partial(env.step, max_steps=max_steps))(s, a[None])
+
+
+def heuristic_walk(seeds=(0, 1), max_steps: int = env.MAX_STEPS) -> dict:
+    """gymnasium's own walking controller (``BipedalWalkerHeuristics``, a state machine closed on
+    the observation) on flat ground in both simulators, per seed with gymnasium's reset push:
+    {seed: {side: {ret, length, fell, final_x}}}. Box2D's walker walks with it; whether poetjax's
+    does is a direct test that a gait which works in Box2D works here."""
+    from gymnasium.envs.box2d.bipedal_walker import BipedalWalkerHeuristics
+
+    out = {}
+    for seed in seeds:
+        g = b2.episode(int(seed), "flat", controller=BipedalWalkerHeuristics().step_heuristic,
+                       max_steps=max_steps)
+        h = BipedalWalkerHeuristics()
+        s = _step_one(initial_states(_flat_y()[None], [g["push"]]), jnp.zeros(4))  # reset step
+        while not bool(s.done[0]) and int(s.t[0]) < max_steps:
+            a = np.clip(h.step_heuristic(np.asarray(s.obs[0], np.float64)), -1.0, 1.0)
+            s = _step_one(s, jnp.asarray(a, jnp.float32), max_steps)
+        out[int(seed)] = {
+            "gymnasium": {"ret": float(g["ret"]), "length": float(g["length"]),
+                          "final_x": float(g["final_x"]), "fell": bool(g["fell"])},
+            "poetjax": {"ret": float(s.ret[0]), "length": float(s.t[0]),
+                        "final_x": float(s.phys.q[0, 0]), "fell": bool(s.fell[0])}}
+    return out
+
+
 def ks_statistic(a, b) -> float:
     """Two-sample Kolmogorov-Smirnov statistic: the largest gap between the empirical CDFs."""
     a, b = np.sort(np.asarray(a, np.float64)), np.sort(np.asarray(b, np.float64))
@@ -338,6 +367,11 @@ def table(res: dict) -> str:
                      f"angle {r['angle']:.3f} rad; final x {ga['final_x']['gymnasium']:.2f} / "
                      f"{ga['final_x']['poetjax']:.2f}; falls {ga['fall_step']['gymnasium']} / "
                      f"{ga['fall_step']['poetjax']}")
+    for seed, h in (res.get("heuristic") or {}).items():
+        g, p = h["gymnasium"], h["poetjax"]
+        lines.append(f"gymnasium heuristic, seed {seed}: return {g['ret']:.1f} / {p['ret']:.1f}, "
+                     f"final x {g['final_x']:.2f} / {p['final_x']:.2f} m after {g['length']:.0f} / "
+                     f"{p['length']:.0f} steps (Box2D / poetjax)")
     rc = res.get("random")
     if rc:
         for kind in b2.TERRAINS:
@@ -374,6 +408,7 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     res["stance"] = settled_stance()
     res["gait"] = scripted_gait()
+    res["heuristic"] = heuristic_walk()
     if not a.skip_random:
         res["random"] = random_controllers(a.controllers, a.seed, a.processes, a.max_steps)
     res["seconds"] = time.perf_counter() - t0

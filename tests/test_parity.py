@@ -117,3 +117,11 @@ def test_settled_stance_runs_and_box2d_stands_on_the_hold(stance):
 def test_held_stance_height_within_1cm_of_box2d(stance):
     assert abs(stance["held"]["gap"]["height"]) < 0.01, stance["held"]
     assert abs(stance["held"]["gap"]["angle"]) < 0.05, stance["held"]
+
+
+def test_heuristic_walk_plays_gymnasiums_controller_in_both():
+    r = parity.heuristic_walk((0,), max_steps=40)[0]
+    for side in ("gymnasium", "poetjax"):
+        assert r[side]["length"] == 40 and not r[side]["fell"], side  # capped, standing
+        assert 4.4 < r[side]["final_x"] < 5.0, side  # from x = 4.67 m, 0.8 s of a gait
+    assert r["poetjax"]["ret"] < 0 and r["gymnasium"]["ret"] < 0  # torque cost, no fall
