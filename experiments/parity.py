@@ -27,6 +27,14 @@ the same action sequences or the same 24-40-40-4 controllers, and the 1000-step 
    episode length and return (median, quartiles, two-sample KS statistic), and per-episode
    agreement (both fall / both survive). The gymnasium side runs one process per core.
 
+4. **gymnasium's heuristic** (``heuristic_walk``): gymnasium's own walking controller, closed loop
+   on each simulator's observation, flat ground, seeds 0 and 1: return, steps and distance.
+5. **One-step gaps** (``one_step_gaps``): along Box2D's held-stance run, every Box2D state is
+   copied into poetjax (generalised coordinates and velocities) and stepped once with the same
+   action; the RMS difference of the resulting generalised velocities per dof, over all steps and
+   split by whether Box2D reports a lower leg on the ground. A gap that survives from identical
+   states is the dynamics' own, not an accumulated divergence.
+
 The JSON has a section per comparison and ``"physics"``: the poetjax commit and the hashes of the
 physics sources the figures belong to.
 """
@@ -46,7 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import box2d_walker as b2
-from poetjax import contacts, env, morphology, policy, terrain
+from poetjax import contacts, env, morphology, policy, terrain, walker
 
 STANCE_STEPS = 60
 REST_STEP = 25
@@ -271,6 +279,50 @@ def heuristic_walk(seeds=(0, 1), max_steps: int = env.MAX_STEPS) -> dict:
     return out
 
 
+DOF_NAMES = ("hull vx", "hull vz", "hull omega", "hip 1", "knee 1", "hip 2", "knee 2")
+
+
+def box2d_generalized(e: b2.ParityWalker) -> tuple[np.ndarray, np.ndarray]:
+    """Box2D walker state as poetjax's generalised coordinates q, qd (7,) float32: hull origin x,
+    y, angle, then hip / knee angles of gymnasium's legs in order (the observation's order); the
+    hull origin's velocity from Box2D's centre-of-mass velocity (v_origin = v_com - w x r)."""
+    h = e.hull
+    w = float(h.angularVelocity)
+    r = h.GetWorldVector(h.localCenter)
+    v = h.linearVelocity
+    q = [h.position.x, h.position.y, h.angle] + [j.angle for j in e.joints]
+    qd = [v.x + w * r[1], v.y - w * r[0], w] + [j.speed for j in e.joints]
+    return np.asarray(q, np.float32), np.asarray(qd, np.float32)
+
+
+def one_step_gaps(steps: int = STANCE_STEPS) -> dict:
+    """Per-dof RMS gap of poetjax's generalised velocities after one env step from Box2D's own
+    state, along Box2D's held-stance run (flat, push 0): {steps, dofs, rms_qd_gap: {all,
+    foot_contact, no_contact}: (7,) lists (None where no step is in that group), contact_steps}.
+    poetjax's solver warm start is its own solution of the same step (the step is taken twice)."""
+    e = b2.ParityWalker(flat=True)
+    obs, _ = e.reset(seed=0, options={"push": 0.0})
+    base = _step_one(initial_states(_flat_y()[None], [0.0]), jnp.zeros(4))  # started, push spent
+    gaps, touch = [], []
+    for _ in range(int(steps)):
+        a = hold_action(obs)
+        q0, qd0 = box2d_generalized(e)
+        obs, *_ = e.step(a)
+        _, qd1 = box2d_generalized(e)
+        ph = walker.Physics(q=jnp.asarray(q0)[None], qd=jnp.asarray(qd0)[None],
+                            lam=jnp.zeros((1, walker.NUM_LAM)))
+        s = base.replace(phys=ph)
+        warm = _step_one(s, jnp.asarray(a)).phys.lam
+        nxt = _step_one(s.replace(phys=ph.replace(lam=warm)), jnp.asarray(a))
+        gaps.append(np.asarray(nxt.phys.qd[0], np.float64) - qd1)
+        touch.append(bool(e.legs[1].ground_contact or e.legs[3].ground_contact))
+    g, m = np.asarray(gaps), np.asarray(touch)
+    rms = lambda sel: np.sqrt((g[sel] ** 2).mean(0)).tolist() if sel.any() else None
+    return {"steps": int(steps), "dofs": list(DOF_NAMES), "contact_steps": int(m.sum()),
+            "rms_qd_gap": {"all": rms(np.ones_like(m)), "foot_contact": rms(m),
+                           "no_contact": rms(~m)}}
+
+
 def ks_statistic(a, b) -> float:
     """Two-sample Kolmogorov-Smirnov statistic: the largest gap between the empirical CDFs."""
     a, b = np.sort(np.asarray(a, np.float64)), np.sort(np.asarray(b, np.float64))
@@ -372,6 +424,13 @@ def table(res: dict) -> str:
         lines.append(f"gymnasium heuristic, seed {seed}: return {g['ret']:.1f} / {p['ret']:.1f}, "
                      f"final x {g['final_x']:.2f} / {p['final_x']:.2f} m after {g['length']:.0f} / "
                      f"{p['length']:.0f} steps (Box2D / poetjax)")
+    os_ = res.get("one_step")
+    if os_:
+        for group in ("foot_contact", "no_contact"):
+            gap = os_["rms_qd_gap"][group]
+            if gap is not None:
+                lines.append(f"one-step qd gap from Box2D's states ({group}): " + ", ".join(
+                    f"{n} {v:.3f}" for n, v in zip(os_["dofs"], gap)))
     rc = res.get("random")
     if rc:
         for kind in b2.TERRAINS:
@@ -409,6 +468,7 @@ def main(argv=None) -> dict:
     res["stance"] = settled_stance()
     res["gait"] = scripted_gait()
     res["heuristic"] = heuristic_walk()
+    res["one_step"] = one_step_gaps()
     if not a.skip_random:
         res["random"] = random_controllers(a.controllers, a.seed, a.processes, a.max_steps)
     res["seconds"] = time.perf_counter() - t0

@@ -6,7 +6,7 @@ returned figure shows inline with ``display(fig)``).
 
 Geometry (see ``poetjax.walker``): x forward, z up, metres. q (7,) = [x, z, hull angle, hip_l,
 knee_l, hip_r, knee_r]; angles are counter-clockwise positive. The hips sit at
-(0, ``walker.HIP_ANCHOR_Z``) in the hull frame; a thigh's world angle is hull + hip, a shin's that
+(0, ``walker.HIP_ANCHOR_Z``) in the hull frame; a thigh's world angle is hull + ``HIP_REFERENCE`` + hip, a shin's that
 plus knee; a segment of world angle a hangs from its top joint along (sin a, -cos a) and is drawn
 as a w x h rectangle (legs (8,) in pixels, ``SCALE`` px per metre).
 """
@@ -83,8 +83,8 @@ def joint_positions(q, legs) -> dict:
     th = q[2]
     hip = q[:2] + np.array([-np.sin(th), np.cos(th)]) * walker.HIP_ANCHOR_Z
     out = {"hip": hip}
-    for side, j, k in (("l", 3, 4), ("r", 5, 6)):
-        a_up = th + q[j]
+    for side, j, k, ref in (("l", 3, 4, walker.HIP_REFERENCE[0]), ("r", 5, 6, walker.HIP_REFERENCE[1])):
+        a_up = th + ref + q[j]
         a_low = a_up + q[k]
         i = 0 if side == "l" else 2
         knee = hip + h[i] * np.array([np.sin(a_up), -np.cos(a_up)])
@@ -115,11 +115,9 @@ def leg_corners(q, legs) -> np.ndarray:
 
 
 def standing_q(legs, x: float = 0.0, ground: float = 0.0) -> np.ndarray:
-    """q (7,) of a body standing upright on flat ``ground`` at hull x: legs straight down, the lower
-    foot touching (the start pose of ``env.reset`` without its 1 cm clearance)."""
-    legs = np.asarray(legs, np.float64)
-    h = legs[1::2] / SCALE
-    depth = -walker.HIP_ANCHOR_Z + max(h[0] + h[1], h[2] + h[3])
+    """q (7,) of a body standing upright on flat ``ground`` at hull x: joint angles 0, the lowest
+    corner touching (the start pose of ``env.reset`` without its 1 cm clearance)."""
+    depth = float(walker.leg_depth(np.asarray(legs, np.float32)))
     return np.array([x, ground + depth, 0.0, 0.0, 0.0, 0.0, 0.0])
 
 

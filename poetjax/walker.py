@@ -42,6 +42,10 @@ HULL_DENSITY = 5.0
 LEG_DENSITY = 1.0
 HIP_ANCHOR_Z = -8.0 / SCALE
 HIP_LIMIT = (-0.8, 1.1)
+# Box2D creates leg i (i = -1, +1) at angle i * 0.05 and its hip joint keeps that as its reference
+# angle: hip angle 0 (and the limits, and the observation) mean a thigh splayed by -0.05 / +0.05 rad
+# from the hull. The thigh frames carry the same rotation here (knees: reference 0).
+HIP_REFERENCE = (-0.05, 0.05)
 KNEE_LIMIT = (-1.6, -0.1)
 SPEED_HIP, SPEED_KNEE = 4.0, 6.0
 MOTOR_TORQUE = 80.0
@@ -111,11 +115,11 @@ def _xml() -> str:
     """MJCF of the default walker: a planar root (slide x, slide z, hinge y) and four hinges."""
     legs = DEFAULT_LEGS
     parts = []
-    for side, off in (("l", 0), ("r", 4)):
+    for side, off, ref in (("l", 0, HIP_REFERENCE[0]), ("r", 4, HIP_REFERENCE[1])):
         mu, iu, wu, hu = _segment(legs[off], legs[off + 1])
         ml, il, wl, hl = _segment(legs[off + 2], legs[off + 3])
         parts.append(f"""
-      <body name="thigh_{side}" pos="0 0 {HIP_ANCHOR_Z}">
+      <body name="thigh_{side}" pos="0 0 {HIP_ANCHOR_Z}" axisangle="0 -1 0 {ref}">
         <joint name="hip_{side}" type="hinge" axis="0 -1 0" range="{HIP_LIMIT[0]} {HIP_LIMIT[1]}"/>
         <inertial pos="0 0 {-hu / 2}" mass="{mu}" diaginertia="{iu} {iu} {iu}"/>
         <geom name="thigh_{side}" type="capsule" size="{wu / 2} {max(hu / 2 - wu / 2, 1e-3)}"
@@ -277,13 +281,22 @@ class Physics:
     lam: jax.Array
 
 
+def leg_depth(legs: jax.Array) -> jax.Array:
+    """Depth (m) of the lowest leg-box corner below the hull origin with the hull level and all
+    joint angles 0 (thighs at their Box2D reference angles ``HIP_REFERENCE``, knees straight)."""
+    w, h = segment_sizes(legs)
+    deepest = []
+    for leg, ref in enumerate(HIP_REFERENCE):
+        c, s = np.cos(ref), abs(np.sin(ref))
+        wt, ws, ht, hs = w[2 * leg], w[2 * leg + 1], h[2 * leg], h[2 * leg + 1]
+        deepest.append(jnp.maximum(ht * c + wt / 2 * s, (ht + hs) * c + ws / 2 * s))
+    return -HIP_ANCHOR_Z + jnp.maximum(*deepest)
+
+
 def initial_q(legs: jax.Array, ground_z: jax.Array, x0: float, clearance: float = 0.01):
-    """Generalised position (7,) with legs straight down and the lowest box corner ``clearance``
-    above ``ground_z``: hull origin at x0, all joint angles 0."""
-    _, h = segment_sizes(legs)
-    depth_l = -HIP_ANCHOR_Z + h[0] + h[1]
-    depth_r = -HIP_ANCHOR_Z + h[2] + h[3]
-    z0 = ground_z + jnp.maximum(depth_l, depth_r) + clearance
+    """Generalised position (7,) with all joint angles 0 (legs down at Box2D's reference splay)
+    and the lowest box corner ``clearance`` above ``ground_z``: hull origin at x0."""
+    z0 = ground_z + leg_depth(legs) + clearance
     return jnp.array([x0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).at[1].set(z0)
 
 

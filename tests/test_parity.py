@@ -111,9 +111,10 @@ def test_settled_stance_runs_and_box2d_stands_on_the_hold(stance):
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "issue 14 parity target not met: the held stance tips backwards and the hull lands, with the "
-    "sphere-ended legs of 2ccec7a (poetjax 0.86 m, -0.77 rad vs Box2D 2.559 m, -0.007 rad at step "
-    "60) and with the box legs of f2edc6a (0.825 m). When it passes, remove this marker."))
+    "issue 14 parity target not met: with Box2D's hip reference angles (thighs splayed +-0.05 rad "
+    "at hip 0) the held stance stands, 2.532 m / 0.010 rad against Box2D's 2.559 m / -0.007 rad at "
+    "step 60, 2.6 cm short of the 1 cm target (it tipped onto its hull without them: 0.825 m with "
+    "the box legs of f2edc6a). When it passes, remove this marker."))
 def test_held_stance_height_within_1cm_of_box2d(stance):
     assert abs(stance["held"]["gap"]["height"]) < 0.01, stance["held"]
     assert abs(stance["held"]["gap"]["angle"]) < 0.05, stance["held"]
@@ -125,3 +126,24 @@ def test_heuristic_walk_plays_gymnasiums_controller_in_both():
         assert r[side]["length"] == 40 and not r[side]["fell"], side  # capped, standing
         assert 4.4 < r[side]["final_x"] < 5.0, side  # from x = 4.67 m, 0.8 s of a gait
     assert r["poetjax"]["ret"] < 0 and r["gymnasium"]["ret"] < 0  # torque cost, no fall
+
+
+def test_box2d_state_maps_onto_poetjax_coordinates():
+    """Box2D's bodies placed by poetjax's kinematics from box2d_generalized's q: the knee joints
+    land on Box2D's knee anchors (to Box2D's own joint error), and one_step_gaps runs."""
+    from brax import kinematics
+    from poetjax import morphology, walker
+
+    e = b2.ParityWalker(flat=True)
+    e.reset(seed=3)
+    for _ in range(15):
+        e.step(np.array([0.5, -0.5, -0.3, 0.8], np.float32))
+    q, qd = parity.box2d_generalized(e)
+    assert q.shape == qd.shape == (7,) and np.isfinite(qd).all()
+    sys = walker.with_morphology(walker.template(), jnp.asarray(morphology.DEFAULT_LEGS))
+    x, _ = kinematics.forward(sys, jnp.asarray(q), jnp.zeros(7))
+    for link, joint in ((2, e.joints[1]), (4, e.joints[3])):  # shin links, knee joints
+        anchor = np.array([joint.anchorA.x, joint.anchorA.y])
+        np.testing.assert_allclose(np.asarray(x.pos[link])[[0, 2]], anchor, atol=0.01)
+    gaps = parity.one_step_gaps(steps=4)["rms_qd_gap"]["all"]
+    assert len(gaps) == 7 and np.isfinite(gaps).all()

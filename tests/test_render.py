@@ -56,8 +56,9 @@ def test_leg_rectangles_have_the_leg_sizes_and_pose():
     x, _ = kinematics.forward(walker.body_system(jnp.asarray(LEGS)), jnp.asarray(Q), jnp.zeros(7))
     link_xz = np.asarray(x.pos)[:, [0, 2]]  # links: hull, thigh_l, shin_l, thigh_r, shin_r
     th = Q[2]
-    angles = {"thigh_l": th + Q[3], "shin_l": th + Q[3] + Q[4],
-              "thigh_r": th + Q[5], "shin_r": th + Q[5] + Q[6]}
+    rl, rr = walker.HIP_REFERENCE  # Box2D's hip reference angles: the thighs' splay at hip 0
+    angles = {"thigh_l": th + rl + Q[3], "shin_l": th + rl + Q[3] + Q[4],
+              "thigh_r": th + rr + Q[5], "shin_r": th + rr + Q[5] + Q[6]}
     for n, name in enumerate(render.SEGMENTS):
         c = _corners(arts[name])
         w, h = LEGS[2 * n] / SCALE, LEGS[2 * n + 1] / SCALE
@@ -117,7 +118,7 @@ def test_morphology_strip_and_terrain(tmp_path):
     assert len(legs_patches) == 4 * len(bodies)
     # every body stands on the ground (z = 0) with its longer leg
     lows = [min(_corners(p)[:, 1].min() for p in legs_patches[4 * i:4 * i + 4]) for i in range(3)]
-    np.testing.assert_allclose(lows, 0.0, atol=1e-9)
+    np.testing.assert_allclose(lows, 0.0, atol=1e-6)  # walker.leg_depth is float32
     with pytest.raises(ValueError):
         render.morphology_strip(bodies, ["only one label"])
 

@@ -145,9 +145,10 @@ def _corner_bodies() -> np.ndarray:
 @pytest.mark.parametrize("legs", [DEFAULT_LEGS, morphology.LOW, morphology.HIGH,
                                   np.array([14.0, 8.5, 11.2, 8.5] * 2, np.float32)])
 def test_boxes_are_the_segments_w_by_h_and_the_start_pose_is_flat_footed(legs):
-    """Each segment collides as its Box2D box: the corners span w x h, and at the start pose the
-    two bottom corners of each shin are the lowest points, 1 cm above the ground (the widest and
-    shortest segments included: no end sphere reaches past a segment's end)."""
+    """Each segment collides as its Box2D box: the corners span w x h, and at the start pose (legs
+    at Box2D's +-0.05 rad reference splay) a bottom corner of a shin is the lowest point, 1 cm above
+    the ground (the widest and shortest segments included: no end sphere reaches past a segment's
+    end), each shin's two bottom corners w sin(0.05) apart in height."""
     legs = jnp.asarray(legs)
     q = walker.initial_q(legs, jnp.float32(1.0), 3.0, clearance=0.01)
     x, _ = walker._kin(walker.body_system(legs), q, jnp.zeros(walker.NQ))
@@ -158,15 +159,17 @@ def test_boxes_are_the_segments_w_by_h_and_the_start_pose_is_flat_footed(legs):
     tx, ty = _flat(200, 1.0)
     d = np.asarray(walker.leg_distances(walker.body_system(legs), legs, tx, ty, q)).reshape(4, 5)
     feet = d[[1, 3]][:, 2:4]  # bottom corners of both shins
-    np.testing.assert_allclose(feet, 0.01, atol=1e-5)
-    assert d.min() >= 0.01 - 1e-5
+    np.testing.assert_allclose(feet.min(), 0.01, atol=1e-5)
+    np.testing.assert_allclose(np.abs(feet[:, 0] - feet[:, 1]), w[[1, 3]] * np.sin(0.05),
+                               rtol=1e-3, atol=1e-6)
+    assert d.min() >= 0.01 - 1e-5 and d.argmin() % 5 in (2, 3)  # a shin's bottom corner
 
 
 def test_no_body_at_the_bounds_corners_sinks_into_flat_ground():
     """32 bodies at the corners of the morphology bounds, their first 5 zero-action steps on flat
     ground (the landing from the 1 cm start clearance): no box corner gets deeper than 5 mm, and
-    the widest-shortest body stands on the box corners of its feet (both bottom corners of each
-    shin touching). Later, a long-legged body balancing on one foot's corner sinks up to ~2 cm
+    the widest-shortest body stands on the box corners of a foot (both bottom corners of a shin
+    touching). Later, a long-legged body balancing on one foot's corner sinks up to ~2 cm
     before it falls (docs/design.md, "Box legs")."""
     from poetjax import env, terrain
 
@@ -183,7 +186,10 @@ def test_no_body_at_the_bounds_corners_sinks_into_flat_ground():
     wide = jax.tree.map(lambda a: a[-1], s)
     d = np.asarray(walker.leg_distances(walker.body_system(wide.legs), wide.legs, wide.tx,
                                         wide.ty, wide.phys.q)).reshape(4, 5)
-    assert np.all(np.abs(d[[1, 3]][:, 2:4]) < 0.005), d  # flat feet: both corners on the ground
+    feet = d[[1, 3]][:, 2:4]  # bottom corners of both shins
+    # a flat foot: both bottom corners of a shin on the ground (the other leg, splayed +-0.05 rad
+    # as in Box2D, may still be landing)
+    assert np.all(np.abs(feet) < 0.005, axis=1).any() and feet.min() > -0.005, d
 
 
 def test_terrain_corner_against_a_segment_side():
