@@ -13,7 +13,7 @@ children: already at least the initial best, so the test is conservative); "fina
 the last 5 generations (fitness is re-evaluated every generation and the random push makes it
 noisy, so single generations jitter by a few points).
 
-Measured (jax 0.10.2, CPU; this key): best -12.3 -> 5-generation mean -0.3 (+12.0); mean fitness
+Measured with key 0 before 7e5c46d (jax 0.10.2, CPU; sphere legs): best -12.3 -> 5-generation mean -0.3 (+12.0); mean fitness
 -79.3 -> -65.7 (+13.6). Other keys gave best gains of +7 .. +12 and mean gains of +14 .. +37.
 With the joint-limit solver of d20f02c (exact limit/motor pairs, welded warm start): best -14.7 ->
 -5.3 (+9.4), mean -73.2 -> -58.8 (+14.4).
