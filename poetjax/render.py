@@ -6,9 +6,9 @@ returned figure shows inline with ``display(fig)``).
 
 Geometry (see ``poetjax.walker``): x forward, z up, metres. q (7,) = [x, z, hull angle, hip_l,
 knee_l, hip_r, knee_r]; angles are counter-clockwise positive. The hips sit at
-(0, ``walker.HIP_ANCHOR_Z``) in the hull frame; a thigh's world angle is hull + ``HIP_REFERENCE`` + hip, a shin's that
-plus knee; a segment of world angle a hangs from its top joint along (sin a, -cos a) and is drawn
-as a w x h rectangle (legs (8,) in pixels, ``SCALE`` px per metre).
+(0, ``walker.HIP_ANCHOR_Z``) in the hull frame; a thigh's world angle is hull +
+``walker.HIP_REFERENCE`` + hip, a shin's that plus knee; a segment of world angle a hangs from
+its top joint along (sin a, -cos a) and is drawn as a w x h rectangle (legs (8,) in pixels, ``SCALE`` px per metre).
 """
 
 from __future__ import annotations
@@ -83,7 +83,8 @@ def joint_positions(q, legs) -> dict:
     th = q[2]
     hip = q[:2] + np.array([-np.sin(th), np.cos(th)]) * walker.HIP_ANCHOR_Z
     out = {"hip": hip}
-    for side, j, k, ref in (("l", 3, 4, walker.HIP_REFERENCE[0]), ("r", 5, 6, walker.HIP_REFERENCE[1])):
+    refs = walker.HIP_REFERENCE
+    for side, j, k, ref in (("l", 3, 4, refs[0]), ("r", 5, 6, refs[1])):
         a_up = th + ref + q[j]
         a_low = a_up + q[k]
         i = 0 if side == "l" else 2
