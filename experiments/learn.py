@@ -375,8 +375,9 @@ def main(argv=None) -> dict:
         saved = json.loads(cfg_path.read_text())
         if not a.resume:
             raise SystemExit(f"{out} holds a run: pass --resume to continue it, or use another --out")
-        diff = {k: (saved.get(k, OLD_DEFAULTS.get(k)), v) for k, v in settings.items()
-                if saved.get(k, OLD_DEFAULTS.get(k)) != v and not (k == "devices" and k not in saved)}
+        was = {k: saved.get(k, OLD_DEFAULTS.get(k)) for k in settings}
+        diff = {k: (was[k], v) for k, v in settings.items()
+                if was[k] != v and not (k == "devices" and k not in saved)}
         if diff:
             raise SystemExit(f"--resume with different settings (saved, requested): {diff}")
     write_json_atomic(cfg_path, {**saved, **settings})  # a one-side resume keeps the other's
