@@ -388,7 +388,7 @@ def bench_stages(states: env.WalkerState, weights: jax.Array, reps: int = 10) ->
         "lidar": (lambda s: contacts.raycast(s.tx, s.ty, s.phys.q[:2], jnp.asarray(env.LIDAR_DIRS),
                                              env.LIDAR_RANGE), (states,)),
         "hull_overlap": (lambda s: contacts.polygon_hits_ground(
-            s.tx, s.ty, walker.hull_polygon(s.phys.q)), (states,)),
+            s.tx, s.ty, walker.hull_polygon(s.phys.q), margin=walker.CONTACT_SKIN), (states,)),
         "policy": (lambda w, s: policy.apply(w, s.obs), (weights, states)),
     }
     out = {}

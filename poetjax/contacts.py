@@ -105,24 +105,28 @@ def box_vertex_contact(tx: jax.Array, ty: jax.Array, origin: jax.Array, ex: jax.
     return dist[k], jnp.where(inside[k], n_in, n_out), point
 
 
-def point_inside_polygon(p: jax.Array, poly: jax.Array) -> jax.Array:
-    """Whether point p (2,) lies strictly inside the convex counter-clockwise polygon (V, 2)."""
+def point_inside_polygon(p: jax.Array, poly: jax.Array, margin: float = 0.0) -> jax.Array:
+    """Whether point p (2,) lies strictly inside the convex counter-clockwise polygon (V, 2), each
+    side pushed out by ``margin`` (m)."""
     e = jnp.roll(poly, -1, axis=0) - poly
     r = p - poly
     cross = e[:, 0] * r[:, 1] - e[:, 1] * r[:, 0]
-    return jnp.all(cross > 0.0)
+    return jnp.all(cross > -margin * jnp.linalg.norm(e, axis=-1))
 
 
-def polygon_hits_ground(tx: jax.Array, ty: jax.Array, poly: jax.Array, window: int = 24):
-    """Whether a convex CCW polygon (V, 2), e.g. the hull, overlaps the solid ground.
+def polygon_hits_ground(tx: jax.Array, ty: jax.Array, poly: jax.Array, window: int = 24,
+                        margin: float = 0.0):
+    """Whether a convex CCW polygon (V, 2), e.g. the hull, comes within ``margin`` (m) of the solid
+    ground (margin 0: overlaps it).
 
-    True when a polygon vertex is below the surface or a terrain vertex (in a window around the
-    polygon) lies inside the polygon; this catches flat ground, walls and stump corners.
+    True when a polygon vertex is below the surface + margin or a terrain vertex (in a window
+    around the polygon) lies inside the polygon grown by margin; this catches flat ground, walls
+    and stump corners.
     """
-    below = jax.vmap(lambda v: v[1] < surface_height(tx, ty, v[0]))(poly)
-    idx = _window(tx, jnp.min(poly[:, 0]), window, back=1)
+    below = jax.vmap(lambda v: v[1] < surface_height(tx, ty, v[0]) + margin)(poly)
+    idx = _window(tx, jnp.min(poly[:, 0]) - margin, window, back=1)
     pts = jnp.stack([tx[idx], ty[idx]], -1)
-    inside = jax.vmap(point_inside_polygon, in_axes=(0, None))(pts, poly)
+    inside = jax.vmap(point_inside_polygon, in_axes=(0, None, None))(pts, poly, margin)
     return jnp.any(below) | jnp.any(inside)
 
 

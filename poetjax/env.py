@@ -23,7 +23,8 @@ LIDAR_DIRS = np.stack([np.sin(0.15 * np.arange(10)), -np.cos(0.15 * np.arange(10
 PUSH_FORCE = 5.0  # N: U(-5, 5) horizontal force on the hull during the first step
 FALL_REWARD = -100.0
 TORQUE_COST = 0.00035 * walker.MOTOR_TORQUE
-CONTACT_MARGIN = 0.005  # a lower leg counts as touching within 5 mm of the ground
+CONTACT_MARGIN = 0.001  # a lower leg touches within 1 mm of the contact skin (Box2D: inside it; the
+# speculative rows land corners exactly on the skin, so the flag needs a margin against round-off)
 # the knees start at 0, outside [-1.6, -0.1]; limit overshoot counts from this step on
 LIMIT_GRACE = 5
 VIEW_W, VIEW_H = 600.0 / walker.SCALE, 400.0 / walker.SCALE
@@ -108,7 +109,8 @@ def _advance(st: WalkerState, action: jax.Array, max_steps: int) -> WalkerState:
                      started=jnp.ones((), bool))
     obs = _observe(nxt, touch)
     q = ph.q
-    hull_hit = contacts.polygon_hits_ground(st.tx, st.ty, walker.hull_polygon(q))
+    hull_hit = contacts.polygon_hits_ground(st.tx, st.ty, walker.hull_polygon(q),
+                                           margin=walker.CONTACT_SKIN)  # Box2D: within the skins
     fell = (hull_hit | (q[0] < 0.0)) & ~first | ~finite
     finished = (q[0] > terrain.FINISH_X) & ~first
     shaping = _shaping(q)

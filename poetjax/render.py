@@ -117,7 +117,7 @@ def leg_corners(q, legs) -> np.ndarray:
 
 def standing_q(legs, x: float = 0.0, ground: float = 0.0) -> np.ndarray:
     """q (7,) of a body standing upright on flat ``ground`` at hull x: joint angles 0, the lowest
-    corner touching (the start pose of ``env.reset`` without its 1 cm clearance)."""
+    corner touching (the start pose of ``env.reset`` without its clearance: skin + 1 cm)."""
     depth = float(walker.leg_depth(np.asarray(legs, np.float32)))
     return np.array([x, ground + depth, 0.0, 0.0, 0.0, 0.0, 0.0])
 

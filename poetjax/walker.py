@@ -53,11 +53,17 @@ FRICTION = float(np.sqrt(2.5 * 0.2))  # Box2D mixes frictions by geometric mean:
 SOLREF = (2 * DT, 1.0)  # time constant >= 2 dt is the stable minimum of soft constraints
 SOLIMP = (0.99, 0.99, 0.001, 0.5, 2.0)  # near-hard contacts: light legs carry a 5.4 kg hull
 SPECULATIVE_MARGIN = 0.25  # m
-CONTACT_BAUMGARTE = 0.2  # 0: MuJoCo soft contacts (SOLREF / SOLIMP) instead of hard rows
+CONTACT_BAUMGARTE = 0.2  # hard rows' velocity push-out without POSITION_SOLVE; 0: MuJoCo soft rows
 VERTEX_CONTACTS = False  # terrain vertices against the segment boxes' sides: off, see docs/design.md
-CONTACT_SLOP = 0.002  # m of penetration left uncorrected (Box2D: 0.005)
-LIMIT_MARGIN = 0.1  # rad
-LIMIT_BAUMGARTE = 0.2
+CONTACT_SKIN = 0.02  # m: Box2D's polygon radius + edge radius; contact acts within it
+CONTACT_SLOP = 0.0025  # m of skin overlap left uncorrected (Box2D's feet rest 1.75 cm up)
+LIMIT_MARGIN = 0.1  # rad: a limit this close may not be crossed within a substep (speculative)
+LIMIT_BAUMGARTE = 0.2  # velocity push-back of a violated limit without POSITION_SOLVE
+LIMIT_SLOP = 2.0 * np.pi / 180.0  # rad past a limit left uncorrected (Box2D's angular slop)
+LIMIT_MAX_CORRECTION = 8.0 * np.pi / 180.0  # rad per substep (Box2D's b2_maxAngularCorrection)
+POSITION_SOLVE = True  # Box2D's split: overlaps and violated limits corrected in positions after
+# the step (_position_correction), not by velocity added to the rows (docs/design.md)
+CONTACT_POSITION_FACTOR = 0.5  # of the skin overlap past CONTACT_SLOP corrected per substep
 
 NQ = 7  # rootx, rootz, rooty, hip_l, knee_l, hip_r, knee_r
 HINGE_DOFS = np.array([3, 4, 5, 6])
@@ -293,9 +299,11 @@ def leg_depth(legs: jax.Array) -> jax.Array:
     return -HIP_ANCHOR_Z + jnp.maximum(*deepest)
 
 
-def initial_q(legs: jax.Array, ground_z: jax.Array, x0: float, clearance: float = 0.01):
+def initial_q(legs: jax.Array, ground_z: jax.Array, x0: float,
+              clearance: float = CONTACT_SKIN + 0.01):
     """Generalised position (7,) with all joint angles 0 (legs down at Box2D's reference splay)
-    and the lowest box corner ``clearance`` above ``ground_z``: hull origin at x0."""
+    and the lowest box corner ``clearance`` above ``ground_z`` (default: 1 cm above the contact
+    skin): hull origin at x0."""
     z0 = ground_z + leg_depth(legs) + clearance
     return jnp.array([x0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).at[1].set(z0)
 
@@ -336,6 +344,7 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     # speculative row that forbids closing the gap by more than dist in this step (stops fast
     # impacts at the surface). Warm start: each candidate's own forces of the last substep.
     dist_all, normal_all, point_all = candidates(tx, ty, legs, x)
+    dist_all = dist_all - CONTACT_SKIN  # gap to the contact surface (Box2D's skins)
     sel = jnp.sort(jax.lax.top_k(-dist_all, NUM_SLOTS)[1])
     dist, normal, point = dist_all[sel], normal_all[sel], point_all[sel]
     lam_c = phys.lam[: 2 * NUM_CAND].reshape(NUM_CAND, 2)
@@ -356,24 +365,29 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     spec_r = jnp.stack([spec, jnp.zeros_like(spec)], 1).reshape(-1)
     aref_spec = (-jnp.maximum(pos_c, 0.0) / DT - rows_c @ qd) / DT
 
-    # --- joint limits on the four hinges: hard, speculative rows (Box2D-like) -------------
-    # a limit within LIMIT_MARGIN may not be crossed in this step; a violated one is pushed back
-    # with Baumgarte factor LIMIT_BAUMGARTE. Soft limits cannot hold an 80 N m motor on a light leg.
+    # --- joint limits on the four hinges: hard, speculative rows ----------------------------
+    # a limit within LIMIT_MARGIN may not be crossed in this step; a violated one may not be
+    # violated further (and is rotated back by the position solve after the step). Soft limits
+    # cannot hold an 80 N m motor on a light leg.
     qh = q[HINGE_DOFS]
     pmin, pmax = qh - LIMIT_LO, LIMIT_HI - qh
     pos_l = jnp.minimum(pmin, pmax)
     side = jnp.where(pmin < pmax, 1.0, -1.0)
     rows_l = jnp.eye(NQ)[HINGE_DOFS] * side[:, None]
     act_l = pos_l < LIMIT_MARGIN
-    target_l = -jnp.where(pos_l >= 0.0, pos_l, LIMIT_BAUMGARTE * pos_l) / DT
+    push_back = 0.0 if POSITION_SOLVE else LIMIT_BAUMGARTE
+    target_l = -jnp.where(pos_l >= 0.0, pos_l, push_back * pos_l) / DT
     aref_l = (target_l - rows_l @ qd) / DT
 
     # --- soft contact reference accelerations (MuJoCo solref/solimp) -----------------------
     params = jnp.array(SOLREF + SOLIMP)
     imp, aref_c = jax.vmap(_imp_aref, in_axes=(None, 0, 0))(params, pos_c, rows_c @ qd)
-    if CONTACT_BAUMGARTE:  # hard rows: a penetration past CONTACT_SLOP is pushed out at
-        # CONTACT_BAUMGARTE of its depth per step (Box2D's slop and position correction)
+    if CONTACT_BAUMGARTE:  # hard rows: a touching corner may not close in further (Box2D's
+        # velocity constraint); its overlap past CONTACT_SLOP is removed by the position solve
+        # or, without it, pushed out at CONTACT_BAUMGARTE of its depth per step as velocity
         v_out = -CONTACT_BAUMGARTE * jnp.minimum(pos_c + CONTACT_SLOP, 0.0) / DT
+        if POSITION_SOLVE:
+            v_out = jnp.zeros_like(v_out)
         aref_c = (v_out - rows_c @ qd) / DT
         imp = jnp.ones_like(imp)  # unregularised (measured better than keeping imp's 1 %)
     aref_c = jnp.where(spec_r, aref_spec, aref_c)
@@ -405,11 +419,35 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
 
     st = st.replace(qf_smooth=qf, qf_constraint=rows.T @ lam)
     st = integrator.integrate(sys, st)
+    dq = DT * st.qd  # the step's own position change (linearised)
+    if POSITION_SOLVE:
+        fix = _position_correction(minv, row_n, dist, rows_l, pos_l, st.qd)
+        st = st.replace(q=st.q + fix)
+        dq = dq + fix
     stored = jnp.zeros((NUM_CAND, 2)).at[sel].set(lam[CONTACT_ROWS].reshape(NUM_SLOTS, 2))
-    after = dist + DT * (row_n @ st.qd)
+    after = dist + row_n @ dq
     dist_out = dist_all.at[sel].set(jnp.minimum(dist, after))
     return Physics(q=st.q, qd=st.qd, lam=jnp.concatenate([stored.reshape(-1), lam[NUM_ROWS - 8:]])
                    ), dist_out
+
+
+def _position_correction(minv, row_n, dist, rows_l, pos_l, qd):
+    """Position change (NQ,) that pushes the contacts' skin overlap past CONTACT_SLOP out by
+    CONTACT_POSITION_FACTOR of its depth and rotates a hinge past its limit by more than LIMIT_SLOP
+    back (at most LIMIT_MAX_CORRECTION), in one projected solve over the normal and limit rows
+    (mass-weighted, as Box2D's position iterations): a correction moves positions only, so it
+    adds no velocity. Errors are linearised at the end of the step (dist + DT * row . qd)."""
+    gap = dist + DT * (row_n @ qd)  # (NUM_SLOTS,)
+    lim = pos_l + DT * (rows_l @ qd)  # (4,) signed distance inside the range
+    t_c = -CONTACT_POSITION_FACTOR * jnp.minimum(gap + CONTACT_SLOP, 0.0)
+    t_l = jnp.minimum(-jnp.minimum(lim + LIMIT_SLOP, 0.0), LIMIT_MAX_CORRECTION)
+    rows = jnp.concatenate([row_n, rows_l])
+    target = jnp.concatenate([t_c, t_l])
+    a = rows @ minv @ rows.T
+    active = jnp.concatenate([gap < 0.0, lim < 0.0])  # touching contacts hold even at no error
+    lam = solver.pgs(a, -target, jnp.zeros_like(target), jnp.full_like(target, jnp.inf),
+                     jnp.zeros_like(target), active, SOLVER_SWEEPS)
+    return minv @ (rows.T @ lam)
 
 
 def _locked_guess(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_l, locked):

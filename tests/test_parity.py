@@ -110,11 +110,6 @@ def test_settled_stance_runs_and_box2d_stands_on_the_hold(stance):
     assert 1.0 < p["height"] < 2.6 and abs(p["angle"]) < 0.3, p
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 14 parity target not met: with Box2D's hip reference angles (thighs splayed +-0.05 rad "
-    "at hip 0) the held stance stands, 2.532 m / 0.010 rad against Box2D's 2.559 m / -0.007 rad at "
-    "step 60, 2.6 cm short of the 1 cm target (it tipped onto its hull without them: 0.825 m with "
-    "the box legs of f2edc6a). When it passes, remove this marker."))
 def test_held_stance_height_within_1cm_of_box2d(stance):
     assert abs(stance["held"]["gap"]["height"]) < 0.01, stance["held"]
     assert abs(stance["held"]["gap"]["angle"]) < 0.05, stance["held"]

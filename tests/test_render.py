@@ -84,7 +84,7 @@ def test_hull_and_standing_pose():
     q = render.standing_q(LEGS, x=2.0, ground=0.5)
     feet = render.leg_corners(q, LEGS)[[1, 3], 2:].reshape(-1, 2)
     assert np.isclose(feet[:, 1].min(), 0.5)  # the longer leg touches the ground
-    # the same pose as env.reset's start (minus its 1 cm clearance)
+    # the same pose as env.reset's start (minus its clearance: skin + 1 cm)
     q0 = np.asarray(walker.initial_q(jnp.asarray(LEGS), 0.5, 2.0, clearance=0.0))
     np.testing.assert_allclose(q, q0, atol=1e-6)
 

@@ -121,14 +121,18 @@ def test_raycast_and_hull_overlap_analytic():
     sy = jnp.array([0, 0, 0.5, 0.5, 0, 0] + [0] * 10, jnp.float32)
     assert contacts.polygon_hits_ground(sx, sy, hull + jnp.array([2.2, 0.6]))
     assert not contacts.polygon_hits_ground(sx, sy, hull + jnp.array([2.2, 0.8]))
+    # with Box2D's skins (margin): the lowest hull vertex 3.3 cm above flat ground / the stump top
+    for gx, gy, off in ((tx, ty, [2.0, 0.3]), (sx, sy, [2.2, 0.8])):
+        assert contacts.polygon_hits_ground(gx, gy, hull + jnp.array(off), margin=0.04)
+        assert not contacts.polygon_hits_ground(gx, gy, hull + jnp.array(off), margin=0.03)
 
 
 def test_initial_pose_puts_the_lowest_foot_just_above_ground():
     legs = jnp.asarray(morphology.HIGH).at[3].set(20.0)  # left lower leg shorter
-    q = walker.initial_q(legs, jnp.float32(3.0), 4.0, clearance=0.01)
+    q = walker.initial_q(legs, jnp.float32(3.0), 4.0)
     tx, ty = _flat(200, 3.0)
     d = walker.leg_distances(walker.body_system(legs), legs, tx, ty, q)
-    np.testing.assert_allclose(jnp.min(d), 0.01, atol=1e-5)
+    np.testing.assert_allclose(jnp.min(d), walker.CONTACT_SKIN + 0.01, atol=1e-5)  # 1 cm off the skin
     assert np.all(np.asarray(d) > 0)
 
 
@@ -147,10 +151,10 @@ def _corner_bodies() -> np.ndarray:
 def test_boxes_are_the_segments_w_by_h_and_the_start_pose_is_flat_footed(legs):
     """Each segment collides as its Box2D box: the corners span w x h, and at the start pose (legs
     at Box2D's +-0.05 rad reference splay) a bottom corner of a shin is the lowest point, 1 cm above
-    the ground (the widest and shortest segments included: no end sphere reaches past a segment's
-    end), each shin's two bottom corners w sin(0.05) apart in height."""
+    the contact skin (the widest and shortest segments included: no end sphere reaches past a
+    segment's end), each shin's two bottom corners w sin(0.05) apart in height."""
     legs = jnp.asarray(legs)
-    q = walker.initial_q(legs, jnp.float32(1.0), 3.0, clearance=0.01)
+    q = walker.initial_q(legs, jnp.float32(1.0), 3.0)
     x, _ = walker._kin(walker.body_system(legs), q, jnp.zeros(walker.NQ))
     c = np.asarray(walker.box_corners(legs, x))  # (4 segments, 4 corners, 2)
     w, h = np.asarray(legs)[0::2] / SCALE, np.asarray(legs)[1::2] / SCALE
@@ -159,17 +163,18 @@ def test_boxes_are_the_segments_w_by_h_and_the_start_pose_is_flat_footed(legs):
     tx, ty = _flat(200, 1.0)
     d = np.asarray(walker.leg_distances(walker.body_system(legs), legs, tx, ty, q)).reshape(4, 5)
     feet = d[[1, 3]][:, 2:4]  # bottom corners of both shins
-    np.testing.assert_allclose(feet.min(), 0.01, atol=1e-5)
+    lowest = walker.CONTACT_SKIN + 0.01
+    np.testing.assert_allclose(feet.min(), lowest, atol=1e-5)
     np.testing.assert_allclose(np.abs(feet[:, 0] - feet[:, 1]), w[[1, 3]] * np.sin(0.05),
                                rtol=1e-3, atol=1e-6)
-    assert d.min() >= 0.01 - 1e-5 and d.argmin() % 5 in (2, 3)  # a shin's bottom corner
+    assert d.min() >= lowest - 1e-5 and d.argmin() % 5 in (2, 3)  # a shin's bottom corner
 
 
 def test_no_body_at_the_bounds_corners_sinks_into_flat_ground():
     """32 bodies at the corners of the morphology bounds, their first 5 zero-action steps on flat
-    ground (the landing from the 1 cm start clearance): no box corner gets deeper than 5 mm, and
-    the widest-shortest body stands on the box corners of a foot (both bottom corners of a shin
-    touching). Later, a long-legged body balancing on one foot's corner sinks up to ~2 cm
+    ground (the landing from the 1 cm start clearance): no box gets more than 5 mm into the
+    contact skin, and the widest-shortest body stands on the box corners of a foot (both bottom
+    corners of a shin resting in the skin). Later, a long-legged body balancing on one foot's corner sinks up to ~2 cm
     before it falls (docs/design.md, "Box legs")."""
     from poetjax import env, terrain
 
@@ -186,7 +191,7 @@ def test_no_body_at_the_bounds_corners_sinks_into_flat_ground():
     wide = jax.tree.map(lambda a: a[-1], s)
     d = np.asarray(walker.leg_distances(walker.body_system(wide.legs), wide.legs, wide.tx,
                                         wide.ty, wide.phys.q)).reshape(4, 5)
-    feet = d[[1, 3]][:, 2:4]  # bottom corners of both shins
+    feet = d[[1, 3]][:, 2:4] - walker.CONTACT_SKIN  # bottom corners of both shins, off the skin
     # a flat foot: both bottom corners of a shin on the ground (the other leg, splayed +-0.05 rad
     # as in Box2D, may still be landing)
     assert np.all(np.abs(feet) < 0.005, axis=1).any() and feet.min() > -0.005, d
