@@ -34,6 +34,9 @@ the same action sequences or the same 24-40-40-4 controllers, and the 1000-step 
    action; the RMS difference of the resulting generalised velocities per dof, over all steps and
    split by whether Box2D reports a lower leg on the ground. A gap that survives from identical
    states is the dynamics' own, not an accumulated divergence.
+6. **Tracking** (``heuristic_tracking``): gymnasium's heuristic from Box2D's own state at step 30
+   (one bent leg down), both simulators on: the steps until hull x / height differ by 2 cm or an
+   angle by 0.05 rad, and the largest gaps.
 
 The JSON has a section per comparison and ``"physics"``: the poetjax commit and the hashes of the
 physics sources the figures belong to.
@@ -279,6 +282,43 @@ def heuristic_walk(seeds=(0, 1), max_steps: int = env.MAX_STEPS) -> dict:
     return out
 
 
+def heuristic_tracking(start: int = 30, steps: int = 70, seed: int = 0) -> dict:
+    """gymnasium's heuristic controller on flat ground (push 0): Box2D runs it to step ``start``
+    (past gymnasium's dislocated start, docs/design.md), then both simulators continue from Box2D's
+    state with their own copy of the controller for ``steps`` steps. {start, steps, max_gap: {x,
+    height, angle, joints} (m / rad, largest over the steps), tracked_steps (steps before any gap
+    exceeds 2 cm / 0.05 rad), final_x: {gymnasium, poetjax}}: how long the physics agree on a
+    closed-loop gait from one state."""
+    import copy
+    from gymnasium.envs.box2d.bipedal_walker import BipedalWalkerHeuristics
+
+    e = b2.ParityWalker(flat=True)
+    og, _ = e.reset(seed=seed, options={"push": 0.0})
+    hg = BipedalWalkerHeuristics()
+    for _ in range(int(start)):
+        og, *_ = e.step(hg.step_heuristic(og))
+    hp = copy.deepcopy(hg)
+    q0, qd0 = box2d_generalized(e)
+    base = _step_one(initial_states(_flat_y()[None], [0.0]), jnp.zeros(4))
+    s = base.replace(phys=walker.Physics(q=jnp.asarray(q0)[None], qd=jnp.asarray(qd0)[None],
+                                         lam=jnp.zeros((1, walker.NUM_LAM))))
+    op, gaps = og.copy(), []
+    for _ in range(int(steps)):
+        og, _, term, *_ = e.step(hg.step_heuristic(og))
+        s = _step_one(s, jnp.asarray(np.clip(hp.step_heuristic(op), -1, 1), jnp.float32))
+        op = np.asarray(s.obs[0], np.float64)
+        if term or bool(s.done[0]):
+            break
+        d = np.abs(np.asarray(s.phys.q[0], np.float64) - box2d_generalized(e)[0])
+        gaps.append([d[0], d[1], d[2], d[3:].max()])
+    g = np.asarray(gaps).reshape(-1, 4)
+    bad = (g[:, :2] > 0.02).any(1) | (g[:, 2:] > 0.05).any(1)
+    return {"start": int(start), "steps": len(g),
+            "max_gap": dict(zip(("x", "height", "angle", "joints"), g.max(0).tolist())),
+            "tracked_steps": int(np.argmax(bad)) if bad.any() else len(g),
+            "final_x": {"gymnasium": float(e.hull.position.x), "poetjax": float(s.phys.q[0, 0])}}
+
+
 DOF_NAMES = ("hull vx", "hull vz", "hull omega", "hip 1", "knee 1", "hip 2", "knee 2")
 
 
@@ -424,6 +464,11 @@ def table(res: dict) -> str:
         lines.append(f"gymnasium heuristic, seed {seed}: return {g['ret']:.1f} / {p['ret']:.1f}, "
                      f"final x {g['final_x']:.2f} / {p['final_x']:.2f} m after {g['length']:.0f} / "
                      f"{p['length']:.0f} steps (Box2D / poetjax)")
+    tr = res.get("tracking")
+    if tr:
+        lines.append(f"heuristic from Box2D's state at step {tr['start']}: tracked "
+                     f"{tr['tracked_steps']} of {tr['steps']} steps (2 cm / 0.05 rad); final x "
+                     f"{tr['final_x']['gymnasium']:.2f} / {tr['final_x']['poetjax']:.2f} m")
     os_ = res.get("one_step")
     if os_:
         for group in ("foot_contact", "no_contact"):
@@ -468,6 +513,7 @@ def main(argv=None) -> dict:
     res["stance"] = settled_stance()
     res["gait"] = scripted_gait()
     res["heuristic"] = heuristic_walk()
+    res["tracking"] = heuristic_tracking()
     res["one_step"] = one_step_gaps()
     if not a.skip_random:
         res["random"] = random_controllers(a.controllers, a.seed, a.processes, a.max_steps)

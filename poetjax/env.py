@@ -27,6 +27,9 @@ CONTACT_MARGIN = 0.001  # a lower leg touches within 1 mm of the contact skin (B
 # speculative rows land corners exactly on the skin, so the flag needs a margin against round-off)
 # the knees start at 0, outside [-1.6, -0.1]; limit overshoot counts from this step on
 LIMIT_GRACE = 5
+# a generalised speed past this (m/s, rad/s) is a solver blow-up, treated as non-finite physics:
+# the fastest real ones seen are a light shin's impacts, ~26 rad/s (docs/design.md, "Non-finite")
+MAX_SPEED = 200.0
 VIEW_W, VIEW_H = 600.0 / walker.SCALE, 400.0 / walker.SCALE
 
 
@@ -102,7 +105,7 @@ def _advance(st: WalkerState, action: jax.Array, max_steps: int) -> WalkerState:
     cap = walker.MOTOR_TORQUE * mag
     ph, dmin = _physics(st, target, cap, jnp.where(first, st.push, 0.0))
     finite = jnp.all(jnp.isfinite(ph.q)) & jnp.all(jnp.isfinite(ph.qd)) & jnp.all(
-        jnp.isfinite(ph.lam))
+        jnp.isfinite(ph.lam)) & jnp.all(jnp.abs(ph.qd) < MAX_SPEED)
     ph = jax.tree.map(lambda new, old: jnp.where(finite, new, old), ph, st.phys)
     touch = jnp.min(dmin[jnp.asarray(walker.SHIN_CANDS)], -1) < CONTACT_MARGIN  # (2,) shins
     nxt = st.replace(phys=ph, t=st.t + jnp.where(first, 0, 1).astype(jnp.int32),

@@ -64,6 +64,7 @@ LIMIT_MAX_CORRECTION = 8.0 * np.pi / 180.0  # rad per substep (Box2D's b2_maxAng
 POSITION_SOLVE = True  # Box2D's split: overlaps and violated limits corrected in positions after
 # the step (_position_correction), not by velocity added to the rows (docs/design.md)
 CONTACT_POSITION_FACTOR = 0.5  # of the skin overlap past CONTACT_SLOP corrected per substep
+CONTACT_MAX_CORRECTION = 0.05  # m per substep (Box2D's b2_maxLinearCorrection is 0.2 per iteration)
 
 NQ = 7  # rootx, rootz, rooty, hip_l, knee_l, hip_r, knee_r
 HINGE_DOFS = np.array([3, 4, 5, 6])
@@ -431,6 +432,11 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
                    ), dist_out
 
 
+# the largest position change one correction may make per dof (x, z, pitch, hinges: m / rad):
+# a bound against an unconverged solve on a light leg (a knee once spun 166 rad without it)
+_MAX_DQ = np.array([CONTACT_MAX_CORRECTION] * 2 + [LIMIT_MAX_CORRECTION] * 5, np.float32)
+
+
 def _position_correction(minv, row_n, dist, rows_l, pos_l, qd):
     """Position change (NQ,) that pushes the contacts' skin overlap past CONTACT_SLOP out by
     CONTACT_POSITION_FACTOR of its depth and rotates a hinge past its limit by more than LIMIT_SLOP
@@ -439,7 +445,8 @@ def _position_correction(minv, row_n, dist, rows_l, pos_l, qd):
     adds no velocity. Errors are linearised at the end of the step (dist + DT * row . qd)."""
     gap = dist + DT * (row_n @ qd)  # (NUM_SLOTS,)
     lim = pos_l + DT * (rows_l @ qd)  # (4,) signed distance inside the range
-    t_c = -CONTACT_POSITION_FACTOR * jnp.minimum(gap + CONTACT_SLOP, 0.0)
+    t_c = jnp.minimum(-CONTACT_POSITION_FACTOR * jnp.minimum(gap + CONTACT_SLOP, 0.0),
+                      CONTACT_MAX_CORRECTION)
     t_l = jnp.minimum(-jnp.minimum(lim + LIMIT_SLOP, 0.0), LIMIT_MAX_CORRECTION)
     rows = jnp.concatenate([row_n, rows_l])
     target = jnp.concatenate([t_c, t_l])
@@ -447,7 +454,7 @@ def _position_correction(minv, row_n, dist, rows_l, pos_l, qd):
     active = jnp.concatenate([gap < 0.0, lim < 0.0])  # touching contacts hold even at no error
     lam = solver.pgs(a, -target, jnp.zeros_like(target), jnp.full_like(target, jnp.inf),
                      jnp.zeros_like(target), active, SOLVER_SWEEPS)
-    return minv @ (rows.T @ lam)
+    return jnp.clip(minv @ (rows.T @ lam), -_MAX_DQ, _MAX_DQ)
 
 
 def _locked_guess(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_l, locked):

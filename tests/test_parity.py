@@ -123,6 +123,16 @@ def test_heuristic_walk_plays_gymnasiums_controller_in_both():
     assert r["poetjax"]["ret"] < 0 and r["gymnasium"]["ret"] < 0  # torque cost, no fall
 
 
+def test_heuristic_gait_from_a_box2d_state_tracks_box2d():
+    """From Box2D's state at step 30 of gymnasium's heuristic (standing on one bent leg), the two
+    simulators agree for the next 60 steps to 2 cm in hull x / height and 0.05 rad in every angle
+    (measured 70 steps; without the 2 cm contact skin the supporting hip swung back within 15 and
+    the hull sank 1.3 m, docs/design.md)."""
+    r = parity.heuristic_tracking(start=30, steps=60)
+    assert r["steps"] == 60 and r["tracked_steps"] == 60, r
+    assert r["max_gap"]["height"] < 0.02 and r["max_gap"]["joints"] < 0.05, r
+
+
 def test_box2d_state_maps_onto_poetjax_coordinates():
     """Box2D's bodies placed by poetjax's kinematics from box2d_generalized's q: the knee joints
     land on Box2D's knee anchors (to Box2D's own joint error), and one_step_gaps runs."""
