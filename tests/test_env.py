@@ -117,9 +117,10 @@ def test_joint_limits_hold_under_full_torque(sign):
 
 def test_lightest_legs_hold_limits_under_random_controllers():
     """Random full-scale controllers on rough ground, the lightest legs, 100 steps: the recorded
-    overshoot stays small. Measured on these 12 episodes: worst 0.28 rad with box legs (0.11
-    with the sphere-ended legs of 2ccec7a; the plain-PGS solver of d20f02c^ 0.55 rad, 0.45-0.55
-    per seed), see docs/design.md."""
+    overshoot stays within Box2D's 2 degree angular slop. Measured on these 12 episodes: worst
+    0.035 rad with the position solve (0.31 without it, with the contact skin; 0.28 with box legs
+    before the skin, 0.11 with the sphere-ended legs of 2ccec7a; the plain-PGS solver of d20f02c^
+    0.55 rad), see docs/design.md."""
     legs = jnp.broadcast_to(jnp.asarray(morphology.LOW), (B, 8))
     worst = []
     for seed in (2, 4, 5):
@@ -131,7 +132,7 @@ def test_lightest_legs_hold_limits_under_random_controllers():
         assert _finite(s.phys)
         worst.append(np.asarray(s.max_limit))
     worst = np.concatenate(worst)
-    assert worst.max() < 0.3, worst
+    assert worst.max() < walker.LIMIT_SLOP + 0.01, worst
 
 
 def test_extreme_bodies_on_hard_terrain_stay_finite():
