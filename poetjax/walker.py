@@ -386,9 +386,8 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     if CONTACT_BAUMGARTE:  # hard rows: a touching corner may not close in further (Box2D's
         # velocity constraint); its overlap past CONTACT_SLOP is removed by the position solve
         # or, without it, pushed out at CONTACT_BAUMGARTE of its depth per step as velocity
-        v_out = -CONTACT_BAUMGARTE * jnp.minimum(pos_c + CONTACT_SLOP, 0.0) / DT
-        if POSITION_SOLVE:
-            v_out = jnp.zeros_like(v_out)
+        push_out = 0.0 if POSITION_SOLVE else CONTACT_BAUMGARTE
+        v_out = -push_out * jnp.minimum(pos_c + CONTACT_SLOP, 0.0) / DT
         aref_c = (v_out - rows_c @ qd) / DT
         imp = jnp.ones_like(imp)  # unregularised (measured better than keeping imp's 1 %)
     aref_c = jnp.where(spec_r, aref_spec, aref_c)
