@@ -1,6 +1,7 @@
 """Geometry against the terrain polyline: sphere contacts, hull overlap and lidar rays.
 
-The terrain is the boundary of the solid below it, an x-sorted polyline ``(tx, ty)`` of N points
+The terrain is the boundary of the solid below it, an x-sorted polyline ``(tx, ty)`` of N points,
+continued flat before its first point
 (repeated x = vertical wall). Every query looks only at a fixed-size window of points found with
 ``searchsorted``, so cost is independent of N and uniform under vmap. 2D points are (x, height).
 """
@@ -55,6 +56,10 @@ def sphere_contact(tx: jax.Array, ty: jax.Array, centre: jax.Array, radius: jax.
     idx = _window(tx, centre[0] - radius, window, back=2)
     a = jnp.stack([tx[idx[:-1]], ty[idx[:-1]]], -1)
     b = jnp.stack([tx[idx[1:]], ty[idx[1:]]], -1)
+    # the ground goes on flat before the polyline's first point: without this segment a foot
+    # reaching past x = tx[0] below its height measured a deep contact with that end point
+    a = jnp.concatenate([jnp.stack([tx[:1] - FAR, ty[:1]], -1), a])
+    b = jnp.concatenate([jnp.stack([tx[:1], ty[:1]], -1), b])
     c, d2 = _closest_on_segments(centre, a, b)
     k = jnp.argmin(d2)
     d = jnp.sqrt(d2[k] + 1e-12)

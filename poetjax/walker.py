@@ -35,6 +35,7 @@ DT = 0.01  # physics time step (Box2D original: one 20 ms step per frame)
 SUBSTEPS = 2  # physics steps per env step: 2 x 10 ms = 20 ms
 SOLVER_SWEEPS = 8  # projected Gauss-Seidel sweeps per substep, from the welded warm start
 LOCK_SWEEPS = 8  # sweeps of the welded warm start (_locked_guess); 0 = warm start from lam only
+LOCK_PASSES = 2  # welded solves: the second without the welds the first found pulling
 GRAVITY = 10.0
 HULL_POLY_PX = np.array([(-30, 9), (6, 9), (34, 1), (34, -8), (-30, -8)], np.float64)[::-1]
 HULL_POLY = (HULL_POLY_PX / SCALE).astype(np.float32)  # CCW in (x, z), metres
@@ -56,6 +57,7 @@ SPECULATIVE_MARGIN = 0.25  # m
 CONTACT_BAUMGARTE = 0.2  # hard rows' velocity push-out without POSITION_SOLVE; 0: MuJoCo soft rows
 VERTEX_CONTACTS = False  # terrain vertices against the segment boxes' sides: off, see docs/design.md
 CONTACT_SKIN = 0.02  # m: Box2D's polygon radius + edge radius; contact acts within it
+SPECULATIVE_DEPTH = 0.001  # m inside the skin a speculative row lets its corner land (< CONTACT_SLOP)
 CONTACT_SLOP = 0.0025  # m of skin overlap left uncorrected (Box2D's feet rest 1.75 cm up)
 LIMIT_MARGIN = 0.1  # rad: a limit this close may not be crossed within a substep (speculative)
 LIMIT_BAUMGARTE = 0.2  # velocity push-back of a violated limit without POSITION_SOLVE
@@ -364,7 +366,10 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     pos_c = jnp.repeat(dist, 2)
     act_c = jnp.stack([touching | spec, touching], 1).reshape(-1)
     spec_r = jnp.stack([spec, jnp.zeros_like(spec)], 1).reshape(-1)
-    aref_spec = (-jnp.maximum(pos_c, 0.0) / DT - rows_c @ qd) / DT
+    # a speculative row lets its corner land just inside the skin, touching (with friction) and
+    # left there by the position solve: stopped at the surface, a foot rested on frictionless
+    # speculative rows, and random controllers fell ~30 % sooner than in Box2D
+    aref_spec = (-(jnp.maximum(pos_c, 0.0) + SPECULATIVE_DEPTH) / DT - rows_c @ qd) / DT
 
     # --- joint limits on the four hinges: hard, speculative rows ----------------------------
     # a limit within LIMIT_MARGIN may not be crossed in this step; a violated one may not be
@@ -461,9 +466,22 @@ def _locked_guess(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side,
     (4,) welded at their limit velocity (side * target_l), solved by PGS in the reduced
     coordinates (their dofs eliminated from minv (7, 7)); the welds' torques become the limit
     forces. A leg welded to the hull moves with the hull's mass, which plain Gauss-Seidel at a
-    360:1 hull/leg mass ratio propagates only over many sweeps. A weld that should let go (its
-    force < 0) is clipped to 0 and released by the full PGS that follows, which needs its
-    SOLVER_SWEEPS = 8 for that (with 4, such wrong guesses occasionally flung a light leg)."""
+    360:1 hull/leg mass ratio propagates only over many sweeps. A weld whose torque comes out
+    pulling (< 0) is let go and the guess solved again without it (LOCK_PASSES): left to the full
+    PGS, such a weld's contact forces, sized for a leg fused to the hull, once flung a 0.015 kg
+    knee to 47 rad/s within its SOLVER_SWEEPS."""
+    guess, lim = _weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side,
+                            target_l, locked)
+    for _ in range(LOCK_PASSES - 1):
+        locked = locked & (lim > 0.0)
+        guess, lim = _weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, guess, qd, side,
+                                target_l, locked)
+    return guess
+
+
+def _weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_l, locked):
+    """One welded solve of ``_locked_guess``: (guess (NUM_ROWS,), weld torques (4,) signed so
+    that > 0 pushes away from the limit)."""
     v_weld = side * target_l
     acc = jnp.where(locked, (v_weld - qd[HINGE_DOFS]) / DT, 0.0)  # prescribed hinge accelerations
     a_l = jnp.zeros(NQ).at[HINGE_DOFS].set(acc)
@@ -483,9 +501,10 @@ def _locked_guess(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side,
     mr = MOTOR_ROWS
     m0 = jnp.clip(lam0[mr], lo[mr], hi[mr])
     lim = side * (tau - m0)
-    return jnp.concatenate([lam1[CONTACT_ROWS],
-                            jnp.where(locked, jnp.maximum(lim, 0.0), lam1[LIMIT_ROWS]),
-                            jnp.where(locked, m0, lam1[mr])])
+    guess = jnp.concatenate([lam1[CONTACT_ROWS],
+                             jnp.where(locked, jnp.maximum(lim, 0.0), lam1[LIMIT_ROWS]),
+                             jnp.where(locked, m0, lam1[mr])])
+    return guess, jnp.where(locked, lim, 0.0)
 
 
 def leg_distances(sys, legs, tx, ty, q):

@@ -175,13 +175,16 @@ def test_evaluate_matches_stepping_and_stops_early():
     assert st.ret.shape == (p, r) and st.length.shape == (p, r)
     assert int(st.length.max()) <= horizon
     np.testing.assert_array_equal(st.length < horizon, st.fell | st.finished)
-    # replay one episode by hand with the same key layout
+    # replay one episode by hand with the same key layout: the default body's (the lightest
+    # legs' episodes are chaotic enough for the batched and the single-walker programs' float32
+    # round-off to part them within 25 steps)
     keys = jax.random.split(key, p * r).reshape(p, r, -1)
-    s = jax.jit(env.reset)(keys[1, 0], legs[1], terrain.flat())
+    s = jax.jit(env.reset)(keys[0, 1], legs[0], terrain.flat())
     total = 0.0
     act = jax.jit(policy.apply)
     while not bool(s.done) and int(s.t) < horizon:
-        s = step_1(s, act(w[1], s.obs))
+        s = step_1(s, act(w[0], s.obs))
         total += float(s.reward)
-    np.testing.assert_allclose(st.ret[1, 0], total, rtol=1e-3, atol=1e-2)
+    assert int(s.t) == int(st.length[0, 1])
+    np.testing.assert_allclose(st.ret[0, 1], total, rtol=1e-3, atol=1e-2)
     assert evaluate.make_eval_fn(r, horizon) is evaluate.make_eval_fn(r, horizon)  # jit-cache friendly

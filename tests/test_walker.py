@@ -173,8 +173,9 @@ def test_boxes_are_the_segments_w_by_h_and_the_start_pose_is_flat_footed(legs):
 def test_no_body_at_the_bounds_corners_sinks_into_flat_ground():
     """32 bodies at the corners of the morphology bounds, their first 5 zero-action steps on flat
     ground (the landing from the 1 cm start clearance): no box gets more than 5 mm into the
-    contact skin, and the widest-shortest body stands on the box corners of a foot (both bottom
-    corners of a shin resting in the skin). Later, a long-legged body balancing on one foot's corner sinks up to ~2 cm
+    contact skin; and the widest-shortest body comes to stand on the box corners of a foot (both
+    bottom corners of a shin in the skin at once) within its first 15 steps, as it pivots on the
+    corner it lands on. Later, a long-legged body balancing on one foot's corner sinks up to ~2 cm
     before it falls (docs/design.md, "Box legs")."""
     from poetjax import env, terrain
 
@@ -185,16 +186,20 @@ def test_no_body_at_the_bounds_corners_sinks_into_flat_ground():
                                           terrain.flat())
     s = s.replace(push=jnp.zeros(n))
     step = jax.jit(jax.vmap(env.step))
-    for _ in range(5):
+    flat_foot = []
+    for t in range(15):
         s = step(s, jnp.zeros((n, 4)))
-    assert float(jnp.max(s.max_pen)) < 0.005, np.asarray(s.max_pen)
-    wide = jax.tree.map(lambda a: a[-1], s)
-    d = np.asarray(walker.leg_distances(walker.body_system(wide.legs), wide.legs, wide.tx,
-                                        wide.ty, wide.phys.q)).reshape(4, 5)
-    feet = d[[1, 3]][:, 2:4] - walker.CONTACT_SKIN  # bottom corners of both shins, off the skin
-    # a flat foot: both bottom corners of a shin on the ground (the other leg, splayed +-0.05 rad
-    # as in Box2D, may still be landing)
-    assert np.all(np.abs(feet) < 0.005, axis=1).any() and feet.min() > -0.005, d
+        if t == 4:
+            assert float(jnp.max(s.max_pen)) < 0.005, np.asarray(s.max_pen)
+        wide = jax.tree.map(lambda a: a[-1], s)
+        d = np.asarray(walker.leg_distances(walker.body_system(wide.legs), wide.legs, wide.tx,
+                                            wide.ty, wide.phys.q)).reshape(4, 5)
+        feet = d[[1, 3]][:, 2:4] - walker.CONTACT_SKIN  # bottom corners of both shins, off the skin
+        assert feet.min() > -0.005, (t, d)
+        # a flat foot: both bottom corners of a shin on the ground (the other leg, splayed +-0.05
+        # rad as in Box2D, may still be landing)
+        flat_foot.append(bool(np.all(np.abs(feet) < 0.005, axis=1).any()))
+    assert any(flat_foot), flat_foot
 
 
 def test_terrain_corner_against_a_segment_side():
