@@ -1,9 +1,9 @@
 """Geometry against the terrain polyline: sphere contacts, hull overlap and lidar rays.
 
-The terrain is the boundary of the solid below it, an x-sorted polyline ``(tx, ty)`` of N points,
-continued flat before its first point
-(repeated x = vertical wall). Every query looks only at a fixed-size window of points found with
-``searchsorted``, so cost is independent of N and uniform under vmap. 2D points are (x, height).
+The terrain is the boundary of the solid below it, an x-sorted polyline ``(tx, ty)`` of N points
+(repeated x = vertical wall), continued flat before its first point. Every query looks only at a
+fixed-size window of points found with ``searchsorted``, so cost is independent of N and uniform
+under vmap. 2D points are (x, height).
 """
 
 from __future__ import annotations
