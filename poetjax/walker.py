@@ -36,6 +36,7 @@ SUBSTEPS = 2  # physics steps per env step: 2 x 10 ms = 20 ms
 SOLVER_SWEEPS = 8  # projected Gauss-Seidel sweeps per substep, from the welded warm start
 LOCK_SWEEPS = 8  # sweeps of the welded warm start (_locked_guess); 0 = warm start from lam only
 LOCK_PASSES = 2  # welded solves: the second without the welds the first found pulling
+RELOCK_SWEEPS = 8  # sweeps of the second, warm-started from the first
 GRAVITY = 10.0
 HULL_POLY_PX = np.array([(-30, 9), (6, 9), (34, 1), (34, -8), (-30, -8)], np.float64)[::-1]
 HULL_POLY = (HULL_POLY_PX / SCALE).astype(np.float32)  # CCW in (x, z), metres
@@ -475,11 +476,12 @@ def _locked_guess(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side,
     for _ in range(LOCK_PASSES - 1):
         locked = locked & (lim > 0.0)
         guess, lim = _weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, guess, qd, side,
-                                target_l, locked)
+                                target_l, locked, RELOCK_SWEEPS)
     return guess
 
 
-def _weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_l, locked):
+def _weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_l, locked,
+               sweeps=None):
     """One welded solve of ``_locked_guess``: (guess (NUM_ROWS,), weld torques (4,) signed so
     that > 0 pushes away from the limit)."""
     v_weld = side * target_l
@@ -495,7 +497,8 @@ def _weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, ta
     b1 = rows @ (minv_r @ f + a_l) - aref
     # a welded hinge's limit and motor rows have no effect in the reduced coordinates
     act1 = active & ~jnp.concatenate([jnp.zeros(2 * NUM_SLOTS, bool), locked, locked])
-    lam1 = solver.pgs(a1, b1, lo, hi, lam0, act1, LOCK_SWEEPS, ROW_ORDER, PAIRS, side)
+    lam1 = solver.pgs(a1, b1, lo, hi, lam0, act1, LOCK_SWEEPS if sweeps is None else sweeps,
+                      ROW_ORDER, PAIRS, side)
     qdd = minv_r @ (f + rows.T @ lam1) + a_l
     tau = (mm @ qdd - qf - rows.T @ lam1)[HINGE_DOFS]  # torque the welds carry
     mr = MOTOR_ROWS
