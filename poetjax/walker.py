@@ -472,7 +472,7 @@ def _locked_guess(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side,
     PGS, such a weld's contact forces, sized for a leg fused to the hull, once flung a 0.015 kg
     knee to 47 rad/s within its SOLVER_SWEEPS."""
     guess, lim = _weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side,
-                            target_l, locked)
+                            target_l, locked, LOCK_SWEEPS)
     for _ in range(LOCK_PASSES - 1):
         locked = locked & (lim > 0.0)
         guess, lim = _weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, guess, qd, side,
@@ -481,7 +481,7 @@ def _locked_guess(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side,
 
 
 def _weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_l, locked,
-               sweeps=None):
+               sweeps):
     """One welded solve of ``_locked_guess``: (guess (NUM_ROWS,), weld torques (4,) signed so
     that > 0 pushes away from the limit)."""
     v_weld = side * target_l
@@ -497,8 +497,7 @@ def _weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, ta
     b1 = rows @ (minv_r @ f + a_l) - aref
     # a welded hinge's limit and motor rows have no effect in the reduced coordinates
     act1 = active & ~jnp.concatenate([jnp.zeros(2 * NUM_SLOTS, bool), locked, locked])
-    lam1 = solver.pgs(a1, b1, lo, hi, lam0, act1, LOCK_SWEEPS if sweeps is None else sweeps,
-                      ROW_ORDER, PAIRS, side)
+    lam1 = solver.pgs(a1, b1, lo, hi, lam0, act1, sweeps, ROW_ORDER, PAIRS, side)
     qdd = minv_r @ (f + rows.T @ lam1) + a_l
     tau = (mm @ qdd - qf - rows.T @ lam1)[HINGE_DOFS]  # torque the welds carry
     mr = MOTOR_ROWS
