@@ -1,8 +1,11 @@
 """Batched episodes: a whole population x rollouts in one jitted, vmapped call.
 
 ``evaluate(key, weights (P, 2720), legs (P, 8), env_params)`` -> fitness (P,) = mean return of
-``rollouts`` episodes per individual, each with fresh terrain and push. One while-loop steps the
-whole batch in lockstep and stops as soon as every episode has ended; ended episodes are frozen.
+``rollouts`` episodes per individual, each with fresh terrain and push. On an accelerator one
+while-loop steps the whole batch in lockstep and stops as soon as every episode has ended (ended
+episodes are frozen); on a CPU, where a frozen walker costs as much as a live one, the episodes go
+through a queue of ``CPU_SLOTS`` slots per device that start the next episode as one ends
+(``_run_queue``), so an evaluation costs about the summed length of its episodes.
 
 Inputs are validated where they enter: called with concrete arrays (not under ``jit`` / ``vmap``),
 ``episodes`` / ``evaluate`` / ``rollout`` check shapes, leg sizes (``morphology.validate``), the
@@ -31,6 +34,9 @@ from poetjax.checks import is_traced
 from poetjax.ordered import ordered_mean
 
 ROLLOUTS = 4
+# on a CPU an evaluation steps its episodes through a queue of this many slots per device
+# (``_run_queue``); accelerators step all of them in lockstep (docs/design.md, "Episode queue")
+CPU_SLOTS = 128
 
 
 @flax.struct.dataclass
@@ -97,28 +103,93 @@ def check_inputs(weights, legs, env_params, rollouts=ROLLOUTS, max_steps=env.MAX
     terrain.validate(env_params)
 
 
-def _episodes(keys, weights, legs, env_params, max_steps: int) -> EpisodeStats:
-    """Episodes from per-episode keys (P, R, 2): the unvalidated core of ``episodes``."""
-    init = jax.vmap(jax.vmap(env.init, (0, None, None)), (0, 0, None))
-    states = init(keys, legs, env_params)  # the reset step is the loop's first iteration
-    states = states.replace(done=states.done | (max_steps <= 0))
-    s = _run(states, weights, max_steps)
+def _stats(s: env.WalkerState) -> EpisodeStats:
     return EpisodeStats(ret=s.ret, length=s.t, fell=s.fell, finished=s.finished,
                         nonfinite=s.nonfinite, max_pen=s.max_pen,
                         max_limit=s.max_limit, final_x=s.phys.q[..., 0])
 
 
+def _run_queue(states: env.WalkerState, owner: jax.Array, weights: jax.Array, slots: int,
+               max_steps: int) -> EpisodeStats:
+    """Episodes (E,) from their initial states, stepped ``slots`` at a time: a slot whose episode
+    ends takes the next unstarted one (in index order), so the loop's cost follows the episodes'
+    summed length, not E times the longest. ``owner`` (E,) is each episode's row of weights (P, W).
+    Each episode is the same computation as in lockstep; returns its stats (E,)."""
+    e = owner.shape[0]
+    act = jax.vmap(policy.apply)
+    stp = jax.vmap(functools.partial(env.step, max_steps=max_steps))
+    take = lambda tree, idx: jax.tree.map(lambda x: x[idx], tree)
+    slot_ep = jnp.arange(slots, dtype=jnp.int32)
+    out = jax.tree.map(jnp.zeros_like, _stats(states))
+
+    def cond(c):
+        return jnp.any(c[2])
+
+    def body(c):
+        s, ep, live, nxt, out = c
+        s = stp(s, act(weights[owner[ep]], s.obs))
+        ended = live & s.done
+        dst = jnp.where(ended, ep, e)  # out of range: dropped
+        out = jax.tree.map(lambda o, v: o.at[dst].set(v, mode="drop"), out, _stats(s))
+        new_ep = nxt + jnp.cumsum(ended, dtype=jnp.int32) - 1
+        refill = ended & (new_ep < e)
+        fresh = take(states, jnp.minimum(new_ep, e - 1))
+        s = jax.tree.map(lambda f, o: jnp.where(
+            refill.reshape(refill.shape + (1,) * (o.ndim - 1)), f, o), fresh, s)
+        ep = jnp.where(refill, new_ep, ep)
+        return s, ep, (live & ~ended) | refill, nxt + ended.sum(dtype=jnp.int32), out
+
+    c = (take(states, slot_ep), slot_ep, jnp.ones(slots, bool), jnp.int32(slots), out)
+    return jax.lax.while_loop(cond, body, c)[4]
+
+
+def check_slots(slots) -> None:
+    """``slots`` must be None (the platform's rule) or an int >= 1; ValueError otherwise."""
+    if slots is not None and (isinstance(slots, (bool, np.bool_))
+                              or not isinstance(slots, (int, np.integer)) or slots < 1):
+        raise ValueError(f"slots = {slots!r} is invalid: must be None or an int >= 1")
+
+
+def queue_slots(episodes_: int, slots: int | None = None) -> int:
+    """Slots for ``episodes_`` episodes on one device: ``slots`` if given, else CPU_SLOTS on a CPU
+    and all of them elsewhere; never more than the episodes (then: lockstep)."""
+    check_slots(slots)
+    if slots is None:
+        slots = CPU_SLOTS if jax.default_backend() == "cpu" else episodes_
+    return max(1, min(int(slots), episodes_))
+
+
+def _episodes(keys, weights, legs, env_params, max_steps: int,
+              slots: int | None = None) -> EpisodeStats:
+    """Episodes from per-episode keys (P, R, 2): the unvalidated core of ``episodes``. With fewer
+    slots (``queue_slots``) than the P * R episodes they go through a queue (``_run_queue``)."""
+    p, r = keys.shape[:2]
+    init = jax.vmap(jax.vmap(env.init, (0, None, None)), (0, 0, None))
+    states = init(keys, legs, env_params)  # the reset step is the loop's first iteration
+    states = states.replace(done=states.done | (max_steps <= 0))
+    n = queue_slots(p * r, slots)
+    if n == p * r:
+        return _stats(_run(states, weights, max_steps))
+    flat = jax.tree.map(lambda x: x.reshape((p * r,) + x.shape[2:]), states)
+    owner = jnp.repeat(jnp.arange(p, dtype=jnp.int32), r)
+    st = _run_queue(flat, owner, weights, n, max_steps)
+    return jax.tree.map(lambda x: x.reshape((p, r) + x.shape[1:]), st)
+
+
 def episodes(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params,
              rollouts: int = ROLLOUTS, max_steps: int = env.MAX_STEPS,
-             devices: int = 1) -> EpisodeStats:
+             devices: int = 1, slots: int | None = None) -> EpisodeStats:
     """Episodes of every individual: weights (P, 2720), legs (P, 8), one env_params (unbatched)
     -> EpisodeStats with shape (P, rollouts). Concrete inputs are validated (``check_inputs``).
     ``devices`` > 1 splits the individuals over that many devices (``devices.split_rows``): the
-    same keys and episodes, compiled per share (float32 round-off may differ from one device)."""
+    same keys and episodes, compiled per share (float32 round-off may differ from one device).
+    ``slots``: episodes stepped at once per device (None: ``queue_slots``'s platform rule)."""
     check_inputs(weights, legs, env_params, rollouts, max_steps)
+    check_slots(slots)
     p = weights.shape[0]
     keys = jax.random.split(key, p * rollouts).reshape(p, rollouts, -1)
-    run = devices_.split_rows(functools.partial(_episodes, max_steps=max_steps), devices, 3)
+    run = devices_.split_rows(functools.partial(_episodes, max_steps=max_steps, slots=slots),
+                              devices, 3)
     return run(keys, weights, legs, env_params)
 
 
@@ -131,28 +202,32 @@ def rollout(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params,
 
 def evaluate(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params,
              rollouts: int = ROLLOUTS, max_steps: int = env.MAX_STEPS,
-             devices: int = 1) -> jax.Array:
+             devices: int = 1, slots: int | None = None) -> jax.Array:
     """Fitness (P,) = mean return over ``rollouts`` episodes; costs P evaluations."""
-    return ordered_mean(episodes(key, weights, legs, env_params, rollouts, max_steps, devices).ret)
+    return ordered_mean(episodes(key, weights, legs, env_params, rollouts, max_steps, devices,
+                                 slots).ret)
 
 
-def make_eval_fn(rollouts: int = ROLLOUTS, max_steps: int = env.MAX_STEPS, devices: int = 1):
+def make_eval_fn(rollouts: int = ROLLOUTS, max_steps: int = env.MAX_STEPS, devices: int = 1,
+                 slots: int | None = None):
     """An ``EvalFn`` (key, weights (P, 2720), legs (P, 8), env_params) -> fitness (P,) with the
     rollout count, horizon and device split fixed; hashable and stable per arguments so jit caches
     reuse it. ``devices`` > 1: every call's individuals are split over that many devices."""
     if not isinstance(devices, (int, np.integer)) or isinstance(devices, bool) or devices < 1:
         raise ValueError(f"devices = {devices!r} is invalid: must be an int >= 1")
-    return _eval_fn(int(rollouts), int(max_steps), int(devices))
+    check_slots(slots)
+    return _eval_fn(int(rollouts), int(max_steps), int(devices),
+                    None if slots is None else int(slots))
 
 
 @functools.lru_cache(maxsize=None)
-def _eval_fn(rollouts_: int, max_steps: int, devices: int = 1):
+def _eval_fn(rollouts_: int, max_steps: int, devices: int = 1, slots: int | None = None):
     def eval_fn(key, weights, legs, env_params):
-        return evaluate(key, weights, legs, env_params, rollouts_, max_steps, devices)
+        return evaluate(key, weights, legs, env_params, rollouts_, max_steps, devices, slots)
 
     def with_nonfinite(key, weights, legs, env_params):
         """(fitness (P,), nonfinite (P,) int32: episodes whose physics went non-finite)."""
-        st = episodes(key, weights, legs, env_params, rollouts_, max_steps, devices)
+        st = episodes(key, weights, legs, env_params, rollouts_, max_steps, devices, slots)
         return ordered_mean(st.ret), st.nonfinite.sum(-1, dtype=jnp.int32)
 
     eval_fn.__name__ = f"eval_fn_r{rollouts_}_t{max_steps}" + (f"_d{devices}" if devices > 1 else "")
