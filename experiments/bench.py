@@ -28,8 +28,10 @@ Sections (each in one process, one after the other):
 4. **GA**: seconds per ``ga.make_generation`` call of the paper's 192 x 4 rollouts x 1000 steps
    on flat ground (POET's root environment), timing the second call; ``--quick`` uses a reduced
    generation (pop 16, 4 rollouts, 100 steps), labelled ``"quick (reduced)"``. Episodes end early
-   (the evaluation loop stops when all of the batch are done), so this is the real cost of a
-   generation of random controllers, not batch x steps.
+   (on a CPU through the evaluation's episode queue, ``evaluate.CPU_SLOTS`` slots per device that
+   start the next episode as one ends; elsewhere the lockstep loop stops when all of the batch are
+   done), so this is the real cost of a generation of random controllers, not batch x steps.
+   ``queue_slots`` in the JSON records the slot count.
 
 5. **Devices**: lockstep env-steps/s at ``--devices-batch`` (default 768) with the batch split over
    the devices (``NamedSharding`` on the walker axis, ``poetjax.sharding``): on a CPU, in a
@@ -328,6 +330,7 @@ def bench_ga(key: jax.Array, pop_size: int, rollouts: int, max_steps: int, label
         "compile_s": trace_s + xla_s, "trace_s": trace_s, "xla_compile_s": xla_s,
         "first_call_s": first_s, "seconds_per_generation": run_s,
         "best_fitness": float(st.best_fitness), "devices": n_devices,
+        "queue_slots": evaluate.queue_slots(-(-pop_size * rollouts // n_devices)),  # per call, device
     }
 
 

@@ -58,8 +58,8 @@ def test_make_eval_fn_with_nonfinite_counts_per_individual(monkeypatch):
     ret = jnp.array([[1.0, 2.0, 3.0], [-100.0, 5.0, -100.0]])
     nonf = jnp.array([[False, False, False], [True, False, True]])
 
-    def fake_episodes(key, weights, legs, env_params, rollouts, max_steps, devices=1):
-        assert (rollouts, max_steps, devices) == (3, 10, 1)
+    def fake_episodes(key, weights, legs, env_params, rollouts, max_steps, devices=1, slots=None):
+        assert (rollouts, max_steps, devices, slots) == (3, 10, 1, None)
         z = jnp.zeros_like(ret)
         return evaluate.EpisodeStats(ret=ret, length=z, fell=nonf, finished=nonf & False,
                                      nonfinite=nonf, max_pen=z, max_limit=z, final_x=z)
