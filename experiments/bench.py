@@ -330,7 +330,8 @@ def bench_ga(key: jax.Array, pop_size: int, rollouts: int, max_steps: int, label
         "compile_s": trace_s + xla_s, "trace_s": trace_s, "xla_compile_s": xla_s,
         "first_call_s": first_s, "seconds_per_generation": run_s,
         "best_fitness": float(st.best_fitness), "devices": n_devices,
-        "queue_slots": evaluate.queue_slots(-(-pop_size * rollouts // n_devices)),  # per call, device
+        # per eval call and device: split_rows pads the P individuals to a multiple of the devices
+        "queue_slots": evaluate.queue_slots(-(-pop_size // n_devices) * rollouts),
     }
 
 
