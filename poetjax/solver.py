@@ -4,6 +4,8 @@ Under vmap on CPU, LAPACK calls (``jax.scipy.linalg.solve``) dominate a substep 
 mass matrix; an unrolled Cholesky gives the same inverse as elementwise ops (physics-notes).
 ``pgs`` is a fixed-sweep projected Gauss-Seidel for the box-constrained LCP of the constraint
 forces: uniform cost under vmap, warm-startable, converges in a few sweeps on ~24 rows.
+``pgs_impulse`` is the same iteration on A = J M^-1 J^T without forming A (Box2D's sequential
+impulses): the physics step's form, ≈ 3x cheaper under vmap on a CPU (docs/design.md).
 """
 
 from __future__ import annotations
@@ -86,6 +88,72 @@ def pgs(a: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array, x0: jax.Array,
 
     x, _ = jax.lax.scan(sweep, x, None, length=sweeps)
     return x
+
+
+def pgs_impulse(rows: jax.Array, mj: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array,
+                x0: jax.Array, active: jax.Array, sweeps: int, order=None, pairs=(),
+                pair_sign=None, reg=None, unit=()) -> jax.Array:
+    """``pgs`` on a = rows @ mj + diag(reg) without forming a: rows J (R, n), mj = M^-1 J^T (n, R),
+    reg (R,) or None. Keeps v = mj @ x (n,) so a row costs 2n multiply-adds instead of R: w_i =
+    J_i . v + reg_i x_i + b_i, then v += mj[:, i] * (x_i' - x_i). The same iterates as ``pgs`` up
+    to float32 round-off. Every entry is held as its own scalar, so under vmap a whole sweep is
+    elementwise over the batch and XLA fuses it (the row-vector form vectorises badly on a CPU).
+    ``unit`` (static ((row, col), ...)): rows that are the unit vector e_col, read as v[col]. A
+    pair (u, m) shares m's J . v and moves v once by the pair's total force (row u = s row m)."""
+    r, n = rows.shape
+    order = range(r) if order is None else [int(i) for i in order]
+    by_m = {int(m): (k, int(u)) for k, (u, m) in enumerate(pairs)}
+    skip = {u for _, u in by_m.values()}
+    unit = {int(i): int(c) for i, c in unit}
+    J = [[rows[i, k] for k in range(n)] for i in range(r)]
+    MJ = [[mj[k, i] for k in range(n)] for i in range(r)]
+    rg = [None] * r if reg is None else [reg[i] for i in range(r)]
+
+    def jdot(i, vec):  # J_i . vec
+        return vec[unit[i]] if i in unit else _dot(J[i], vec)
+
+    diag = [jdot(i, MJ[i]) + (0.0 if rg[i] is None else rg[i]) for i in range(r)]
+    inv = [jnp.where(active[i], 1.0 / jnp.maximum(diag[i], 1e-12), 0.0) for i in range(r)]
+    x = [jnp.where(active[i], jnp.clip(x0[i], lo[i], hi[i]), 0.0) for i in range(r)]
+    v = [sum(MJ[i][k] * x[i] for i in range(r)) for k in range(n)]
+
+    def sweep(carry, _):
+        x, v = list(carry[0]), list(carry[1])
+
+        def w_of(i, jv):
+            w = jv + b[i]
+            return w if rg[i] is None else w + rg[i] * x[i]
+
+        def move(i, dx):
+            for k in range(n):
+                v[k] = v[k] + MJ[i][k] * dx
+
+        for i in order:
+            if i in skip:
+                continue
+            jv = jdot(i, v)
+            if i in by_m:
+                k, u = by_m[i]
+                s = pair_sign[k]
+                xm, xu = _pair(w_of(i, jv), w_of(u, s * jv), diag[i], lo[i], hi[i], x[i], x[u],
+                               active[i], active[u], inv[i], s)
+                move(i, (xm - x[i]) + s * (xu - x[u]))
+                x[i], x[u] = xm, xu
+                continue
+            xi = jnp.where(active[i], jnp.clip(x[i] - w_of(i, jv) * inv[i], lo[i], hi[i]), 0.0)
+            move(i, xi - x[i])
+            x[i] = xi
+        return (tuple(x), tuple(v)), None
+
+    (x, _), _ = jax.lax.scan(sweep, (tuple(x), tuple(v)), None, length=sweeps)
+    return jnp.stack(x)
+
+
+def _dot(a, b):
+    s = a[0] * b[0]
+    for p, q in zip(a[1:], b[1:]):
+        s = s + p * q
+    return s
 
 
 def _pair(w_m, w_u, d, lo_m, hi_m, x_m, x_u, act_m, act_u, d_inv, s):

@@ -97,6 +97,7 @@ _ROW = range(NUM_ROWS)
 ROW_ORDER = tuple(_ROW[MOTOR_ROWS]) + tuple(_ROW[LIMIT_ROWS]) + tuple(_ROW[CONTACT_ROWS])
 # each hinge's limit row is colinear with its motor row: solved as exact pairs (solver._pair)
 PAIRS = tuple(zip(_ROW[LIMIT_ROWS], _ROW[MOTOR_ROWS]))
+UNIT_ROWS = tuple(zip(_ROW[MOTOR_ROWS], HINGE_DOFS))  # a motor row is the unit vector of its dof
 
 
 def _polygon_mass(poly: np.ndarray, density: float):
@@ -407,21 +408,19 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     aref_m = (target - qd[HINGE_DOFS]) / DT
 
     rows = jnp.concatenate([rows_s, rows_m])  # (NUM_ROWS, 7)
-    a = rows @ minv @ rows.T
-    reg = jnp.concatenate([reg_s * jnp.diagonal(a)[: rows_s.shape[0]], jnp.zeros(4)])
-    a = a + jnp.diag(reg)
-    b = rows @ (minv @ qf) - jnp.concatenate([aref_s, aref_m])
+    reg = None  # hard rows (CONTACT_BAUMGARTE) carry no regularisation
+    if not CONTACT_BAUMGARTE:  # soft rows: reg_s times the diagonal of rows @ minv @ rows.T
+        diag_a = jnp.einsum("ik,kl,il->i", rows_s, minv, rows_s)
+        reg = jnp.concatenate([reg_s * diag_a, jnp.zeros(4)])
     active = jnp.concatenate([act_c, act_l, jnp.ones(4, bool)])
     inf = jnp.full(rows_s.shape[0], jnp.inf)
     lo = jnp.concatenate([jnp.zeros(rows_s.shape[0]), -cap])
     hi = jnp.concatenate([inf, cap])
-    x0 = lam_prev
-    if LOCK_SWEEPS:  # weld the hinges whose limit pushed in the last substep (or that are past
-        # it) unless their motor now pulls away from the limit
-        welded = act_l & ((lam_prev[LIMIT_ROWS] > 0) | (pos_l < 0)) & (side * target <= 0)
-        x0 = _locked_guess(mm, minv, qf, rows, reg, jnp.concatenate([aref_s, aref_m]), lo, hi,
-                           active, lam_prev, qd, side, target_l, welded)
-    lam = solver.pgs(a, b, lo, hi, x0, active, SOLVER_SWEEPS, ROW_ORDER, PAIRS, side)
+    # weld the hinges whose limit pushed in the last substep (or that are past it) unless their
+    # motor now pulls away from the limit
+    welded = act_l & ((lam_prev[LIMIT_ROWS] > 0) | (pos_l < 0)) & (side * target <= 0)
+    lam = _solve(mm, minv, qf, rows, reg, jnp.concatenate([aref_s, aref_m]), lo, hi, active,
+                 lam_prev, qd, side, target_l, welded)
 
     st = st.replace(qf_smooth=qf, qf_constraint=rows.T @ lam)
     st = integrator.integrate(sys, st)
@@ -455,34 +454,53 @@ def _position_correction(minv, row_n, dist, rows_l, pos_l, qd):
     t_l = jnp.minimum(-jnp.minimum(lim + LIMIT_SLOP, 0.0), LIMIT_MAX_CORRECTION)
     rows = jnp.concatenate([row_n, rows_l])
     target = jnp.concatenate([t_c, t_l])
-    a = rows @ minv @ rows.T
+    mj = minv @ rows.T
     active = jnp.concatenate([gap < 0.0, lim < 0.0])  # touching contacts hold even at no error
-    lam = solver.pgs(a, -target, jnp.zeros_like(target), jnp.full_like(target, jnp.inf),
-                     jnp.zeros_like(target), active, SOLVER_SWEEPS)
-    return jnp.clip(minv @ (rows.T @ lam), -_MAX_DQ, _MAX_DQ)
+    lam = solver.pgs_impulse(rows, mj, -target, jnp.zeros_like(target),
+                             jnp.full_like(target, jnp.inf), jnp.zeros_like(target), active,
+                             SOLVER_SWEEPS)
+    return jnp.clip(mj @ lam, -_MAX_DQ, _MAX_DQ)
 
 
-def _locked_guess(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_l, locked):
-    """Warm start (NUM_ROWS,) for the PGS: the constraint forces with the hinges in ``locked``
-    (4,) welded at their limit velocity (side * target_l), solved by PGS in the reduced
-    coordinates (their dofs eliminated from minv (7, 7)); the welds' torques become the limit
-    forces. A leg welded to the hull moves with the hull's mass, which plain Gauss-Seidel at a
-    360:1 hull/leg mass ratio propagates only over many sweeps. A weld whose torque comes out
-    pulling (< 0) is let go and the guess solved again without it (LOCK_PASSES): left to the full
-    PGS, such a weld's contact forces, sized for a leg fused to the hull, once flung a 0.015 kg
-    knee to 47 rad/s within its SOLVER_SWEEPS."""
-    guess, lim = _weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side,
-                            target_l, locked, LOCK_SWEEPS)
-    for _ in range(LOCK_PASSES - 1):
-        locked = locked & (lim > 0.0)
-        guess, lim = _weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, guess, qd, side,
-                                target_l, locked, RELOCK_SWEEPS)
+def _solve(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_l, welded):
+    """Constraint forces (NUM_ROWS,): LOCK_PASSES welded solves, then the full PGS (SOLVER_SWEEPS)
+    warm-started from their guess. A welded solve (``_weld_pass``) holds the hinges in ``welded``
+    (4,) at their limit velocity (side * target_l) and solves by PGS in the reduced coordinates
+    (their dofs eliminated from minv (7, 7)); the welds' torques become the limit forces. A leg
+    welded to the hull moves with the hull's mass, which plain Gauss-Seidel at a 360:1 hull/leg
+    mass ratio propagates only over many sweeps. A weld whose torque comes out pulling (< 0) is
+    let go in the next pass: left to the full PGS, such a weld's contact forces, sized for a leg
+    fused to the hull, once flung a 0.015 kg knee to 47 rad/s within its SOLVER_SWEEPS.
+    The full solve is a welded pass with nothing welded, so when every pass has the same sweeps
+    the passes run as one scan: one compiled PGS instead of LOCK_PASSES + 1 (compile time)."""
+    sweeps = ([LOCK_SWEEPS] + [RELOCK_SWEEPS] * (LOCK_PASSES - 1) if LOCK_SWEEPS else []) + [
+        SOLVER_SWEEPS]
+    last = len(sweeps) - 1
+    none = jnp.zeros(4, bool)
+    args = (mm, minv, qf, rows, reg, aref, lo, hi, active)
+
+    def locks(k, locked, lim):  # pass k's welds: the first's, those still pushing, none at last
+        return jnp.where(k == last, none, jnp.where(k == 0, welded, locked & (lim > 0.0)))
+
+    if len(set(sweeps)) == 1 and last > 0:
+        def body(carry, k):
+            guess, lim, locked = carry
+            locked = locks(k, locked, lim)
+            guess, lim = _weld_pass(*args, guess, qd, side, target_l, locked, sweeps[0])
+            return (guess, lim, locked), None
+
+        (guess, _, _), _ = jax.lax.scan(body, (lam0, jnp.zeros(4), welded), jnp.arange(last + 1))
+        return guess
+    guess, lim, locked = lam0, jnp.zeros(4), welded
+    for k, n in enumerate(sweeps):
+        locked = locks(k, locked, lim)
+        guess, lim = _weld_pass(*args, guess, qd, side, target_l, locked, n)
     return guess
 
 
 def _weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_l, locked,
                sweeps):
-    """One welded solve of ``_locked_guess``: (guess (NUM_ROWS,), weld torques (4,) signed so
+    """One welded solve of ``_solve``: (guess (NUM_ROWS,), weld torques (4,) signed so
     that > 0 pushes away from the limit)."""
     v_weld = side * target_l
     acc = jnp.where(locked, (v_weld - qd[HINGE_DOFS]) / DT, 0.0)  # prescribed hinge accelerations
@@ -493,11 +511,12 @@ def _weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, ta
         down = jnp.outer(u, u) / jnp.maximum(u[dof], 1e-12)
         minv_r = jnp.where(locked[j], minv_r - down, minv_r)
     f = qf - mm @ a_l
-    a1 = rows @ minv_r @ rows.T + jnp.diag(reg)
+    mj1 = minv_r @ rows.T
     b1 = rows @ (minv_r @ f + a_l) - aref
     # a welded hinge's limit and motor rows have no effect in the reduced coordinates
     act1 = active & ~jnp.concatenate([jnp.zeros(2 * NUM_SLOTS, bool), locked, locked])
-    lam1 = solver.pgs(a1, b1, lo, hi, lam0, act1, sweeps, ROW_ORDER, PAIRS, side)
+    lam1 = solver.pgs_impulse(rows, mj1, b1, lo, hi, lam0, act1, sweeps, ROW_ORDER, PAIRS, side,
+                              reg, UNIT_ROWS)
     qdd = minv_r @ (f + rows.T @ lam1) + a_l
     tau = (mm @ qdd - qf - rows.T @ lam1)[HINGE_DOFS]  # torque the welds carry
     mr = MOTOR_ROWS

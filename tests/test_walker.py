@@ -262,3 +262,47 @@ def test_pgs_pair_with_inactive_or_binding_limit():
         else:  # at x_m = -0.5 the limit would see w_u = -2 < 0: it binds
             np.testing.assert_allclose(x, [81.5, 80.0], rtol=1e-6)
             assert abs(w[0]) < 1e-4 and w[1] < 0.0  # w_m < 0 at the upper bound: complementary
+
+
+@pytest.mark.parametrize("sweeps", [1, 8])
+def test_pgs_impulse_matches_pgs_on_walker_rows(sweeps):
+    """The physics step's PGS (v = M^-1 J^T x kept, A never formed; unit motor rows, colinear
+    limit/motor pairs, soft rows' reg) gives the same iterates as ``pgs`` on A = J M^-1 J^T +
+    diag(reg), batched (vmap: every entry its own array) and per walker."""
+    rng = np.random.default_rng(3)
+    nb, r, nq = 4, walker.NUM_ROWS, walker.NQ
+    side = rng.choice([-1.0, 1.0], size=(nb, 4)).astype(np.float32)
+    rows = rng.normal(size=(nb, r, nq)).astype(np.float32)
+    eye = np.eye(nq, dtype=np.float32)[walker.HINGE_DOFS]
+    rows[:, walker.LIMIT_ROWS] = eye[None] * side[..., None]
+    rows[:, walker.MOTOR_ROWS] = eye[None]
+    m = rng.normal(size=(nb, nq, nq))
+    minv = np.linalg.inv(m @ np.swapaxes(m, 1, 2) + 2.0 * np.eye(nq)).astype(np.float32)
+    reg = np.where(rng.random((nb, r)) < 0.3, 0.05, 0.0).astype(np.float32)
+    reg[:, 2 * walker.NUM_SLOTS:] = 0.0  # as in the step: only contact rows are soft
+    b = (rng.normal(size=(nb, r)) * 2).astype(np.float32)
+    lo = np.zeros((nb, r), np.float32)
+    hi = np.full((nb, r), np.inf, np.float32)
+    lo[:, walker.MOTOR_ROWS], hi[:, walker.MOTOR_ROWS] = -1.5, 1.5
+    active = rng.random((nb, r)) < 0.7
+    active[:, walker.MOTOR_ROWS] = True
+    x0 = np.abs(rng.normal(size=(nb, r))).astype(np.float32)
+
+    def dense(rows, minv, reg, b, lo, hi, x0, active, side):
+        a = rows @ minv @ rows.T + jnp.diag(reg)
+        return solver.pgs(a, b, lo, hi, x0, active, sweeps, walker.ROW_ORDER, walker.PAIRS, side)
+
+    def impulse(rows, minv, reg, b, lo, hi, x0, active, side):
+        return solver.pgs_impulse(rows, minv @ rows.T, b, lo, hi, x0, active, sweeps,
+                                  walker.ROW_ORDER, walker.PAIRS, side, reg, walker.UNIT_ROWS)
+
+    args = [jnp.asarray(v) for v in (rows, minv, reg, b, lo, hi, x0, active, side)]
+    want = np.asarray(jax.vmap(dense)(*args))
+    got = np.asarray(jax.jit(jax.vmap(impulse))(*args))
+    one = np.asarray(impulse(*[v[1] for v in args]))
+    scale = np.abs(want).max()
+    assert scale > 0.1 and np.count_nonzero(want) > nb * 8  # a problem with real forces in it
+    np.testing.assert_allclose(got, want, atol=2e-4 * scale)
+    np.testing.assert_allclose(one, want[1], atol=2e-4 * scale)
+    assert np.all(got[~active] == 0.0)
+    assert np.all((got >= lo - 1e-6) & (got <= hi + 1e-6))
