@@ -404,20 +404,24 @@ def bench_stages(states: env.WalkerState, weights: jax.Array, reps: int = 10) ->
             r = f(*args)
         _block(r)
         out[name] = (time.perf_counter() - t0) / reps * 1e6
-    r = dict(n=walker.NUM_ROWS)
-    ka, kb = jax.random.split(jax.random.PRNGKey(0))
-    m = jax.random.normal(ka, (b, r["n"], walker.NQ))
-    a = jnp.einsum("bri,bsi->brs", m, m) + 0.1 * jnp.eye(r["n"])
-    rhs = jax.random.normal(kb, (b, r["n"]))
-    lo = jnp.zeros((b, r["n"])).at[:, walker.MOTOR_ROWS].set(-80.0)
-    hi = jnp.full((b, r["n"]), jnp.inf).at[:, walker.MOTOR_ROWS].set(80.0)
-    pgs = jax.jit(jax.vmap(lambda a, rhs, lo, hi: solver.pgs(
-        a, rhs, lo, hi, jnp.zeros(r["n"]), jnp.ones(r["n"], bool), walker.SOLVER_SWEEPS,
-        walker.ROW_ORDER, walker.PAIRS, jnp.ones(4))))
-    _block(pgs(a, rhs, lo, hi))
+    # one PGS solve as the step runs it (impulse form, 24 rows, SOLVER_SWEEPS) on random rows
+    n, nq = walker.NUM_ROWS, walker.NQ
+    ka, kb, kc = jax.random.split(jax.random.PRNGKey(0), 3)
+    rows = jax.random.normal(ka, (b, n, nq)).at[:, walker.MOTOR_ROWS].set(
+        jnp.eye(nq)[walker.HINGE_DOFS])
+    rows = rows.at[:, walker.LIMIT_ROWS].set(jnp.eye(nq)[walker.HINGE_DOFS])
+    m = jax.random.normal(kb, (b, nq, nq))
+    minv = jnp.linalg.inv(jnp.einsum("bij,bkj->bik", m, m) + jnp.eye(nq))
+    rhs = jax.random.normal(kc, (b, n))
+    lo = jnp.zeros((b, n)).at[:, walker.MOTOR_ROWS].set(-80.0)
+    hi = jnp.full((b, n), jnp.inf).at[:, walker.MOTOR_ROWS].set(80.0)
+    pgs = jax.jit(jax.vmap(lambda rows, minv, rhs, lo, hi: solver.pgs_impulse(
+        rows, minv @ rows.T, rhs, lo, hi, jnp.zeros(n), jnp.ones(n, bool), walker.SOLVER_SWEEPS,
+        walker.ROW_ORDER, walker.PAIRS, jnp.ones(4), None, walker.UNIT_ROWS)))
+    _block(pgs(rows, minv, rhs, lo, hi))
     t0 = time.perf_counter()
     for _ in range(reps):
-        x = pgs(a, rhs, lo, hi)
+        x = pgs(rows, minv, rhs, lo, hi)
     _block(x)
     out["pgs_sweeps"] = (time.perf_counter() - t0) / reps * 1e6
     return {"batch": b, "us_per_batch": out,
