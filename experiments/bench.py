@@ -68,6 +68,7 @@ DEFAULT_BATCHES = (1, 64, 768, 3072)
 ALL_CORE_BATCHES = (64, 768, 3072)  # split over every device (on a CPU: one per core)
 ACCEL_BATCH = 15360  # added to the default batches when the backend is not the CPU
 RATIO_BATCH = 768
+GYM_REPEATS = 3  # gymnasium runs of --gym-steps each; the best is its figure
 PAST_5CM, PAST_20CM = 0.05, 0.20
 
 
@@ -194,13 +195,14 @@ def bench_throughput(states: env.WalkerState, weights: jax.Array, steps: int) ->
     run = lambda s, w: _lockstep(s, w, steps)
     compiled, trace_s, xla_s = _aot(run, states, weights)
     _, first_s = _timed(compiled, states, weights)
-    (final, fell, nonfinite), run_s = _timed(compiled, states, weights)
+    (final, fell, nonfinite), second_s = _timed(compiled, states, weights)
+    run_s = min(first_s, second_s)  # both calls are compiled runs: the faster is the least disturbed
     n = batch * steps
     return {
         "batch": batch, "steps": steps, "env_steps": n, "compile_s": trace_s + xla_s,
         "trace_s": trace_s, "xla_compile_s": xla_s,
-        "first_call_s": first_s, "run_s": run_s, "env_steps_per_s": n / run_s,
-        "peak_mem_mb": peak_mem_mb(), "xla_temp_mb": _temp_mb(compiled),
+        "first_call_s": first_s, "second_call_s": second_s, "run_s": run_s,
+        "env_steps_per_s": n / run_s, "peak_mem_mb": peak_mem_mb(), "xla_temp_mb": _temp_mb(compiled),
         "frac_fell": float(np.mean(np.asarray(fell))),
         "frac_nonfinite": float(np.mean(np.asarray(nonfinite))),
         "all_obs_finite": bool(np.all(np.isfinite(np.asarray(final.obs)))),
@@ -279,30 +281,36 @@ def numpy_policy(weights: jax.Array):
     return [np.asarray(m, np.float32) for m in policy.unflatten(weights)]
 
 
-def bench_gym(key: jax.Array, steps: int, seed: int = 0) -> dict:
+def bench_gym(key: jax.Array, steps: int, seed: int = 0, repeats: int = GYM_REPEATS) -> dict:
+    """gymnasium's walker, one process: ``repeats`` runs of ``steps`` steps (random controllers,
+    resets included); the best run's env-steps/s is the figure (the least disturbed on a shared
+    machine, as the lockstep figures' best of two calls)."""
     import gymnasium
 
     gym_env, env_id = make_gym_env()
     controllers = [numpy_policy(w) for w in random_weights(key, 8)]
-    obs, _ = gym_env.reset(seed=seed)
-    episodes, reset_s, ctrl = 0, 0.0, 0
-    w1, w2, w3 = controllers[ctrl]
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        a = ((np.asarray(obs, np.float32) @ w1) @ w2) @ w3
-        obs, _, terminated, truncated, _ = gym_env.step(a)
-        if terminated or truncated:
-            episodes += 1
-            ctrl = (ctrl + 1) % len(controllers)
-            w1, w2, w3 = controllers[ctrl]
-            r0 = time.perf_counter()
-            obs, _ = gym_env.reset()
-            reset_s += time.perf_counter() - r0
-    wall = time.perf_counter() - t0
+    episodes, reset_s, ctrl, rates = 0, 0.0, 0, []
+    for rep in range(repeats):
+        obs, _ = gym_env.reset(seed=seed + rep)
+        w1, w2, w3 = controllers[ctrl]
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            a = ((np.asarray(obs, np.float32) @ w1) @ w2) @ w3
+            obs, _, terminated, truncated, _ = gym_env.step(a)
+            if terminated or truncated:
+                episodes += 1
+                ctrl = (ctrl + 1) % len(controllers)
+                w1, w2, w3 = controllers[ctrl]
+                r0 = time.perf_counter()
+                obs, _ = gym_env.reset()
+                reset_s += time.perf_counter() - r0
+        rates.append(steps / (time.perf_counter() - t0))
     gym_env.close()
+    best = max(rates)
     return {
         "env_id": env_id, "gymnasium_version": gymnasium.__version__, "steps": steps,
-        "seconds": wall, "env_steps_per_s": steps / wall, "episodes_ended": episodes,
+        "repeats": repeats, "seconds": steps / best, "env_steps_per_s": best,
+        "repeat_env_steps_per_s": rates, "episodes_ended": episodes,
         "mean_reset_ms": 1000.0 * reset_s / episodes if episodes else None,
         "resets_included": True,
     }
@@ -699,7 +707,9 @@ def table(res: dict) -> str:
     g = res["gym"]
     if g is not None:
         lines.append(f"gymnasium {g['env_id']}: {g['env_steps_per_s']:.0f} env-steps/s one process "
-                     f"({g['steps']} steps, {g['episodes_ended']} resets incl.,"
+                     f"(best of {g.get('repeats', 1)} runs of {g['steps']} steps: "
+                     + " / ".join(f"{v:.0f}" for v in g.get("repeat_env_steps_per_s", []))
+                     + f"; {g['episodes_ended']} resets incl.,"
                      f" {_ms(g['mean_reset_ms'])} ms each); ratio poetjax@"
                      f"{res['ratio_batch']} / (gym x {res['cores']} cores) = "
                      f"{res['ratio_vs_gymnasium_machine']:.2f}")

@@ -273,10 +273,13 @@ def candidates(tx, ty, legs, x: brax_base.Transform):
     corners = box_corners(legs, x).reshape(-1, 2)
     dc, nc, pc = jax.vmap(contacts.sphere_contact, in_axes=(None, None, 0, None))(
         tx, ty, corners, jnp.float32(0.0))
-    o, ex, ez = segment_frames(x)
-    vertex = functools.partial(contacts.box_vertex_contact, sides_only=True)
-    dv, nv, pv = jax.vmap(vertex, in_axes=(None, None, 0, 0, 0, 0, 0))(tx, ty, o, ex, ez, w / 2, h)
-    dv = jnp.where(VERTEX_CONTACTS, dv, contacts.FAR)  # switched off: never among the deepest
+    if VERTEX_CONTACTS:
+        o, ex, ez = segment_frames(x)
+        vertex = functools.partial(contacts.box_vertex_contact, sides_only=True)
+        dv, nv, pv = jax.vmap(vertex, in_axes=(None, None, 0, 0, 0, 0, 0))(
+            tx, ty, o, ex, ez, w / 2, h)
+    else:  # switched off: never among the deepest, so normal and point are never read
+        dv, nv, pv = jnp.full(4, contacts.FAR), jnp.zeros((4, 2)), jnp.zeros((4, 2))
     cat = lambda c, v: jnp.concatenate([c.reshape((4, 4) + c.shape[1:]), v[:, None]], 1).reshape(
         (NUM_CAND,) + c.shape[1:])
     return cat(dc, dv), cat(nc, nv), cat(pc, pv)

@@ -51,6 +51,7 @@ def test_throughput_fields(result):
         r = res["throughput"][str(b)]
         assert r["env_steps"] == b * 10
         assert r["env_steps_per_s"] == pytest.approx(b * 10 / r["run_s"], rel=1e-12)
+        assert r["run_s"] == min(r["first_call_s"], r["second_call_s"])
         for k in ("env_steps_per_s", "compile_s", "first_call_s", "run_s", "peak_mem_mb"):
             assert _finite_pos(r[k]), (b, k, r[k])
         assert res["env_steps_per_s"][str(b)] == r["env_steps_per_s"]
@@ -64,6 +65,7 @@ def test_gym_and_ratio(result):
     res, _ = result
     g = res["gym"]
     assert "BipedalWalker" in g["env_id"] and g["steps"] == 100
+    assert g["repeats"] == 3 and g["env_steps_per_s"] == max(g["repeat_env_steps_per_s"])
     assert _finite_pos(res["gym_env_steps_per_s"]) and res["gym_env_steps_per_s"] == g["env_steps_per_s"]
     assert res["ratio_batch"] == max(BATCHES)  # 768 was not run
     expect = res["env_steps_per_s"][str(res["ratio_batch"])] / (res["gym_env_steps_per_s"] * res["cores"])
