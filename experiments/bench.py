@@ -12,8 +12,9 @@ Sections (each in one process, one after the other):
    reward) with random controllers (``policy.init`` weights x 0.3) on a mix of terrains (rough, pits,
    stairs, stumps, everything together) and bodies (``morphology.LOW``, ``HIGH``, the default and
    random ones). ``done`` is forced to False before every step, so every walker is stepped: this is
-   the cost of lockstep vmap, counted as batch x steps. Compile time (``lower().compile()``), the
-   first call and the timed second call are reported separately, with the peak memory (process RSS
+   the cost of lockstep vmap, counted as batch x steps. Compile time (``lower().compile()``) and
+   ``LOCKSTEP_REPEATS`` compiled calls (``calls_s``; the figure is the fastest, as gymnasium's is
+   the best of ``GYM_REPEATS`` runs) are reported separately, with the peak memory (process RSS
    high-water mark on CPU; the device's ``peak_bytes_in_use`` elsewhere: both are process-wide,
    monotone high-water marks) and XLA's own temp-buffer size of the compiled function.
 2. **Penetration** from proper episodes (``evaluate.episodes``, 1 rollout, early exit, frozen done
@@ -69,6 +70,7 @@ ALL_CORE_BATCHES = (64, 768, 3072)  # split over every device (on a CPU: one per
 ACCEL_BATCH = 15360  # added to the default batches when the backend is not the CPU
 RATIO_BATCH = 768
 GYM_REPEATS = 3  # gymnasium runs of --gym-steps each; the best is its figure
+LOCKSTEP_REPEATS = GYM_REPEATS  # compiled lockstep calls per figure, the best taken: same as gym
 PAST_5CM, PAST_20CM = 0.05, 0.20
 
 
@@ -170,10 +172,12 @@ def _lockstep(states: env.WalkerState, weights: jax.Array, steps: int):
     act = jax.vmap(policy.apply)
     stp = jax.vmap(env.step)
 
+    mats = jax.vmap(policy.unflatten)(weights)  # split once, as evaluate's loops do
+
     def body(carry, _):
         s, fell = carry
         s = s.replace(done=jnp.zeros_like(s.done))
-        s = stp(s, act(weights, s.obs))
+        s = stp(s, act(mats, s.obs))
         return (s, fell | s.fell), None
 
     (s, fell), _ = jax.lax.scan(body, (states, jnp.zeros_like(states.fell)), None, length=steps)
@@ -194,14 +198,17 @@ def bench_throughput(states: env.WalkerState, weights: jax.Array, steps: int) ->
     batch = weights.shape[0]
     run = lambda s, w: _lockstep(s, w, steps)
     compiled, trace_s, xla_s = _aot(run, states, weights)
-    _, first_s = _timed(compiled, states, weights)
-    (final, fell, nonfinite), second_s = _timed(compiled, states, weights)
-    run_s = min(first_s, second_s)  # both calls are compiled runs: the faster is the least disturbed
+    calls_s = []
+    for _ in range(LOCKSTEP_REPEATS):  # all compiled runs of the same work: the fastest is the
+        (final, fell, nonfinite), t = _timed(compiled, states, weights)  # least disturbed, as gym's
+        calls_s.append(t)
+    first_s, second_s = calls_s[0], calls_s[1]
+    run_s = min(calls_s)
     n = batch * steps
     return {
         "batch": batch, "steps": steps, "env_steps": n, "compile_s": trace_s + xla_s,
         "trace_s": trace_s, "xla_compile_s": xla_s,
-        "first_call_s": first_s, "second_call_s": second_s, "run_s": run_s,
+        "first_call_s": first_s, "second_call_s": second_s, "calls_s": calls_s, "run_s": run_s,
         "env_steps_per_s": n / run_s, "peak_mem_mb": peak_mem_mb(), "xla_temp_mb": _temp_mb(compiled),
         "frac_fell": float(np.mean(np.asarray(fell))),
         "frac_nonfinite": float(np.mean(np.asarray(nonfinite))),

@@ -63,8 +63,10 @@ def _run(states: env.WalkerState, weights: jax.Array, max_steps: int) -> env.Wal
     def cond(s):
         return jnp.any(~s.done)
 
+    mats = jax.vmap(policy.unflatten)(weights)  # (P, 24, 40), (P, 40, 40), (P, 40, 4): split once
+
     def body(s):
-        return stp(s, act(weights, s.obs))
+        return stp(s, act(mats, s.obs))
 
     return jax.lax.while_loop(cond, body, states)
 
@@ -119,6 +121,7 @@ def _run_queue(states: env.WalkerState, owner: jax.Array, weights: jax.Array, sl
     act = jax.vmap(policy.apply)
     stp = jax.vmap(functools.partial(env.step, max_steps=max_steps))
     take = lambda tree, idx: jax.tree.map(lambda x: x[idx], tree)
+    mats = jax.vmap(policy.unflatten)(weights)  # split once, gathered per step
     slot_ep = jnp.arange(slots, dtype=jnp.int32)
     out = jax.tree.map(jnp.zeros_like, _stats(states))
 
@@ -127,7 +130,7 @@ def _run_queue(states: env.WalkerState, owner: jax.Array, weights: jax.Array, sl
 
     def body(c):
         s, ep, live, nxt, out = c
-        s = stp(s, act(weights[owner[ep]], s.obs))
+        s = stp(s, act(tuple(m[owner[ep]] for m in mats), s.obs))
         ended = live & s.done
         dst = jnp.where(ended, ep, e)  # out of range: dropped
         out = jax.tree.map(lambda o, v: o.at[dst].set(v, mode="drop"), out, _stats(s))

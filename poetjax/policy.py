@@ -21,9 +21,10 @@ def init(key: jax.Array, n: int | None = None) -> jax.Array:
     return jax.random.uniform(key, shape, jnp.float32, -INIT_BOUND, INIT_BOUND)
 
 
-def apply(weights: jax.Array, obs: jax.Array) -> jax.Array:
-    """Action (4,) for observation (24,) with flat weights (2720,). Actions are not squashed."""
+def apply(weights, obs: jax.Array) -> jax.Array:
+    """Action (4,) for observation (24,) with flat weights (2720,), or with their ``unflatten``ed
+    matrices (a loop over env steps splits them once, not every step). Actions are not squashed."""
     h = obs
-    for w in unflatten(weights):
+    for w in (weights if isinstance(weights, tuple) else unflatten(weights)):
         h = h @ w
     return h

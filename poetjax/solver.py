@@ -51,6 +51,29 @@ def spd_inverse(m: jax.Array) -> jax.Array:
     return jnp.stack(rows)
 
 
+def matvec(a: jax.Array, x: jax.Array) -> jax.Array:
+    """a (m, n) @ x (n,) as n column multiply-adds: under vmap one fused elementwise kernel, where
+    XLA's batched dot of such tiny matrices is several times slower on a CPU (docs/design.md)."""
+    s = a[:, 0] * x[0]
+    for k in range(1, a.shape[1]):
+        s = s + a[:, k] * x[k]
+    return s
+
+
+def matmul(a: jax.Array, b: jax.Array) -> jax.Array:
+    """a (m, n) @ b (n, p) as n outer-product multiply-adds (see ``matvec``)."""
+    s = a[:, 0, None] * b[None, 0]
+    for k in range(1, a.shape[1]):
+        s = s + a[:, k, None] * b[None, k]
+    return s
+
+
+def entries(a: jax.Array) -> list:
+    """The entries of a (m, n) as nested lists of scalars ([i][k] = a[i, k]): ``pgs_impulse``'s
+    form, extracted once where several solves share one matrix."""
+    return [[a[i, k] for k in range(a.shape[1])] for i in range(a.shape[0])]
+
+
 def pgs(a: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array, x0: jax.Array,
         active: jax.Array, sweeps: int, order=None, pairs=(), pair_sign=None) -> jax.Array:
     """Projected Gauss-Seidel for: find lo <= x <= hi with w = a x + b complementary to the bounds.
@@ -93,29 +116,33 @@ def pgs(a: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array, x0: jax.Array,
 def pgs_impulse(rows: jax.Array, mj: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array,
                 x0: jax.Array, active: jax.Array, sweeps: int, order=None, pairs=(),
                 pair_sign=None, reg=None, unit=()) -> jax.Array:
-    """``pgs`` on a = rows @ mj + diag(reg) without forming a: rows J (R, n), mj = M^-1 J^T (n, R),
+    """``pgs`` on a = rows @ mj + diag(reg) without forming a: rows J (R, n) (or its ``entries``),
+    mj = M^-1 J^T (n, R),
     reg (R,) or None. Keeps v = mj @ x (n,) so a row costs 2n multiply-adds instead of R: w_i =
     J_i . v + reg_i x_i + b_i, then v += mj[:, i] * (x_i' - x_i). The same iterates as ``pgs`` up
     to float32 round-off. Every entry is held as its own scalar, so under vmap a whole sweep is
     elementwise over the batch and XLA fuses it (the row-vector form vectorises badly on a CPU).
     ``unit`` (static ((row, col), ...)): rows that are the unit vector e_col, read as v[col]. A
     pair (u, m) shares m's J . v and moves v once by the pair's total force (row u = s row m)."""
-    r, n = rows.shape
+    J = rows if isinstance(rows, list) else entries(rows)
+    r, n = len(J), len(J[0])
     order = range(r) if order is None else [int(i) for i in order]
     by_m = {int(m): (k, int(u)) for k, (u, m) in enumerate(pairs)}
     skip = {u for _, u in by_m.values()}
     unit = {int(i): int(c) for i, c in unit}
-    J = [[rows[i, k] for k in range(n)] for i in range(r)]
-    MJ = [[mj[k, i] for k in range(n)] for i in range(r)]
+    MJ = entries(mj.T)
     rg = [None] * r if reg is None else [reg[i] for i in range(r)]
 
     def jdot(i, vec):  # J_i . vec
         return vec[unit[i]] if i in unit else _dot(J[i], vec)
 
-    diag = [jdot(i, MJ[i]) + (0.0 if rg[i] is None else rg[i]) for i in range(r)]
-    inv = [jnp.where(active[i], 1.0 / jnp.maximum(diag[i], 1e-12), 0.0) for i in range(r)]
+    # a pair's unilateral row u is solved through m's diagonal: its own is never read
+    diag = [None if i in skip else jdot(i, MJ[i]) + (0.0 if rg[i] is None else rg[i])
+            for i in range(r)]
+    inv = [None if i in skip else jnp.where(active[i], 1.0 / jnp.maximum(diag[i], 1e-12), 0.0)
+           for i in range(r)]
     x = [jnp.where(active[i], jnp.clip(x0[i], lo[i], hi[i]), 0.0) for i in range(r)]
-    v = [sum(MJ[i][k] * x[i] for i in range(r)) for k in range(n)]
+    v = [_dot([MJ[i][k] for i in range(r)], x) for k in range(n)]
 
     def sweep(carry, _):
         x, v = list(carry[0]), list(carry[1])

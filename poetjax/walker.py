@@ -359,10 +359,9 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     lam_prev = jnp.concatenate([lam_c[sel].reshape(-1), phys.lam[2 * NUM_CAND:]])
     jac = jax.vmap(point_jacobian, in_axes=(None, None, None, 0, 0))(
         sys, st.root_com, st.cdof, jax.vmap(_to3)(point), jnp.asarray(CAND_LINK)[sel])
-    n3 = jax.vmap(_to3)(normal)
-    t3 = jax.vmap(_to3)(jnp.stack([normal[:, 1], -normal[:, 0]], -1))
-    row_n = jnp.einsum("sia,sa->si", jac.vel, n3)
-    row_t = jnp.einsum("sia,sa->si", jac.vel, t3)
+    jx, jz = jac.vel[..., 0], jac.vel[..., 2]  # (NUM_SLOTS, NQ): the planar rows of the Jacobian
+    row_n = jx * normal[:, None, 0] + jz * normal[:, None, 1]
+    row_t = jx * normal[:, None, 1] - jz * normal[:, None, 0]  # along (n_z, -n_x)
     touching = dist < 0.0
     spec = (~touching) & (dist < SPECULATIVE_MARGIN)
     row0 = jnp.where(spec[:, None], row_n, row_n + FRICTION * row_t)
@@ -374,7 +373,8 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     # a speculative row lets its corner land just inside the skin, touching (with friction) and
     # left there by the position solve: stopped at the surface, a foot rested on frictionless
     # speculative rows, and random controllers fell ~30 % sooner than in Box2D
-    aref_spec = (-(jnp.maximum(pos_c, 0.0) + SPECULATIVE_DEPTH) / DT - rows_c @ qd) / DT
+    vel_c = solver.matvec(rows_c, qd)
+    aref_spec = (-(jnp.maximum(pos_c, 0.0) + SPECULATIVE_DEPTH) / DT - vel_c) / DT
 
     # --- joint limits on the four hinges: hard, speculative rows ----------------------------
     # a limit within LIMIT_MARGIN may not be crossed in this step; a violated one may not be
@@ -388,17 +388,17 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     act_l = pos_l < LIMIT_MARGIN
     push_back = 0.0 if POSITION_SOLVE else LIMIT_BAUMGARTE
     target_l = -jnp.where(pos_l >= 0.0, pos_l, push_back * pos_l) / DT
-    aref_l = (target_l - rows_l @ qd) / DT
+    aref_l = (target_l - side * qd[HINGE_DOFS]) / DT  # rows_l @ qd
 
     # --- soft contact reference accelerations (MuJoCo solref/solimp) -----------------------
     params = jnp.array(SOLREF + SOLIMP)
-    imp, aref_c = jax.vmap(_imp_aref, in_axes=(None, 0, 0))(params, pos_c, rows_c @ qd)
+    imp, aref_c = jax.vmap(_imp_aref, in_axes=(None, 0, 0))(params, pos_c, vel_c)
     if CONTACT_BAUMGARTE:  # hard rows: a touching corner may not close in further (Box2D's
         # velocity constraint); its overlap past CONTACT_SLOP is removed by the position solve
         # or, without it, pushed out at CONTACT_BAUMGARTE of its depth per step as velocity
         push_out = 0.0 if POSITION_SOLVE else CONTACT_BAUMGARTE
         v_out = -push_out * jnp.minimum(pos_c + CONTACT_SLOP, 0.0) / DT
-        aref_c = (v_out - rows_c @ qd) / DT
+        aref_c = (v_out - vel_c) / DT
         imp = jnp.ones_like(imp)  # unregularised (measured better than keeping imp's 1 %)
     aref_c = jnp.where(spec_r, aref_spec, aref_c)
     reg_c = jnp.where(spec_r, 0.0, (1.0 - imp) / imp)  # times diag(A) below
@@ -425,15 +425,15 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     lam = _solve(mm, minv, qf, rows, reg, jnp.concatenate([aref_s, aref_m]), lo, hi, active,
                  lam_prev, qd, side, target_l, welded)
 
-    st = st.replace(qf_smooth=qf, qf_constraint=rows.T @ lam)
+    st = st.replace(qf_smooth=qf, qf_constraint=solver.matvec(rows.T, lam))
     st = integrator.integrate(sys, st)
     dq = DT * st.qd  # the step's own position change (linearised)
     if POSITION_SOLVE:
-        fix = _position_correction(minv, row_n, dist, rows_l, pos_l, st.qd)
+        fix = _position_correction(minv, row_n, dist, rows_l, side, pos_l, st.qd)
         st = st.replace(q=st.q + fix)
         dq = dq + fix
     stored = jnp.zeros((NUM_CAND, 2)).at[sel].set(lam[CONTACT_ROWS].reshape(NUM_SLOTS, 2))
-    after = dist + row_n @ dq
+    after = dist + solver.matvec(row_n, dq)
     dist_out = dist_all.at[sel].set(jnp.minimum(dist, after))
     return Physics(q=st.q, qd=st.qd, lam=jnp.concatenate([stored.reshape(-1), lam[NUM_ROWS - 8:]])
                    ), dist_out
@@ -444,14 +444,14 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
 _MAX_DQ = np.array([CONTACT_MAX_CORRECTION] * 2 + [LIMIT_MAX_CORRECTION] * 5, np.float32)
 
 
-def _position_correction(minv, row_n, dist, rows_l, pos_l, qd):
+def _position_correction(minv, row_n, dist, rows_l, side, pos_l, qd):
     """Position change (NQ,) that pushes the contacts' skin overlap past CONTACT_SLOP out by
     CONTACT_POSITION_FACTOR of its depth and rotates a hinge past its limit by more than LIMIT_SLOP
     back (at most LIMIT_MAX_CORRECTION), in one projected solve over the normal and limit rows
     (mass-weighted, as Box2D's position iterations): a correction moves positions only, so it
     adds no velocity. Errors are linearised at the end of the step (dist + DT * row . qd)."""
-    gap = dist + DT * (row_n @ qd)  # (NUM_SLOTS,)
-    lim = pos_l + DT * (rows_l @ qd)  # (4,) signed distance inside the range
+    gap = dist + DT * solver.matvec(row_n, qd)  # (NUM_SLOTS,)
+    lim = pos_l + DT * side * qd[HINGE_DOFS]  # (4,) signed distance inside the range (rows_l @ qd)
     t_c = jnp.minimum(-CONTACT_POSITION_FACTOR * jnp.minimum(gap + CONTACT_SLOP, 0.0),
                       CONTACT_MAX_CORRECTION)
     t_l = jnp.minimum(-jnp.minimum(lim + LIMIT_SLOP, 0.0), LIMIT_MAX_CORRECTION)
@@ -462,7 +462,7 @@ def _position_correction(minv, row_n, dist, rows_l, pos_l, qd):
     lam = solver.pgs_impulse(rows, mj, -target, jnp.zeros_like(target),
                              jnp.full_like(target, jnp.inf), jnp.zeros_like(target), active,
                              SOLVER_SWEEPS)
-    return jnp.clip(mj @ lam, -_MAX_DQ, _MAX_DQ)
+    return jnp.clip(solver.matvec(mj, lam), -_MAX_DQ, _MAX_DQ)
 
 
 def _solve(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_l, welded):
@@ -481,6 +481,7 @@ def _solve(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target
     last = len(sweeps) - 1
     none = jnp.zeros(4, bool)
     args = (mm, minv, qf, rows, reg, aref, lo, hi, active)
+    ent = solver.entries(rows)  # shared by every pass: extracted once
 
     def locks(k, locked, lim):  # pass k's welds: the first's, those still pushing, none at last
         return jnp.where(k == last, none, jnp.where(k == 0, welded, locked & (lim > 0.0)))
@@ -489,7 +490,7 @@ def _solve(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target
         def body(carry, k):
             guess, lim, locked = carry
             locked = locks(k, locked, lim)
-            guess, lim = _weld_pass(*args, guess, qd, side, target_l, locked, sweeps[0])
+            guess, lim = _weld_pass(*args, guess, qd, side, target_l, locked, sweeps[0], ent)
             return (guess, lim, locked), None
 
         (guess, _, _), _ = jax.lax.scan(body, (lam0, jnp.zeros(4), welded), jnp.arange(last + 1))
@@ -497,14 +498,14 @@ def _solve(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target
     guess, lim, locked = lam0, jnp.zeros(4), welded
     for k, n in enumerate(sweeps):
         locked = locks(k, locked, lim)
-        guess, lim = _weld_pass(*args, guess, qd, side, target_l, locked, n)
+        guess, lim = _weld_pass(*args, guess, qd, side, target_l, locked, n, ent)
     return guess
 
 
 def _weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_l, locked,
-               sweeps):
+               sweeps, ent=None):
     """One welded solve of ``_solve``: (guess (NUM_ROWS,), weld torques (4,) signed so
-    that > 0 pushes away from the limit)."""
+    that > 0 pushes away from the limit). ``ent``: ``solver.entries(rows)`` if already made."""
     v_weld = side * target_l
     acc = jnp.where(locked, (v_weld - qd[HINGE_DOFS]) / DT, 0.0)  # prescribed hinge accelerations
     a_l = jnp.zeros(NQ).at[HINGE_DOFS].set(acc)
@@ -513,15 +514,16 @@ def _weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, ta
         u = minv_r[:, dof]
         down = jnp.outer(u, u) / jnp.maximum(u[dof], 1e-12)
         minv_r = jnp.where(locked[j], minv_r - down, minv_r)
-    f = qf - mm @ a_l
+    f = qf - solver.matvec(mm[:, HINGE_DOFS], acc)  # qf - mm @ a_l
     mj1 = minv_r @ rows.T
-    b1 = rows @ (minv_r @ f + a_l) - aref
+    b1 = solver.matvec(rows, solver.matvec(minv_r, f) + a_l) - aref
     # a welded hinge's limit and motor rows have no effect in the reduced coordinates
     act1 = active & ~jnp.concatenate([jnp.zeros(2 * NUM_SLOTS, bool), locked, locked])
-    lam1 = solver.pgs_impulse(rows, mj1, b1, lo, hi, lam0, act1, sweeps, ROW_ORDER, PAIRS, side,
+    lam1 = solver.pgs_impulse(solver.entries(rows) if ent is None else ent, mj1, b1, lo, hi, lam0, act1, sweeps, ROW_ORDER, PAIRS, side,
                               reg, UNIT_ROWS)
-    qdd = minv_r @ (f + rows.T @ lam1) + a_l
-    tau = (mm @ qdd - qf - rows.T @ lam1)[HINGE_DOFS]  # torque the welds carry
+    q_c = solver.matvec(rows.T, lam1)
+    qdd = solver.matvec(minv_r, f + q_c) + a_l
+    tau = (solver.matvec(mm[HINGE_DOFS], qdd) - qf[HINGE_DOFS] - q_c[HINGE_DOFS])  # weld torques
     mr = MOTOR_ROWS
     m0 = jnp.clip(lam0[mr], lo[mr], hi[mr])
     lim = side * (tau - m0)

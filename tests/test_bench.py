@@ -51,7 +51,9 @@ def test_throughput_fields(result):
         r = res["throughput"][str(b)]
         assert r["env_steps"] == b * 10
         assert r["env_steps_per_s"] == pytest.approx(b * 10 / r["run_s"], rel=1e-12)
-        assert r["run_s"] == min(r["first_call_s"], r["second_call_s"])
+        assert len(r["calls_s"]) == bench.LOCKSTEP_REPEATS == bench.GYM_REPEATS
+        assert r["calls_s"][:2] == [r["first_call_s"], r["second_call_s"]]
+        assert r["run_s"] == min(r["calls_s"])
         for k in ("env_steps_per_s", "compile_s", "first_call_s", "run_s", "peak_mem_mb"):
             assert _finite_pos(r[k]), (b, k, r[k])
         assert res["env_steps_per_s"][str(b)] == r["env_steps_per_s"]
