@@ -62,7 +62,7 @@ import numpy as np
 
 from poetjax.jsonable import jsonable
 from poetjax import compile_cache, devices, env, evaluate, ga, morphology, policy, sharding, terrain
-from poetjax import walker
+from poetjax import constraints, walker
 
 WEIGHT_SCALE = 0.3  # random controllers: policy.init x 0.3, so not every episode dies at once
 DEFAULT_BATCHES = (1, 64, 768, 3072)
@@ -431,7 +431,7 @@ def bench_stages(states: env.WalkerState, weights: jax.Array, reps: int = 10) ->
     lo = jnp.zeros((b, n)).at[:, walker.MOTOR_ROWS].set(-80.0)
     hi = jnp.full((b, n), jnp.inf).at[:, walker.MOTOR_ROWS].set(80.0)
     pgs = jax.jit(jax.vmap(lambda rows, minv, rhs, lo, hi: solver.pgs_impulse(
-        rows, minv @ rows.T, rhs, lo, hi, jnp.zeros(n), jnp.ones(n, bool), walker.SOLVER_SWEEPS,
+        rows, minv @ rows.T, rhs, lo, hi, jnp.zeros(n), jnp.ones(n, bool), constraints.SOLVER_SWEEPS,
         walker.ROW_ORDER, walker.PAIRS, jnp.ones(4), None, walker.UNIT_ROWS)))
     _block(pgs(rows, minv, rhs, lo, hi))
     t0 = time.perf_counter()
@@ -573,8 +573,8 @@ def run(args: argparse.Namespace) -> dict:
         "device": _device_info(), "cores": os.cpu_count(), "quick": bool(args.quick),
         "loadavg_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
         "compilation_cache_dir": jax.config.jax_compilation_cache_dir or None,
-        "dt": walker.DT, "substeps": walker.SUBSTEPS, "sweeps": walker.SOLVER_SWEEPS,
-        "lock_sweeps": walker.LOCK_SWEEPS,
+        "dt": walker.DT, "substeps": walker.SUBSTEPS, "sweeps": constraints.SOLVER_SWEEPS,
+        "lock_sweeps": constraints.LOCK_SWEEPS,
         "weight_scale": WEIGHT_SCALE, "terrains": [name for name, _ in terrain_mix()],
         "body_kinds": list(BODY_KINDS), "steps": steps, "batches": batches,
     }

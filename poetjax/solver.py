@@ -60,14 +60,6 @@ def matvec(a: jax.Array, x: jax.Array) -> jax.Array:
     return s
 
 
-def matmul(a: jax.Array, b: jax.Array) -> jax.Array:
-    """a (m, n) @ b (n, p) as n outer-product multiply-adds (see ``matvec``)."""
-    s = a[:, 0, None] * b[None, 0]
-    for k in range(1, a.shape[1]):
-        s = s + a[:, k, None] * b[None, k]
-    return s
-
-
 def entries(a: jax.Array) -> list:
     """The entries of a (m, n) as nested lists of scalars ([i][k] = a[i, k]): ``pgs_impulse``'s
     form, extracted once where several solves share one matrix."""

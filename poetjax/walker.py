@@ -3,9 +3,9 @@
 One MJCF template is parsed once (``template()``); ``with_morphology(sys, legs)`` is a pure,
 vmappable function that replaces only the fields the leg sizes change. ``substep`` advances one
 10 ms physics step: brax.generalized kinematics, bias forces, mass matrix and semi-implicit Euler
-integration, with our own terrain contacts, joint limits and Box2D-like motors solved together by
-projected Gauss-Seidel, warm-started by a solve with the hinges at their limits welded
-(see docs/design.md for why each piece deviates from stock brax).
+integration, with our own terrain contacts, joint limits and Box2D-like motors as constraint rows,
+solved together by ``constraints.solve`` (projected Gauss-Seidel, warm-started by a solve with the
+hinges at their limits welded; see docs/design.md for why each piece deviates from stock brax).
 
 Frames: world x forward, z up; the walker moves in the x-z plane. 2D terrain points are (x, z).
 """
@@ -26,17 +26,15 @@ from brax.generalized import dynamics, integrator, mass
 from brax.generalized.constraint import _imp_aref, point_jacobian
 from brax.io import mjcf
 
-from poetjax import contacts, solver
+from poetjax import constraints, contacts, solver
+from poetjax.constraints import (CONTACT_ROWS, CONTACT_SLOP, HINGE_DOFS, LIMIT_ROWS,  # noqa: F401
+                                 MOTOR_ROWS, NQ, NUM_ROWS, NUM_SLOTS, ROW_ORDER, PAIRS, UNIT_ROWS)
 from poetjax.morphology import DEFAULT_LEGS, SCALE
 
 # ---- constants of the original walker (REFERENCE §1), SI units unless stated -----------------
 FPS = 50
 DT = 0.01  # physics time step (Box2D original: one 20 ms step per frame)
 SUBSTEPS = 2  # physics steps per env step: 2 x 10 ms = 20 ms
-SOLVER_SWEEPS = 8  # projected Gauss-Seidel sweeps per substep, from the welded warm start
-LOCK_SWEEPS = 8  # sweeps of the welded warm start (_locked_guess); 0 = warm start from lam only
-LOCK_PASSES = 2  # welded solves: the second without the welds the first found pulling
-RELOCK_SWEEPS = 8  # sweeps of the second, warm-started from the first
 GRAVITY = 10.0
 HULL_POLY_PX = np.array([(-30, 9), (6, 9), (34, 1), (34, -8), (-30, -8)], np.float64)[::-1]
 HULL_POLY = (HULL_POLY_PX / SCALE).astype(np.float32)  # CCW in (x, z), metres
@@ -59,18 +57,11 @@ CONTACT_BAUMGARTE = 0.2  # hard rows' velocity push-out without POSITION_SOLVE; 
 VERTEX_CONTACTS = False  # terrain vertices against the segment boxes' sides: off, see docs/design.md
 CONTACT_SKIN = 0.02  # m: Box2D's polygon radius + edge radius; contact acts within it
 SPECULATIVE_DEPTH = 0.001  # m inside the skin a speculative row lets its corner land (< CONTACT_SLOP)
-CONTACT_SLOP = 0.0025  # m of skin overlap left uncorrected (Box2D's feet rest 1.75 cm up)
 LIMIT_MARGIN = 0.1  # rad: a limit this close may not be crossed within a substep (speculative)
 LIMIT_BAUMGARTE = 0.2  # velocity push-back of a violated limit without POSITION_SOLVE
-LIMIT_SLOP = 2.0 * np.pi / 180.0  # rad past a limit left uncorrected (Box2D's angular slop)
-LIMIT_MAX_CORRECTION = 8.0 * np.pi / 180.0  # rad per substep (Box2D's b2_maxAngularCorrection)
 POSITION_SOLVE = True  # Box2D's split: overlaps and violated limits corrected in positions after
-# the step (_position_correction), not by velocity added to the rows (docs/design.md)
-CONTACT_POSITION_FACTOR = 0.5  # of the skin overlap past CONTACT_SLOP corrected per substep
-CONTACT_MAX_CORRECTION = 0.05  # m per substep (Box2D's b2_maxLinearCorrection is 0.2 per iteration)
+# the step (constraints.position_correction), not by velocity added to the rows (docs/design.md)
 
-NQ = 7  # rootx, rootz, rooty, hip_l, knee_l, hip_r, knee_r
-HINGE_DOFS = np.array([3, 4, 5, 6])
 LIMIT_LO = np.array([HIP_LIMIT[0], KNEE_LIMIT[0], HIP_LIMIT[0], KNEE_LIMIT[0]], np.float32)
 LIMIT_HI = np.array([HIP_LIMIT[1], KNEE_LIMIT[1], HIP_LIMIT[1], KNEE_LIMIT[1]], np.float32)
 MOTOR_SPEED = np.array([SPEED_HIP, SPEED_KNEE, SPEED_HIP, SPEED_KNEE], np.float32)
@@ -84,20 +75,9 @@ NUM_CAND = 4 * CAND_PER_SEG
 CAND_LINK = np.repeat(SEG_LINK, CAND_PER_SEG)
 CORNER_U = np.array([-0.5, 0.5, -0.5, 0.5], np.float32)  # times w, along the segment's x axis
 CORNER_T = np.array([0.0, 0.0, -1.0, -1.0], np.float32)  # times h, along its z axis (joint at 0)
-SHIN_CANDS = np.concatenate([np.arange(5, 10), np.arange(15, 20)]).reshape(2, CAND_PER_SEG)
-NUM_SLOTS = 8
-NUM_ROWS = 2 * NUM_SLOTS + 4 + 4  # contact pyramid edges, joint limits, motors
-CONTACT_ROWS = slice(0, 2 * NUM_SLOTS)
-LIMIT_ROWS = slice(2 * NUM_SLOTS, 2 * NUM_SLOTS + 4)
-MOTOR_ROWS = slice(2 * NUM_SLOTS + 4, NUM_ROWS)
 # stored forces (warm start): two pyramid rows per candidate, then the limit and motor rows
 NUM_LAM = 2 * NUM_CAND + 8
-_ROW = range(NUM_ROWS)
-# Gauss-Seidel visiting order: motors, then limits, then contacts (the last visited hold best)
-ROW_ORDER = tuple(_ROW[MOTOR_ROWS]) + tuple(_ROW[LIMIT_ROWS]) + tuple(_ROW[CONTACT_ROWS])
-# each hinge's limit row is colinear with its motor row: solved as exact pairs (solver._pair)
-PAIRS = tuple(zip(_ROW[LIMIT_ROWS], _ROW[MOTOR_ROWS]))
-UNIT_ROWS = tuple(zip(_ROW[MOTOR_ROWS], HINGE_DOFS))  # a motor row is the unit vector of its dof
+SHIN_CANDS = np.concatenate([np.arange(5, 10), np.arange(15, 20)]).reshape(2, CAND_PER_SEG)
 
 
 def _polygon_mass(poly: np.ndarray, density: float):
@@ -173,7 +153,7 @@ def template() -> brax_base.System:
     with jax.ensure_compile_time_eval():  # safe to call first from inside a trace
         sys = mjcf.loads(_xml())
         sys = jax.tree.map(np.asarray, sys)  # host constants, never tracers
-    return sys.replace(matrix_inv_iterations=1, solver_iterations=SOLVER_SWEEPS)
+    return sys.replace(matrix_inv_iterations=1, solver_iterations=constraints.SOLVER_SWEEPS)
 
 
 def _morph_fields(legs: jax.Array) -> dict:
@@ -422,14 +402,14 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     # weld the hinges whose limit pushed in the last substep (or that are past it) unless their
     # motor now pulls away from the limit
     welded = act_l & ((lam_prev[LIMIT_ROWS] > 0) | (pos_l < 0)) & (side * target <= 0)
-    lam = _solve(mm, minv, qf, rows, reg, jnp.concatenate([aref_s, aref_m]), lo, hi, active,
-                 lam_prev, qd, side, target_l, welded)
+    lam = constraints.solve(mm, minv, qf, rows, reg, jnp.concatenate([aref_s, aref_m]), lo, hi,
+                            active, lam_prev, qd, side, target_l, welded, DT)
 
     st = st.replace(qf_smooth=qf, qf_constraint=solver.matvec(rows.T, lam))
     st = integrator.integrate(sys, st)
     dq = DT * st.qd  # the step's own position change (linearised)
     if POSITION_SOLVE:
-        fix = _position_correction(minv, row_n, dist, rows_l, side, pos_l, st.qd)
+        fix = constraints.position_correction(minv, row_n, dist, rows_l, side, pos_l, st.qd, DT)
         st = st.replace(q=st.q + fix)
         dq = dq + fix
     stored = jnp.zeros((NUM_CAND, 2)).at[sel].set(lam[CONTACT_ROWS].reshape(NUM_SLOTS, 2))
@@ -437,100 +417,6 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     dist_out = dist_all.at[sel].set(jnp.minimum(dist, after))
     return Physics(q=st.q, qd=st.qd, lam=jnp.concatenate([stored.reshape(-1), lam[NUM_ROWS - 8:]])
                    ), dist_out
-
-
-# the largest position change one correction may make per dof (x, z, pitch, hinges: m / rad):
-# a bound against an unconverged solve on a light leg (a knee once spun 166 rad without it)
-_MAX_DQ = np.array([CONTACT_MAX_CORRECTION] * 2 + [LIMIT_MAX_CORRECTION] * 5, np.float32)
-
-
-def _position_correction(minv, row_n, dist, rows_l, side, pos_l, qd):
-    """Position change (NQ,) that pushes the contacts' skin overlap past CONTACT_SLOP out by
-    CONTACT_POSITION_FACTOR of its depth and rotates a hinge past its limit by more than LIMIT_SLOP
-    back (at most LIMIT_MAX_CORRECTION), in one projected solve over the normal and limit rows
-    (mass-weighted, as Box2D's position iterations): a correction moves positions only, so it
-    adds no velocity. Errors are linearised at the end of the step (dist + DT * row . qd)."""
-    gap = dist + DT * solver.matvec(row_n, qd)  # (NUM_SLOTS,)
-    lim = pos_l + DT * side * qd[HINGE_DOFS]  # (4,) signed distance inside the range (rows_l @ qd)
-    t_c = jnp.minimum(-CONTACT_POSITION_FACTOR * jnp.minimum(gap + CONTACT_SLOP, 0.0),
-                      CONTACT_MAX_CORRECTION)
-    t_l = jnp.minimum(-jnp.minimum(lim + LIMIT_SLOP, 0.0), LIMIT_MAX_CORRECTION)
-    rows = jnp.concatenate([row_n, rows_l])
-    target = jnp.concatenate([t_c, t_l])
-    mj = minv @ rows.T
-    active = jnp.concatenate([gap < 0.0, lim < 0.0])  # touching contacts hold even at no error
-    lam = solver.pgs_impulse(rows, mj, -target, jnp.zeros_like(target),
-                             jnp.full_like(target, jnp.inf), jnp.zeros_like(target), active,
-                             SOLVER_SWEEPS)
-    return jnp.clip(solver.matvec(mj, lam), -_MAX_DQ, _MAX_DQ)
-
-
-def _solve(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_l, welded):
-    """Constraint forces (NUM_ROWS,): LOCK_PASSES welded solves, then the full PGS (SOLVER_SWEEPS)
-    warm-started from their guess. A welded solve (``_weld_pass``) holds the hinges in ``welded``
-    (4,) at their limit velocity (side * target_l) and solves by PGS in the reduced coordinates
-    (their dofs eliminated from minv (7, 7)); the welds' torques become the limit forces. A leg
-    welded to the hull moves with the hull's mass, which plain Gauss-Seidel at a 360:1 hull/leg
-    mass ratio propagates only over many sweeps. A weld whose torque comes out pulling (< 0) is
-    let go in the next pass: left to the full PGS, such a weld's contact forces, sized for a leg
-    fused to the hull, once flung a 0.015 kg knee to 47 rad/s within its SOLVER_SWEEPS.
-    The full solve is a welded pass with nothing welded, so when every pass has the same sweeps
-    the passes run as one scan: one compiled PGS instead of LOCK_PASSES + 1 (compile time)."""
-    sweeps = ([LOCK_SWEEPS] + [RELOCK_SWEEPS] * (LOCK_PASSES - 1) if LOCK_SWEEPS else []) + [
-        SOLVER_SWEEPS]
-    last = len(sweeps) - 1
-    none = jnp.zeros(4, bool)
-    args = (mm, minv, qf, rows, reg, aref, lo, hi, active)
-    ent = solver.entries(rows)  # shared by every pass: extracted once
-
-    def locks(k, locked, lim):  # pass k's welds: the first's, those still pushing, none at last
-        return jnp.where(k == last, none, jnp.where(k == 0, welded, locked & (lim > 0.0)))
-
-    if len(set(sweeps)) == 1 and last > 0:
-        def body(carry, k):
-            guess, lim, locked = carry
-            locked = locks(k, locked, lim)
-            guess, lim = _weld_pass(*args, guess, qd, side, target_l, locked, sweeps[0], ent)
-            return (guess, lim, locked), None
-
-        (guess, _, _), _ = jax.lax.scan(body, (lam0, jnp.zeros(4), welded), jnp.arange(last + 1))
-        return guess
-    guess, lim, locked = lam0, jnp.zeros(4), welded
-    for k, n in enumerate(sweeps):
-        locked = locks(k, locked, lim)
-        guess, lim = _weld_pass(*args, guess, qd, side, target_l, locked, n, ent)
-    return guess
-
-
-def _weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_l, locked,
-               sweeps, ent=None):
-    """One welded solve of ``_solve``: (guess (NUM_ROWS,), weld torques (4,) signed so
-    that > 0 pushes away from the limit). ``ent``: ``solver.entries(rows)`` if already made."""
-    v_weld = side * target_l
-    acc = jnp.where(locked, (v_weld - qd[HINGE_DOFS]) / DT, 0.0)  # prescribed hinge accelerations
-    a_l = jnp.zeros(NQ).at[HINGE_DOFS].set(acc)
-    minv_r = minv
-    for j, dof in enumerate(HINGE_DOFS):  # eliminate each welded dof from the inverse (Schur)
-        u = minv_r[:, dof]
-        down = jnp.outer(u, u) / jnp.maximum(u[dof], 1e-12)
-        minv_r = jnp.where(locked[j], minv_r - down, minv_r)
-    f = qf - solver.matvec(mm[:, HINGE_DOFS], acc)  # qf - mm @ a_l
-    mj1 = minv_r @ rows.T
-    b1 = solver.matvec(rows, solver.matvec(minv_r, f) + a_l) - aref
-    # a welded hinge's limit and motor rows have no effect in the reduced coordinates
-    act1 = active & ~jnp.concatenate([jnp.zeros(2 * NUM_SLOTS, bool), locked, locked])
-    lam1 = solver.pgs_impulse(solver.entries(rows) if ent is None else ent, mj1, b1, lo, hi, lam0, act1, sweeps, ROW_ORDER, PAIRS, side,
-                              reg, UNIT_ROWS)
-    q_c = solver.matvec(rows.T, lam1)
-    qdd = solver.matvec(minv_r, f + q_c) + a_l
-    tau = (solver.matvec(mm[HINGE_DOFS], qdd) - qf[HINGE_DOFS] - q_c[HINGE_DOFS])  # weld torques
-    mr = MOTOR_ROWS
-    m0 = jnp.clip(lam0[mr], lo[mr], hi[mr])
-    lim = side * (tau - m0)
-    guess = jnp.concatenate([lam1[CONTACT_ROWS],
-                             jnp.where(locked, jnp.maximum(lim, 0.0), lam1[LIMIT_ROWS]),
-                             jnp.where(locked, m0, lam1[mr])])
-    return guess, jnp.where(locked, lim, 0.0)
 
 
 def leg_distances(sys, legs, tx, ty, q):

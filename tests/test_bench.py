@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from experiments import bench
-from poetjax import morphology, walker
+from poetjax import constraints, morphology, walker
 
 BATCHES = (1, 4)
 ARGS = ["--quick", "--batches", ",".join(map(str, BATCHES)), "--steps", "10", "--pen-batch", "8",
@@ -45,7 +45,7 @@ def test_throughput_fields(result):
     assert res["cores"] == os.cpu_count() and res["cores"] >= 1
     assert res["device"]["platform"] and res["device"]["device_kind"]
     assert (res["dt"], res["substeps"], res["sweeps"], res["lock_sweeps"]) == (
-        walker.DT, walker.SUBSTEPS, walker.SOLVER_SWEEPS, walker.LOCK_SWEEPS)
+        walker.DT, walker.SUBSTEPS, constraints.SOLVER_SWEEPS, constraints.LOCK_SWEEPS)
     assert res["batches"] == list(BATCHES) and res["steps"] == 10
     for b in BATCHES:
         r = res["throughput"][str(b)]

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from poetjax import env, evaluate, morphology, policy, terrain, walker
+from poetjax import constraints, env, evaluate, morphology, policy, terrain, walker
 
 B = 4
 LEGS = jnp.stack([morphology.default_legs(), jnp.asarray(morphology.LOW),
@@ -132,7 +132,7 @@ def test_lightest_legs_hold_limits_under_random_controllers():
         assert _finite(s.phys)
         worst.append(np.asarray(s.max_limit))
     worst = np.concatenate(worst)
-    assert worst.max() < walker.LIMIT_SLOP + 0.01, worst
+    assert worst.max() < constraints.LIMIT_SLOP + 0.01, worst
 
 
 def test_extreme_bodies_on_hard_terrain_stay_finite():

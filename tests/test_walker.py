@@ -57,6 +57,23 @@ def test_spd_inverse_matches_numpy():
                                rtol=2e-3, atol=2e-3)
 
 
+def test_matvec_and_entries_match_numpy():
+    """The step's unrolled matrix-vector product equals a float64 product to float32 round-off
+    (also vmapped, where it replaces XLA's batched dot), and ``entries`` lists a[i, k]."""
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(3, 24, 7)).astype(np.float32)
+    x = rng.normal(size=(3, 7)).astype(np.float32)
+    want = np.einsum("bik,bk->bi", a.astype(np.float64), x)
+    got = np.asarray(jax.jit(jax.vmap(solver.matvec))(a, x))
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    lam = rng.normal(size=24).astype(np.float32)  # the transposed use: rows.T @ lam (NQ,)
+    np.testing.assert_allclose(np.asarray(solver.matvec(jnp.asarray(a[1]).T, lam)),
+                               a[1].astype(np.float64).T @ lam, rtol=1e-5, atol=1e-5)
+    ent = solver.entries(jnp.asarray(a[0]))
+    assert len(ent) == 24 and all(len(r) == 7 for r in ent)
+    assert all(float(ent[i][k]) == a[0, i, k] for i in (0, 5, 23) for k in (0, 3, 6))
+
+
 def test_pgs_solves_box_lcp():
     rng = np.random.default_rng(1)
     a = rng.normal(size=(6, 6))
