@@ -10,30 +10,54 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from poetjax import evaluate, morphology, policy, terrain
+from poetjax import env, evaluate, morphology, policy, terrain
 
 P, R, HORIZON = 6, 2, 60
 
 
-def _run(slots):
+FIELDS = ("ret", "length", "fell", "finished", "nonfinite", "max_pen", "max_limit", "final_x")
+
+
+def _inputs():
     w = 0.3 * jax.random.normal(jax.random.PRNGKey(3), (P, policy.NUM_WEIGHTS))
-    legs = jnp.tile(morphology.default_legs(), (P, 1))
+    return jax.random.PRNGKey(11), w, jnp.tile(morphology.default_legs(), (P, 1)), terrain.flat()
+
+
+def _run(slots):
     f = jax.jit(functools.partial(evaluate.episodes, rollouts=R, max_steps=HORIZON, slots=slots))
-    return f(jax.random.PRNGKey(11), w, legs, terrain.flat())
+    return f(*_inputs())
+
+
+@jax.jit
+def _flat_lockstep(key, w, legs, params):
+    """Every episode in one slot of the queue's flat (P * R,) batch, so none is ever refilled:
+    ``episodes``' own key split and initial states, stepped by ``_run_queue`` itself."""
+    keys = jax.random.split(key, P * R).reshape(P, R, -1)
+    states = jax.vmap(jax.vmap(env.init, (0, None, None)), (0, 0, None))(keys, legs,
+                                                                                 params)
+    flat = jax.tree.map(lambda x: x.reshape((P * R,) + x.shape[2:]), states)
+    owner = jnp.repeat(jnp.arange(P, dtype=jnp.int32), R)
+    st = evaluate._run_queue(flat, owner, w, P * R, HORIZON)
+    return jax.tree.map(lambda x: x.reshape((P, R) + x.shape[1:]), st)
 
 
 def test_queue_gives_each_episode_its_lockstep_result():
-    lock = _run(P * R)  # as many slots as episodes: lockstep
+    lock = _run(P * R)  # as many slots as episodes: lockstep (the nested (P, R) vmap)
+    flat = _flat_lockstep(*_inputs())
     a, b = _run(3), _run(5)
     # episodes of different lengths, so slots are refilled at different times
     assert int(lock.length.min()) < HORIZON and int(lock.length.max()) == HORIZON
-    for f in ("ret", "length", "fell", "finished", "nonfinite", "max_pen", "max_limit", "final_x"):
+    # refilled slots give each episode exactly what it gets in a slot of its own (the same flat
+    # batch layout, so the same float32 round-off): a wrong refill would swap whole episodes
+    for f in FIELDS:
         np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+        np.testing.assert_array_equal(getattr(a, f), getattr(flat, f), err_msg=f)
+    # against the nested lockstep the round-off differs (the batch layouts do) and these chaotic
+    # episodes amplify it (one of the 12 ends 1.3 apart in return after 60 steps): the discrete
+    # outcomes agree, the returns in total
     np.testing.assert_array_equal(a.length, lock.length)
     np.testing.assert_array_equal(a.fell, lock.fell)
-    # float32 round-off only (the batch layouts differ): a wrong refill would swap whole episodes
-    np.testing.assert_allclose(a.ret, lock.ret, rtol=1e-3, atol=0.05)
-    np.testing.assert_allclose(a.final_x, lock.final_x, atol=0.01)
+    assert abs(float(a.ret.sum() - lock.ret.sum())) < 0.01 * float(jnp.abs(lock.ret).sum())
 
 
 def test_queue_slots_rule_and_validation():
