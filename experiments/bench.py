@@ -291,7 +291,7 @@ def numpy_policy(weights: jax.Array):
 def bench_gym(key: jax.Array, steps: int, seed: int = 0, repeats: int = GYM_REPEATS) -> dict:
     """gymnasium's walker, one process: ``repeats`` runs of ``steps`` steps (random controllers,
     resets included); the best run's env-steps/s is the figure (the least disturbed on a shared
-    machine, as the lockstep figures' best of two calls)."""
+    machine, as each lockstep figure is the best of ``LOCKSTEP_REPEATS`` calls)."""
     import gymnasium
 
     gym_env, env_id = make_gym_env()
@@ -420,19 +420,19 @@ def bench_stages(states: env.WalkerState, weights: jax.Array, reps: int = 10) ->
         _block(r)
         out[name] = (time.perf_counter() - t0) / reps * 1e6
     # one PGS solve as the step runs it (impulse form, 24 rows, SOLVER_SWEEPS) on random rows
-    n, nq = walker.NUM_ROWS, walker.NQ
+    n, nq = constraints.NUM_ROWS, constraints.NQ
     ka, kb, kc = jax.random.split(jax.random.PRNGKey(0), 3)
-    rows = jax.random.normal(ka, (b, n, nq)).at[:, walker.MOTOR_ROWS].set(
-        jnp.eye(nq)[walker.HINGE_DOFS])
-    rows = rows.at[:, walker.LIMIT_ROWS].set(jnp.eye(nq)[walker.HINGE_DOFS])
+    rows = jax.random.normal(ka, (b, n, nq)).at[:, constraints.MOTOR_ROWS].set(
+        jnp.eye(nq)[constraints.HINGE_DOFS])
+    rows = rows.at[:, constraints.LIMIT_ROWS].set(jnp.eye(nq)[constraints.HINGE_DOFS])
     m = jax.random.normal(kb, (b, nq, nq))
     minv = jnp.linalg.inv(jnp.einsum("bij,bkj->bik", m, m) + jnp.eye(nq))
     rhs = jax.random.normal(kc, (b, n))
-    lo = jnp.zeros((b, n)).at[:, walker.MOTOR_ROWS].set(-80.0)
-    hi = jnp.full((b, n), jnp.inf).at[:, walker.MOTOR_ROWS].set(80.0)
+    lo = jnp.zeros((b, n)).at[:, constraints.MOTOR_ROWS].set(-80.0)
+    hi = jnp.full((b, n), jnp.inf).at[:, constraints.MOTOR_ROWS].set(80.0)
     pgs = jax.jit(jax.vmap(lambda rows, minv, rhs, lo, hi: solver.pgs_impulse(
         rows, minv @ rows.T, rhs, lo, hi, jnp.zeros(n), jnp.ones(n, bool), constraints.SOLVER_SWEEPS,
-        walker.ROW_ORDER, walker.PAIRS, jnp.ones(4), None, walker.UNIT_ROWS)))
+        constraints.ROW_ORDER, constraints.PAIRS, jnp.ones(4), None, constraints.UNIT_ROWS)))
     _block(pgs(rows, minv, rhs, lo, hi))
     t0 = time.perf_counter()
     for _ in range(reps):

@@ -48,7 +48,12 @@ CONTACT_MAX_CORRECTION = 0.05  # m per substep (Box2D's b2_maxLinearCorrection i
 MAX_DQ = np.array([CONTACT_MAX_CORRECTION] * 2 + [LIMIT_MAX_CORRECTION] * 5, np.float32)
 
 
-def position_correction(minv, row_n, dist, rows_l, side, pos_l, qd, dt):
+def limit_rows(side):
+    """The hinges' limit rows (4, NQ): +-e_dof, signed by ``side`` (4,) towards the range."""
+    return jnp.eye(NQ)[HINGE_DOFS] * side[:, None]
+
+
+def position_correction(minv, row_n, dist, side, pos_l, qd, dt):
     """Position change (NQ,) that pushes the contacts' skin overlap past CONTACT_SLOP out by
     CONTACT_POSITION_FACTOR of its depth and rotates a hinge past its limit by more than LIMIT_SLOP
     back (at most LIMIT_MAX_CORRECTION), in one projected solve over the normal and limit rows
@@ -56,11 +61,11 @@ def position_correction(minv, row_n, dist, rows_l, side, pos_l, qd, dt):
     adds no velocity. Errors are linearised at the end of the step (dist + dt * row . qd), dt the
     substep (s)."""
     gap = dist + dt * solver.matvec(row_n, qd)  # (NUM_SLOTS,)
-    lim = pos_l + dt * side * qd[HINGE_DOFS]  # (4,) signed distance inside the range (rows_l @ qd)
+    lim = pos_l + dt * side * qd[HINGE_DOFS]  # (4,) signed distance inside the range
     t_c = jnp.minimum(-CONTACT_POSITION_FACTOR * jnp.minimum(gap + CONTACT_SLOP, 0.0),
                       CONTACT_MAX_CORRECTION)
     t_l = jnp.minimum(-jnp.minimum(lim + LIMIT_SLOP, 0.0), LIMIT_MAX_CORRECTION)
-    rows = jnp.concatenate([row_n, rows_l])
+    rows = jnp.concatenate([row_n, limit_rows(side)])
     target = jnp.concatenate([t_c, t_l])
     mj = minv @ rows.T
     active = jnp.concatenate([gap < 0.0, lim < 0.0])  # touching contacts hold even at no error
@@ -95,7 +100,7 @@ def solve(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_
         def body(carry, k):
             guess, lim, locked = carry
             locked = locks(k, locked, lim)
-            guess, lim = weld_pass(*args, guess, qd, side, target_l, locked, sweeps[0], dt, ent)
+            guess, lim = weld_pass(*args, ent, guess, qd, side, target_l, locked, sweeps[0], dt)
             return (guess, lim, locked), None
 
         (guess, _, _), _ = jax.lax.scan(body, (lam0, jnp.zeros(4), welded), jnp.arange(last + 1))
@@ -103,14 +108,15 @@ def solve(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_
     guess, lim, locked = lam0, jnp.zeros(4), welded
     for k, n in enumerate(sweeps):
         locked = locks(k, locked, lim)
-        guess, lim = weld_pass(*args, guess, qd, side, target_l, locked, n, dt, ent)
+        guess, lim = weld_pass(*args, ent, guess, qd, side, target_l, locked, n, dt)
     return guess
 
 
-def weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_l, locked,
-              sweeps, dt, ent=None):
+def weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, ent, lam0, qd, side, target_l,
+              locked, sweeps, dt):
     """One welded solve of ``solve``: (guess (NUM_ROWS,), weld torques (4,) signed so
-    that > 0 pushes away from the limit). ``ent``: ``solver.entries(rows)`` if already made."""
+    that > 0 pushes away from the limit). ``ent``: ``solver.entries(rows)``, shared by the
+    passes."""
     v_weld = side * target_l
     acc = jnp.where(locked, (v_weld - qd[HINGE_DOFS]) / dt, 0.0)  # prescribed hinge accelerations
     a_l = jnp.zeros(NQ).at[HINGE_DOFS].set(acc)
@@ -124,11 +130,11 @@ def weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, tar
     b1 = solver.matvec(rows, solver.matvec(minv_r, f) + a_l) - aref
     # a welded hinge's limit and motor rows have no effect in the reduced coordinates
     act1 = active & ~jnp.concatenate([jnp.zeros(2 * NUM_SLOTS, bool), locked, locked])
-    lam1 = solver.pgs_impulse(solver.entries(rows) if ent is None else ent, mj1, b1, lo, hi, lam0,
-                              act1, sweeps, ROW_ORDER, PAIRS, side, reg, UNIT_ROWS)
+    lam1 = solver.pgs_impulse(ent, mj1, b1, lo, hi, lam0, act1, sweeps, ROW_ORDER, PAIRS, side,
+                              reg, UNIT_ROWS)
     q_c = solver.matvec(rows.T, lam1)
     qdd = solver.matvec(minv_r, f + q_c) + a_l
-    tau = (solver.matvec(mm[HINGE_DOFS], qdd) - qf[HINGE_DOFS] - q_c[HINGE_DOFS])  # weld torques
+    tau = solver.matvec(mm[HINGE_DOFS], qdd) - qf[HINGE_DOFS] - q_c[HINGE_DOFS]  # weld torques
     mr = MOTOR_ROWS
     m0 = jnp.clip(lam0[mr], lo[mr], hi[mr])
     lim = side * (tau - m0)

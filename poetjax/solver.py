@@ -108,12 +108,12 @@ def pgs(a: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array, x0: jax.Array,
 def pgs_impulse(rows: jax.Array, mj: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array,
                 x0: jax.Array, active: jax.Array, sweeps: int, order=None, pairs=(),
                 pair_sign=None, reg=None, unit=()) -> jax.Array:
-    """``pgs`` on a = rows @ mj + diag(reg) without forming a: rows J (R, n) (or its ``entries``),
-    mj = M^-1 J^T (n, R),
-    reg (R,) or None. Keeps v = mj @ x (n,) so a row costs 2n multiply-adds instead of R: w_i =
-    J_i . v + reg_i x_i + b_i, then v += mj[:, i] * (x_i' - x_i). The same iterates as ``pgs`` up
-    to float32 round-off. Every entry is held as its own scalar, so under vmap a whole sweep is
-    elementwise over the batch and XLA fuses it (the row-vector form vectorises badly on a CPU).
+    """``pgs`` on a = rows @ mj + diag(reg) without forming a: rows J (R, n) or its ``entries``,
+    mj = M^-1 J^T (n, R), reg (R,) or None. Keeps v = mj @ x (n,) so a row costs 2n multiply-adds
+    instead of R: w_i = J_i . v + reg_i x_i + b_i, then v += mj[:, i] * (x_i' - x_i). The same
+    iterates as ``pgs`` up to float32 round-off. Every entry is held as its own scalar, so under
+    vmap a whole sweep is elementwise over the batch and XLA fuses it (the row-vector form
+    vectorises badly on a CPU).
     ``unit`` (static ((row, col), ...)): rows that are the unit vector e_col, read as v[col]. A
     pair (u, m) shares m's J . v and moves v once by the pair's total force (row u = s row m)."""
     J = rows if isinstance(rows, list) else entries(rows)

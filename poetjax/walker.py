@@ -27,8 +27,8 @@ from brax.generalized.constraint import _imp_aref, point_jacobian
 from brax.io import mjcf
 
 from poetjax import constraints, contacts, solver
-from poetjax.constraints import (CONTACT_ROWS, CONTACT_SLOP, HINGE_DOFS, LIMIT_ROWS,  # noqa: F401
-                                 MOTOR_ROWS, NQ, NUM_ROWS, NUM_SLOTS, ROW_ORDER, PAIRS, UNIT_ROWS)
+from poetjax.constraints import (CONTACT_ROWS, CONTACT_SLOP, HINGE_DOFS, LIMIT_ROWS, NQ,
+                                 NUM_ROWS, NUM_SLOTS)
 from poetjax.morphology import DEFAULT_LEGS, SCALE
 
 # ---- constants of the original walker (REFERENCE §1), SI units unless stated -----------------
@@ -364,11 +364,11 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     pmin, pmax = qh - LIMIT_LO, LIMIT_HI - qh
     pos_l = jnp.minimum(pmin, pmax)
     side = jnp.where(pmin < pmax, 1.0, -1.0)
-    rows_l = jnp.eye(NQ)[HINGE_DOFS] * side[:, None]
+    rows_l = constraints.limit_rows(side)
     act_l = pos_l < LIMIT_MARGIN
     push_back = 0.0 if POSITION_SOLVE else LIMIT_BAUMGARTE
     target_l = -jnp.where(pos_l >= 0.0, pos_l, push_back * pos_l) / DT
-    aref_l = (target_l - side * qd[HINGE_DOFS]) / DT  # rows_l @ qd
+    aref_l = (target_l - side * qd[HINGE_DOFS]) / DT  # (target_l - rows_l @ qd) / DT
 
     # --- soft contact reference accelerations (MuJoCo solref/solimp) -----------------------
     params = jnp.array(SOLREF + SOLIMP)
@@ -409,7 +409,7 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     st = integrator.integrate(sys, st)
     dq = DT * st.qd  # the step's own position change (linearised)
     if POSITION_SOLVE:
-        fix = constraints.position_correction(minv, row_n, dist, rows_l, side, pos_l, st.qd, DT)
+        fix = constraints.position_correction(minv, row_n, dist, side, pos_l, st.qd, DT)
         st = st.replace(q=st.q + fix)
         dq = dq + fix
     stored = jnp.zeros((NUM_CAND, 2)).at[sel].set(lam[CONTACT_ROWS].reshape(NUM_SLOTS, 2))

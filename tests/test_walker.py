@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from poetjax import contacts, morphology, solver, walker
+from poetjax import constraints, contacts, morphology, solver, walker
 from poetjax.morphology import DEFAULT_LEGS, SCALE
 
 
@@ -287,31 +287,33 @@ def test_pgs_impulse_matches_pgs_on_walker_rows(sweeps):
     limit/motor pairs, soft rows' reg) gives the same iterates as ``pgs`` on A = J M^-1 J^T +
     diag(reg), batched (vmap: every entry its own array) and per walker."""
     rng = np.random.default_rng(3)
-    nb, r, nq = 4, walker.NUM_ROWS, walker.NQ
+    nb, r, nq = 4, constraints.NUM_ROWS, constraints.NQ
     side = rng.choice([-1.0, 1.0], size=(nb, 4)).astype(np.float32)
     rows = rng.normal(size=(nb, r, nq)).astype(np.float32)
-    eye = np.eye(nq, dtype=np.float32)[walker.HINGE_DOFS]
-    rows[:, walker.LIMIT_ROWS] = eye[None] * side[..., None]
-    rows[:, walker.MOTOR_ROWS] = eye[None]
+    eye = np.eye(nq, dtype=np.float32)[constraints.HINGE_DOFS]
+    rows[:, constraints.LIMIT_ROWS] = eye[None] * side[..., None]
+    rows[:, constraints.MOTOR_ROWS] = eye[None]
     m = rng.normal(size=(nb, nq, nq))
     minv = np.linalg.inv(m @ np.swapaxes(m, 1, 2) + 2.0 * np.eye(nq)).astype(np.float32)
     reg = np.where(rng.random((nb, r)) < 0.3, 0.05, 0.0).astype(np.float32)
-    reg[:, 2 * walker.NUM_SLOTS:] = 0.0  # as in the step: only contact rows are soft
+    reg[:, 2 * constraints.NUM_SLOTS:] = 0.0  # as in the step: only contact rows are soft
     b = (rng.normal(size=(nb, r)) * 2).astype(np.float32)
     lo = np.zeros((nb, r), np.float32)
     hi = np.full((nb, r), np.inf, np.float32)
-    lo[:, walker.MOTOR_ROWS], hi[:, walker.MOTOR_ROWS] = -1.5, 1.5
+    lo[:, constraints.MOTOR_ROWS], hi[:, constraints.MOTOR_ROWS] = -1.5, 1.5
     active = rng.random((nb, r)) < 0.7
-    active[:, walker.MOTOR_ROWS] = True
+    active[:, constraints.MOTOR_ROWS] = True
     x0 = np.abs(rng.normal(size=(nb, r))).astype(np.float32)
 
     def dense(rows, minv, reg, b, lo, hi, x0, active, side):
         a = rows @ minv @ rows.T + jnp.diag(reg)
-        return solver.pgs(a, b, lo, hi, x0, active, sweeps, walker.ROW_ORDER, walker.PAIRS, side)
+        return solver.pgs(a, b, lo, hi, x0, active, sweeps, constraints.ROW_ORDER,
+                          constraints.PAIRS, side)
 
     def impulse(rows, minv, reg, b, lo, hi, x0, active, side):
         return solver.pgs_impulse(rows, minv @ rows.T, b, lo, hi, x0, active, sweeps,
-                                  walker.ROW_ORDER, walker.PAIRS, side, reg, walker.UNIT_ROWS)
+                                  constraints.ROW_ORDER, constraints.PAIRS, side, reg,
+                                  constraints.UNIT_ROWS)
 
     args = [jnp.asarray(v) for v in (rows, minv, reg, b, lo, hi, x0, active, side)]
     want = np.asarray(jax.vmap(dense)(*args))
