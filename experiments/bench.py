@@ -202,7 +202,7 @@ def bench_throughput(states: env.WalkerState, weights: jax.Array, steps: int) ->
     for _ in range(LOCKSTEP_REPEATS):  # all compiled runs of the same work: the fastest is the
         (final, fell, nonfinite), t = _timed(compiled, states, weights)  # least disturbed, as gym's
         calls_s.append(t)
-    first_s, second_s = calls_s[0], calls_s[1]
+    first_s, second_s = calls_s[0], (calls_s[1] if len(calls_s) > 1 else None)
     run_s = min(calls_s)
     n = batch * steps
     return {
@@ -674,7 +674,7 @@ def bench_devices(args, key, batches, steps, res) -> dict | None:
            "by_devices": by, "per_device": per, "sharded": r}
     if "1" in by:
         out["ratio_sharded_vs_1"] = r["env_steps_per_s"] / by["1"]
-    print(f"[bench] devices: " + ", ".join(f"{n} -> {v:.0f} env-steps/s" for n, v in by.items())
+    print("[bench] devices: " + ", ".join(f"{n} -> {v:.0f} env-steps/s" for n, v in by.items())
           + f" at batch {batch}", flush=True)
     return out
 

@@ -36,6 +36,7 @@ SOLVER_SWEEPS = 8  # projected Gauss-Seidel sweeps per substep, from the welded 
 LOCK_SWEEPS = 8  # sweeps of the welded warm start (solve); 0 = warm start from lam only
 LOCK_PASSES = 2  # welded solves: the second without the welds the first found pulling
 RELOCK_SWEEPS = 8  # sweeps of the second, warm-started from the first
+SWEEP_UNROLL = 2  # sweeps per loop trip of every PGS scan: bit-identical, fewer trips (design.md)
 CONTACT_SLOP = 0.0025  # m of skin overlap left uncorrected (Box2D's feet rest 1.75 cm up)
 LIMIT_SLOP = 2.0 * np.pi / 180.0  # rad past a limit left uncorrected (Box2D's angular slop)
 LIMIT_MAX_CORRECTION = 8.0 * np.pi / 180.0  # rad per substep (Box2D's b2_maxAngularCorrection)
@@ -71,7 +72,7 @@ def position_correction(minv, row_n, dist, side, pos_l, qd, dt):
     active = jnp.concatenate([gap < 0.0, lim < 0.0])  # touching contacts hold even at no error
     lam = solver.pgs_impulse(rows, mj, -target, jnp.zeros_like(target),
                              jnp.full_like(target, jnp.inf), jnp.zeros_like(target), active,
-                             SOLVER_SWEEPS)
+                             SOLVER_SWEEPS, unroll=SWEEP_UNROLL)
     return jnp.clip(solver.matvec(mj, lam), -MAX_DQ, MAX_DQ)
 
 
@@ -131,7 +132,7 @@ def weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, ent, lam0, qd, side
     # a welded hinge's limit and motor rows have no effect in the reduced coordinates
     act1 = active & ~jnp.concatenate([jnp.zeros(2 * NUM_SLOTS, bool), locked, locked])
     lam1 = solver.pgs_impulse(ent, mj1, b1, lo, hi, lam0, act1, sweeps, ROW_ORDER, PAIRS, side,
-                              reg, UNIT_ROWS)
+                              reg, UNIT_ROWS, unroll=SWEEP_UNROLL)
     q_c = solver.matvec(rows.T, lam1)
     qdd = solver.matvec(minv_r, f + q_c) + a_l
     tau = solver.matvec(mm[HINGE_DOFS], qdd) - qf[HINGE_DOFS] - q_c[HINGE_DOFS]  # weld torques

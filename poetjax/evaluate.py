@@ -162,21 +162,34 @@ def queue_slots(episodes_: int, slots: int | None = None) -> int:
     return max(1, min(int(slots), episodes_))
 
 
+def _initial(keys, legs, env_params, max_steps: int):
+    """Initial states (P, R) from per-episode keys (P, R, 2), legs (P, 8): the reset step is the
+    loop's first iteration; with ``max_steps`` <= 0 every episode is done before it starts."""
+    init = jax.vmap(jax.vmap(env.init, (0, None, None)), (0, 0, None))
+    states = init(keys, legs, env_params)
+    return states.replace(done=states.done | (max_steps <= 0))
+
+
+def _queued(states, weights, slots: int, max_steps: int) -> EpisodeStats:
+    """The (P, R) episodes of ``states`` through a queue of ``slots`` flat slots
+    (``_run_queue``); EpisodeStats (P, R)."""
+    p, r = states.done.shape
+    flat = jax.tree.map(lambda x: x.reshape((p * r,) + x.shape[2:]), states)
+    owner = jnp.repeat(jnp.arange(p, dtype=jnp.int32), r)
+    st = _run_queue(flat, owner, weights, slots, max_steps)
+    return jax.tree.map(lambda x: x.reshape((p, r) + x.shape[1:]), st)
+
+
 def _episodes(keys, weights, legs, env_params, max_steps: int,
               slots: int | None = None) -> EpisodeStats:
     """Episodes from per-episode keys (P, R, 2): the unvalidated core of ``episodes``. With fewer
-    slots (``queue_slots``) than the P * R episodes they go through a queue (``_run_queue``)."""
+    slots (``queue_slots``) than the P * R episodes they go through a queue (``_queued``)."""
     p, r = keys.shape[:2]
-    init = jax.vmap(jax.vmap(env.init, (0, None, None)), (0, 0, None))
-    states = init(keys, legs, env_params)  # the reset step is the loop's first iteration
-    states = states.replace(done=states.done | (max_steps <= 0))
+    states = _initial(keys, legs, env_params, max_steps)
     n = queue_slots(p * r, slots)
     if n == p * r:
         return _stats(_run(states, weights, max_steps))
-    flat = jax.tree.map(lambda x: x.reshape((p * r,) + x.shape[2:]), states)
-    owner = jnp.repeat(jnp.arange(p, dtype=jnp.int32), r)
-    st = _run_queue(flat, owner, weights, n, max_steps)
-    return jax.tree.map(lambda x: x.reshape((p, r) + x.shape[1:]), st)
+    return _queued(states, weights, n, max_steps)
 
 
 def episodes(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params,

@@ -107,7 +107,7 @@ def pgs(a: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array, x0: jax.Array,
 
 def pgs_impulse(rows: jax.Array, mj: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array,
                 x0: jax.Array, active: jax.Array, sweeps: int, order=None, pairs=(),
-                pair_sign=None, reg=None, unit=()) -> jax.Array:
+                pair_sign=None, reg=None, unit=(), unroll: int = 1) -> jax.Array:
     """``pgs`` on a = rows @ mj + diag(reg) without forming a: rows J (R, n) or its ``entries``,
     mj = M^-1 J^T (n, R), reg (R,) or None. Keeps v = mj @ x (n,) so a row costs 2n multiply-adds
     instead of R: w_i = J_i . v + reg_i x_i + b_i, then v += mj[:, i] * (x_i' - x_i). The same
@@ -115,7 +115,8 @@ def pgs_impulse(rows: jax.Array, mj: jax.Array, b: jax.Array, lo: jax.Array, hi:
     vmap a whole sweep is elementwise over the batch and XLA fuses it (the row-vector form
     vectorises badly on a CPU).
     ``unit`` (static ((row, col), ...)): rows that are the unit vector e_col, read as v[col]. A
-    pair (u, m) shares m's J . v and moves v once by the pair's total force (row u = s row m)."""
+    pair (u, m) shares m's J . v and moves v once by the pair's total force (row u = s row m).
+    ``unroll``: sweeps per scan iteration (the same iterates; fewer loop trips, longer compile)."""
     J = rows if isinstance(rows, list) else entries(rows)
     r, n = len(J), len(J[0])
     order = range(r) if order is None else [int(i) for i in order]
@@ -164,7 +165,7 @@ def pgs_impulse(rows: jax.Array, mj: jax.Array, b: jax.Array, lo: jax.Array, hi:
             x[i] = xi
         return (tuple(x), tuple(v)), None
 
-    (x, _), _ = jax.lax.scan(sweep, (tuple(x), tuple(v)), None, length=sweeps)
+    (x, _), _ = jax.lax.scan(sweep, (tuple(x), tuple(v)), None, length=sweeps, unroll=unroll)
     return jnp.stack(x)
 
 
