@@ -193,8 +193,11 @@ def lockstep_levels(key: jax.Array, batch: int):
     return _block(reset(jax.random.split(k_reset, batch), legs, params)), random_weights(k_w, batch)
 
 
-def bench_throughput(states: env.WalkerState, weights: jax.Array, steps: int) -> dict:
-    """Lockstep env-steps/s of ``steps`` steps of the batch ``states`` (B,) with weights (B, 2720)."""
+def bench_throughput(states: env.WalkerState, weights: jax.Array, steps: int,
+                     keep: dict | None = None) -> dict:
+    """Lockstep env-steps/s of ``steps`` steps of the batch ``states`` (B,) with weights (B, 2720).
+    ``keep``: receives "rate", a callable that runs the compiled program once more and returns
+    its env-steps/s (the paired rounds with gymnasium, ``bench_gym``'s ``between``)."""
     batch = weights.shape[0]
     run = lambda s, w: _lockstep(s, w, steps)
     compiled, trace_s, xla_s = _aot(run, states, weights)
@@ -205,6 +208,8 @@ def bench_throughput(states: env.WalkerState, weights: jax.Array, steps: int) ->
     first_s, second_s = calls_s[0], (calls_s[1] if len(calls_s) > 1 else None)
     run_s = min(calls_s)
     n = batch * steps
+    if keep is not None:
+        keep["rate"] = lambda: n / _timed(compiled, states, weights)[1]
     return {
         "batch": batch, "steps": steps, "env_steps": n, "compile_s": trace_s + xla_s,
         "trace_s": trace_s, "xla_compile_s": xla_s,
@@ -288,16 +293,22 @@ def numpy_policy(weights: jax.Array):
     return [np.asarray(m, np.float32) for m in policy.unflatten(weights)]
 
 
-def bench_gym(key: jax.Array, steps: int, seed: int = 0, repeats: int = GYM_REPEATS) -> dict:
+def bench_gym(key: jax.Array, steps: int, seed: int = 0, repeats: int = GYM_REPEATS,
+              between=None) -> dict:
     """gymnasium's walker, one process: ``repeats`` runs of ``steps`` steps (random controllers,
     resets included); the best run's env-steps/s is the figure (the least disturbed on a shared
-    machine, as each lockstep figure is the best of ``LOCKSTEP_REPEATS`` calls)."""
+    machine, as each lockstep figure is the best of ``LOCKSTEP_REPEATS`` calls). ``between``: a
+    callable run before each gymnasium run and returning poetjax's env-steps/s, so that the two
+    are measured in alternating, paired rounds ("paired_env_steps_per_s"): this machine's speed
+    moves by tens of percent within minutes, and figures taken minutes apart do not compare."""
     import gymnasium
 
     gym_env, env_id = make_gym_env()
     controllers = [numpy_policy(w) for w in random_weights(key, 8)]
-    episodes, reset_s, ctrl, rates = 0, 0.0, 0, []
+    episodes, reset_s, ctrl, rates, paired = 0, 0.0, 0, [], []
     for rep in range(repeats):
+        if between is not None:
+            paired.append(float(between()))
         obs, _ = gym_env.reset(seed=seed + rep)
         w1, w2, w3 = controllers[ctrl]
         t0 = time.perf_counter()
@@ -319,7 +330,7 @@ def bench_gym(key: jax.Array, steps: int, seed: int = 0, repeats: int = GYM_REPE
         "repeats": repeats, "seconds": steps / best, "env_steps_per_s": best,
         "repeat_env_steps_per_s": rates, "episodes_ended": episodes,
         "mean_reset_ms": 1000.0 * reset_s / episodes if episodes else None,
-        "resets_included": True,
+        "resets_included": True, "paired_env_steps_per_s": paired or None,
     }
 
 
@@ -448,7 +459,7 @@ def bench_stages(states: env.WalkerState, weights: jax.Array, reps: int = 10) ->
 # --------------------------------------------------------------------------------------------------
 
 
-def bench_sharded(key: jax.Array, batch: int, steps: int) -> dict:
+def bench_sharded(key: jax.Array, batch: int, steps: int, keep: dict | None = None) -> dict:
     """Lockstep throughput with the batch (B,) split over every local device (B divisible by it)."""
     devices = jax.local_devices()
     n = len(devices)
@@ -457,7 +468,7 @@ def bench_sharded(key: jax.Array, batch: int, steps: int) -> dict:
                          f"{n} devices")
     states, weights = sharding.shard_population(lockstep_levels(key, batch),
                                                 sharding.make_mesh(devices))
-    r = bench_throughput(states, weights, steps)
+    r = bench_throughput(states, weights, steps, keep)
     r["devices"] = n
     r["env_steps_per_s_per_device"] = r["env_steps_per_s"] / n
     return r
@@ -579,10 +590,12 @@ def run(args: argparse.Namespace) -> dict:
         "body_kinds": list(BODY_KINDS), "steps": steps, "batches": batches,
     }
     res["throughput"] = {}
+    ratio_batch = RATIO_BATCH if RATIO_BATCH in batches else max(batches)
+    ratio_prog: dict = {}  # the ratio batch's compiled program, for the rounds paired with gym
     all_states, all_weights = lockstep_levels(k_tp, max(batches))
     for b in batches:
         states, weights = jax.tree.map(lambda x: x[:b], (all_states, all_weights))
-        r = bench_throughput(states, weights, steps)
+        r = bench_throughput(states, weights, steps, ratio_prog if b == ratio_batch else None)
         res["throughput"][str(b)] = r
         print(f"[bench] batch {b:>6}: {r['env_steps_per_s']:10.0f} env-steps/s "
               f"(compile {r['compile_s']:.1f} s)", flush=True)
@@ -592,7 +605,8 @@ def run(args: argparse.Namespace) -> dict:
     res["all_cores"] = {"devices": n_dev, "throughput": {}}
     if n_dev > 1 and not args.quick:
         for b in ALL_CORE_BATCHES:
-            r = bench_sharded(k_tp, _per_devices(b, n_dev), steps)
+            r = bench_sharded(k_tp, _per_devices(b, n_dev), steps,
+                              ratio_prog if b == ratio_batch else None)
             res["all_cores"]["throughput"][str(b)] = r
             print(f"[bench] batch {b:>6} on {n_dev} devices: {r['env_steps_per_s']:10.0f} "
                   f"env-steps/s", flush=True)
@@ -616,21 +630,29 @@ def run(args: argparse.Namespace) -> dict:
           f"p95 {pen['p95_limit_overshoot_rad']:.3f} rad, worst {pen['worst_limit_overshoot_rad']:.3f} rad",
           flush=True)
 
-    ratio_batch = RATIO_BATCH if str(RATIO_BATCH) in tp else max(batches)
     res["ratio_batch"] = ratio_batch
     if args.skip_gym:
         res["gym"] = None
         res["gym_env_steps_per_s"] = None
         res["ratio_vs_gymnasium_machine"] = None
     else:
-        g = bench_gym(k_gym, gym_steps, args.seed)
+        # poetjax's ratio-batch program (all cores where run) and gymnasium in alternating rounds
+        g = bench_gym(k_gym, gym_steps, args.seed, between=ratio_prog.get("rate"))
         res["gym"] = g
         res["gym_env_steps_per_s"] = g["env_steps_per_s"]
-        best = res["env_steps_per_s_all_cores"].get(str(ratio_batch),
-                                                    res["env_steps_per_s"][str(ratio_batch)])
-        res["ratio_vs_gymnasium_machine"] = best / (g["env_steps_per_s"] * res["cores"])
+        machine = g["env_steps_per_s"] * res["cores"]
+        if g["paired_env_steps_per_s"]:  # the best of each side's paired rounds
+            best = max(g["paired_env_steps_per_s"])
+            res["ratio_per_round"] = [p / (q * res["cores"]) for p, q in
+                                      zip(g["paired_env_steps_per_s"], g["repeat_env_steps_per_s"])]
+        else:
+            best = res["env_steps_per_s_all_cores"].get(str(ratio_batch),
+                                                        res["env_steps_per_s"][str(ratio_batch)])
+            res["ratio_per_round"] = None
+        res["ratio_env_steps_per_s"] = best
+        res["ratio_vs_gymnasium_machine"] = best / machine
         res["ratio_vs_gymnasium_machine_one_device"] = (
-            res["env_steps_per_s"][str(ratio_batch)] / (g["env_steps_per_s"] * res["cores"]))
+            res["env_steps_per_s"][str(ratio_batch)] / machine)
         print(f"[bench] gymnasium: {g['env_steps_per_s']:.0f} env-steps/s (one process)", flush=True)
 
     if args.skip_ga:
@@ -719,7 +741,10 @@ def table(res: dict) -> str:
                      + f"; {g['episodes_ended']} resets incl.,"
                      f" {_ms(g['mean_reset_ms'])} ms each); ratio poetjax@"
                      f"{res['ratio_batch']} / (gym x {res['cores']} cores) = "
-                     f"{res['ratio_vs_gymnasium_machine']:.2f}")
+                     f"{res['ratio_vs_gymnasium_machine']:.2f}" + (
+                         "" if not res.get("ratio_per_round") else
+                         " (best of paired rounds; per round " + " / ".join(
+                             f"{v:.2f}" for v in res["ratio_per_round"]) + ")"))
     ga_r = res["ga"]
     if ga_r is not None:
         lines.append(f"GA generation [{ga_r['label']}] P={ga_r['pop_size']} x {ga_r['rollouts']} x "

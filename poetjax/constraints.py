@@ -36,6 +36,7 @@ SOLVER_SWEEPS = 8  # projected Gauss-Seidel sweeps per substep, from the welded 
 LOCK_SWEEPS = 8  # sweeps of the welded warm start (solve); 0 = warm start from lam only
 LOCK_PASSES = 2  # welded solves: the second without the welds the first found pulling
 RELOCK_SWEEPS = 8  # sweeps of the second, warm-started from the first
+POSITION_SWEEPS = 8  # sweeps of the position correction's projected solve
 SWEEP_UNROLL = 2  # sweeps per loop trip of every PGS scan: bit-identical, fewer trips (design.md)
 CONTACT_SLOP = 0.0025  # m of skin overlap left uncorrected (Box2D's feet rest 1.75 cm up)
 LIMIT_SLOP = 2.0 * np.pi / 180.0  # rad past a limit left uncorrected (Box2D's angular slop)
@@ -72,7 +73,7 @@ def position_correction(minv, row_n, dist, side, pos_l, qd, dt):
     active = jnp.concatenate([gap < 0.0, lim < 0.0])  # touching contacts hold even at no error
     lam = solver.pgs_impulse(rows, mj, -target, jnp.zeros_like(target),
                              jnp.full_like(target, jnp.inf), jnp.zeros_like(target), active,
-                             SOLVER_SWEEPS, unroll=SWEEP_UNROLL)
+                             POSITION_SWEEPS, unroll=SWEEP_UNROLL)
     return jnp.clip(solver.matvec(mj, lam), -MAX_DQ, MAX_DQ)
 
 

@@ -70,9 +70,16 @@ def test_gym_and_ratio(result):
     assert g["repeats"] == 3 and g["env_steps_per_s"] == max(g["repeat_env_steps_per_s"])
     assert _finite_pos(res["gym_env_steps_per_s"]) and res["gym_env_steps_per_s"] == g["env_steps_per_s"]
     assert res["ratio_batch"] == max(BATCHES)  # 768 was not run
-    expect = res["env_steps_per_s"][str(res["ratio_batch"])] / (res["gym_env_steps_per_s"] * res["cores"])
-    assert res["ratio_vs_gymnasium_machine"] == expect
-    assert _finite_pos(expect)
+    # the ratio batch's program ran once before each gymnasium run (paired rounds): best / best
+    paired = g["paired_env_steps_per_s"]
+    assert len(paired) == 3 and all(_finite_pos(v) for v in paired)
+    assert res["ratio_env_steps_per_s"] == max(paired)
+    expect = max(paired) / (res["gym_env_steps_per_s"] * res["cores"])
+    assert res["ratio_vs_gymnasium_machine"] == expect and _finite_pos(expect)
+    assert res["ratio_per_round"] == [p / (q * res["cores"]) for p, q in
+                                      zip(paired, g["repeat_env_steps_per_s"])]
+    one = res["env_steps_per_s"][str(res["ratio_batch"])] / (res["gym_env_steps_per_s"] * res["cores"])
+    assert res["ratio_vs_gymnasium_machine_one_device"] == one
 
 
 def test_penetration(result):
