@@ -641,14 +641,10 @@ def run(args: argparse.Namespace) -> dict:
         res["gym"] = g
         res["gym_env_steps_per_s"] = g["env_steps_per_s"]
         machine = g["env_steps_per_s"] * res["cores"]
-        if g["paired_env_steps_per_s"]:  # the best of each side's paired rounds
-            best = max(g["paired_env_steps_per_s"])
-            res["ratio_per_round"] = [p / (q * res["cores"]) for p, q in
-                                      zip(g["paired_env_steps_per_s"], g["repeat_env_steps_per_s"])]
-        else:
-            best = res["env_steps_per_s_all_cores"].get(str(ratio_batch),
-                                                        res["env_steps_per_s"][str(ratio_batch)])
-            res["ratio_per_round"] = None
+        paired = g["paired_env_steps_per_s"]  # the ratio batch is always run: every round paired
+        best = max(paired)  # the best of each side's paired rounds
+        res["ratio_per_round"] = [p / (q * res["cores"]) for p, q in
+                                  zip(paired, g["repeat_env_steps_per_s"])]
         res["ratio_env_steps_per_s"] = best
         res["ratio_vs_gymnasium_machine"] = best / machine
         res["ratio_vs_gymnasium_machine_one_device"] = (
@@ -741,10 +737,8 @@ def table(res: dict) -> str:
                      + f"; {g['episodes_ended']} resets incl.,"
                      f" {_ms(g['mean_reset_ms'])} ms each); ratio poetjax@"
                      f"{res['ratio_batch']} / (gym x {res['cores']} cores) = "
-                     f"{res['ratio_vs_gymnasium_machine']:.2f}" + (
-                         "" if not res.get("ratio_per_round") else
-                         " (best of paired rounds; per round " + " / ".join(
-                             f"{v:.2f}" for v in res["ratio_per_round"]) + ")"))
+                     f"{res['ratio_vs_gymnasium_machine']:.2f} (best of paired rounds; per round "
+                     + " / ".join(f"{v:.2f}" for v in res["ratio_per_round"]) + ")")
     ga_r = res["ga"]
     if ga_r is not None:
         lines.append(f"GA generation [{ga_r['label']}] P={ga_r['pop_size']} x {ga_r['rollouts']} x "
