@@ -1,4 +1,4 @@
-"""The hand-made curricula of the paper (§3.2, REFERENCE §6): Static and RRI.
+"""The hand-made curricula of the paper (§3.2, docs/spec.md §6): Static and RRI.
 
 Both evolve ONE agent-population with the same GA as POET (``ga.generation``) and count evaluations
 the same way (2P per generation); with ``optimizer="es"`` they train one ES agent (OpenAI-ES on the

@@ -1,4 +1,4 @@
-"""Environment mutation: the POET genome's variation operator (REFERENCE §3) and RRI hardening (§6).
+"""Environment mutation: the POET genome's operator (docs/spec.md §3) and RRI hardening (§6).
 
 Five features mutate, each independently with probability 0.2 per attempt:
 
@@ -142,7 +142,7 @@ def mutate(key: jax.Array, params: EnvParams) -> EnvParams:
 
 
 def harden(key: jax.Array, params: EnvParams, feature) -> EnvParams:
-    """One upward mutation step of one feature (RRI, REFERENCE §6); ``feature`` may be traced.
+    """One upward mutation step of one feature (RRI, docs/spec.md §6); ``feature`` may be traced.
 
     ``feature`` is ``ROUGHNESS`` (``+U(0, 0.6)``), ``PIT`` (both bounds +0.4), ``STUMP`` (both
     +0.2), ``STAIR_HEIGHT`` (both +0.2) or ``STAIR_STEPS`` (+1), clipped to the bounds (so at the top

@@ -1,4 +1,4 @@
-"""The genetic algorithm that evolves one agent-population (REFERENCE §4, paper §3.1).
+"""The genetic algorithm that evolves one agent-population (docs/spec.md §4, paper §3.1).
 
 evosax-like: a frozen, hashable ``GAConfig`` (pass it as a static argument), a ``Population`` pytree
 with a leading population axis, and pure, jittable functions that take explicit ``jax.random`` keys

@@ -1,6 +1,6 @@
 """The body genome: an (8,) leg-size array in the original's pixel units (SCALE = 30 px per metre).
 
-Order: ``[L-up w, L-up h, L-low w, L-low h, R-up w, R-up h, R-low w, R-low h]`` (REFERENCE §1).
+Order: ``[L-up w, L-up h, L-low w, L-low h, R-up w, R-up h, R-low w, R-low h]`` (docs/spec.md §1).
 Each entry lies within +-75% of its default (upper 8 x 34, lower 6.4 x 34).
 """
 

@@ -1,4 +1,4 @@
-"""Environment novelty against a fixed-capacity archive (REFERENCE §5, paper §2.1).
+"""Environment novelty against a fixed-capacity archive (docs/spec.md §5, paper §2.1).
 
 Vectors are ``terrain.feature_vector`` outputs: ``[roughness, pit lo, pit hi, stump lo, stump hi,
 stair lo, stair hi, stair steps]`` with absent features as 0, unnormalised. The archive is a

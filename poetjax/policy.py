@@ -1,4 +1,4 @@
-"""The controller: a 24-40-40-4 feed-forward network, identity activations, no biases (REFERENCE §4).
+"""The controller: a 24-40-40-4 network, identity activations, no biases (docs/spec.md §4).
 
 Weights are one flat (2720,) float32 vector so a population is a (P, 2720) array.
 """

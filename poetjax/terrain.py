@@ -1,4 +1,4 @@
-"""Environment parameters (the POET genome) and the terrain generator (REFERENCE §3).
+"""Environment parameters (the POET genome) and the terrain generator (docs/spec.md §3).
 
 ``EnvParams`` is a pytree of values plus presence flags; ``generate(key, params)`` turns it into a
 fixed-size polyline ``Terrain`` (repeated x values make vertical walls) so that terrains with different
@@ -21,7 +21,7 @@ TERRAIN_HEIGHT = 400.0 / SCALE / 4.0  # H0, metres
 FINISH_X = (TERRAIN_LENGTH - 10) * TERRAIN_STEP  # 88.67 m: the flag
 START_X = TERRAIN_STEP * TERRAIN_STARTPAD / 2.0  # 4.667 m: hull start
 
-# Novelty/feature vector layout and the mutation bounds of REFERENCE §3 (lower, upper per entry).
+# Novelty/feature vector layout and the mutation bounds of docs/spec.md §3 (lower, upper each).
 FEATURE_NAMES = ("roughness", "pit_lo", "pit_hi", "stump_lo", "stump_hi", "stair_lo", "stair_hi",
                  "stair_steps")
 ROUGHNESS_BOUNDS = (0.0, 10.0)
@@ -91,7 +91,7 @@ def _check_range(name: str, value: float, lo: float, hi: float) -> None:
 
 
 def validate(params: EnvParams) -> None:
-    """Check one concrete (unbatched) EnvParams against REFERENCE §3 bounds; raise ValueError."""
+    """Check one concrete (unbatched) EnvParams against the docs/spec.md §3 bounds (ValueError)."""
     p = jax.tree.map(np.asarray, params)
     for name, leaf in zip(("roughness", "pit_gap", "stump_height", "stair_height"),
                           (p.roughness, p.pit_gap, p.stump_height, p.stair_height)):
@@ -115,7 +115,7 @@ def validate(params: EnvParams) -> None:
 
 def feature_vector(params: EnvParams) -> jax.Array:
     """Novelty features (8,) float32: [roughness, pit lo, pit hi, stump lo, stump hi, stair lo,
-    stair hi, stair steps], absent features as 0 (REFERENCE §5). Works on batched params (..., 8)."""
+    stair hi, stair steps], absent features as 0 (docs/spec.md §5); batched params give (..., 8)."""
     r = jnp.where(params.has_roughness, params.roughness, 0.0)
     pit = jnp.where(params.has_pit[..., None], params.pit_gap, 0.0)
     stump = jnp.where(params.has_stump[..., None], params.stump_height, 0.0)
@@ -262,7 +262,7 @@ def _step(params: EnvParams, carry, inp):
 
 
 def generate(key: jax.Array, params: EnvParams) -> Terrain:
-    """Terrain for one (unbatched) EnvParams (REFERENCE §3); pure, jittable, vmappable.
+    """Terrain for one (unbatched) EnvParams (docs/spec.md §3); pure, jittable, vmappable.
 
     Sizes are static, parameter values traced: one compilation serves every EnvParams.
     """

@@ -1,4 +1,4 @@
-"""Environment mutation (REFERENCE §3 table) and RRI hardening."""
+"""Environment mutation (docs/spec.md §3 table) and RRI hardening."""
 
 import jax
 import jax.numpy as jnp

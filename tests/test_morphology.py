@@ -1,4 +1,4 @@
-"""Leg-size genome (REFERENCE §1): bounds, sampling, validation."""
+"""Leg-size genome (docs/spec.md §1): bounds, sampling, validation."""
 
 import jax
 import numpy as np

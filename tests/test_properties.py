@@ -225,7 +225,7 @@ STEP = np.array([env_mutation.ROUGHNESS_STEP, env_mutation.PIT_STEP, env_mutatio
 @given(seeds, env_params())
 def test_env_mutation_valid_changed_bounded_step_and_deterministic(seed, parent):
     child = _env_mutate(_key(seed), parent)
-    terrain.validate(child)  # within the REFERENCE mutation bounds
+    terrain.validate(child)  # within the docs/spec.md §3 mutation bounds
     fp, fc = np.asarray(_features(parent)), np.asarray(_features(child))
     assert (fp != fc).any()  # a mutation always changes something
     np.testing.assert_array_equal(fc, _features(_env_mutate(_key(seed), parent)))

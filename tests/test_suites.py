@@ -1,4 +1,4 @@
-"""Generalisation suites (REFERENCE §7): exact category ranges, fixed key, local mutations."""
+"""Generalisation suites (docs/spec.md §7): exact category ranges, fixed key, local mutations."""
 
 import jax
 import numpy as np
@@ -19,7 +19,7 @@ def test_global_suite_categories_exact():
     for name, envs in suite.items():
         assert envs.roughness.shape == (10,), name
         for i in range(10):
-            terrain.validate(_env(envs, i))  # inside the REFERENCE §3 bounds
+            terrain.validate(_env(envs, i))  # inside the docs/spec.md §3 bounds
         vals = suites.difficulty_values(envs)
         above = suites.above_threshold(envs)
         if name == "flat":

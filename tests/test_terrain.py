@@ -1,4 +1,4 @@
-"""Terrain generator (REFERENCE §3): geometry read back from the polyline, metadata, parameters."""
+"""Terrain generator (docs/spec.md §3): geometry read back from the polyline, metadata, params."""
 
 import jax
 import jax.numpy as jnp

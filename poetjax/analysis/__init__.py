@@ -1,4 +1,4 @@
-"""Analysis of run directories: the paper's measurements (§4, REFERENCE §7).
+"""Analysis of run directories: the paper's measurements (§4, docs/spec.md §7).
 
 One concept per module, all pure functions over saved arrays (numpy), except ``scoring`` (which
 evaluates populations with an ``EvalFn``) and ``figures`` (matplotlib, Agg):

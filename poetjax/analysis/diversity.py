@@ -1,4 +1,4 @@
-"""Morphological diversity (paper §4.1, REFERENCE §7).
+"""Morphological diversity (paper §4.1, docs/spec.md §7).
 
 The diversity of an individual is its mean L1 distance (over the 8 leg sizes, pixels) to the P - 1
 other individuals of its population; the diversity of a population is the mean over individuals.

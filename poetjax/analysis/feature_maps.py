@@ -1,4 +1,4 @@
-"""Feature maps (paper Fig. 5, REFERENCE §7): morphologies projected on (total leg length, total
+"""Feature maps (paper Fig. 5, docs/spec.md §7): morphologies projected on (total leg length, total
 leg width), and the quality-diversity grid (best fitness per cell).
 
 Total leg length = sum of the 4 segment heights, total width = sum of the 4 widths (pixels;

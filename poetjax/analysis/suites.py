@@ -1,4 +1,4 @@
-"""Generalisation suites (paper §4.3, REFERENCE §7): unseen environments of increasing difficulty.
+"""Generalisation suites (paper §4.3, docs/spec.md §7): unseen environments, rising difficulty.
 
 Global suite: 5 categories x ``per_category`` (10) environments, drawn from a FIXED key
 (``SUITE_SEED``), so every method and every run is tested on exactly the same environments:

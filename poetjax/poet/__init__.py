@@ -1,4 +1,4 @@
-"""POET with a GA agent-population per environment (REFERENCE §5, paper §2.1 and §3).
+"""POET with a GA agent-population per environment (docs/spec.md §5, paper §2.1 and §3).
 
 The agent optimiser is ``cfg.optimizer``: the paper's GA (default) or OpenAI-ES on the controller
 with a fixed body (Wang et al. 2019; ``poetjax.es``, protocol in ``poetjax.optimizers``). With ES a
@@ -52,7 +52,7 @@ One POET generation (``step``), with ``g`` = completed generations before the st
        the reproduction criterion uses fresh scores when ``create_every`` is a multiple of
        ``transfer_every``, as in the paper: 40 = 8 x 5);
     3. one GA generation for every active pair (``train_step``); ``g += 1``.
-    This is REFERENCE §5's "per 5-generation block: transfer; (every 40) create; 5 GA generations":
+    This is docs/spec.md §5's 5-generation block (transfer; every 40: creation; 5 GA generations):
     block b starts at g = 5b, so transfers happen at g = 5, 10, ... and creations at g = 40, 80, ...
     (nothing happens before the first generation: there is one untrained pair, and the paper's code
     also starts by training). The root pair is the only pair until the first creation.

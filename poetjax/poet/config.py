@@ -1,4 +1,4 @@
-"""``POETConfig``: POET's hyper-parameters (paper defaults, REFERENCE §5), validated on creation."""
+"""``POETConfig``: POET's hyper-parameters (paper defaults, docs/spec.md §5), validated."""
 
 from __future__ import annotations
 
@@ -17,10 +17,10 @@ __all__ = ["BUDGET_MAX", "POETConfig"]
 
 @dataclasses.dataclass(frozen=True)
 class POETConfig:
-    """POET hyper-parameters (paper defaults, REFERENCE §5). Frozen and hashable (a static jit arg).
+    """POET hyper-parameters (paper defaults, docs/spec.md §5). Frozen, hashable (a static jit arg).
 
-    ``score_top_k = None`` scores a population with all its individuals (REFERENCE: "the best
-    individual's 4-rollout mean, freshly evaluated"); an int k freshly evaluates only the k best by
+    ``score_top_k = None`` scores a population with all its individuals (docs/spec.md §5: "the
+    fresh 4-rollout mean of its best individual"); an int k freshly evaluates only the k best by
     stored fitness (cheaper, k evaluations per score). ``proposal_transfer`` additionally trains every
     candidate population for ``proposal_generations`` GA generations in the target environment
     before scoring it (the paper uses direct transfer only). ``budget`` is an optional cap on the
