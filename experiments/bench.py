@@ -18,9 +18,12 @@ Sections (each in one process, one after the other):
    high-water mark on CPU; the device's ``peak_bytes_in_use`` elsewhere: both are process-wide,
    monotone high-water marks) and XLA's own temp-buffer size of the compiled function.
 2. **Penetration** from proper episodes (``evaluate.episodes``, 1 rollout, early exit, frozen done
-   states) of random controllers, >= 256 walkers over the same terrain mix and bodies: p95 and worst
-   of the per-episode deepest leg penetration before any fall (``max_pen``), fraction past 5 / 20 cm;
-   p95 and worst of the per-episode largest joint-limit overshoot (``max_limit``, rad).
+   states) of random controllers, >= 256 walkers over each mix (``MIXES``: the terrain mix above,
+   and the obstacle mix of stumps, stairs and pits at mid-range parameters) and the same bodies:
+   p95 and worst of the per-episode deepest penetration before any fall of box corners into the
+   ground (``max_pen``) and of terrain corners into the leg boxes (``max_vpen``), fraction past
+   5 / 20 cm; p95 and worst of the per-episode largest joint-limit overshoot (``max_limit``, rad);
+   non-finite episodes (``nonfinite_episodes`` in all: mixes and, below, devices).
 3. **gymnasium** ``BipedalWalkerHardcore-v3`` in this same process: the same 24-40-40-4 no-bias
    policy in numpy (weights from ``policy.init`` x 0.3), reset on termination or truncation
    (reset time included). ``ratio_vs_gymnasium_machine`` = poetjax env-steps/s at batch 768 (or
@@ -75,7 +78,7 @@ PAST_5CM, PAST_20CM = 0.05, 0.20
 
 
 def terrain_mix() -> list[tuple[str, terrain.EnvParams]]:
-    """The benchmark's terrains (REFERENCE §3 units: TS), hardest-first is not implied."""
+    """The benchmark's terrains (docs/spec.md §3 units: TS), hardest-first is not implied."""
     return [
         ("rough", terrain.make(roughness=6.0)),
         ("pits", terrain.make(roughness=1.0, pit_gap=(1.5, 4.0))),
@@ -84,6 +87,22 @@ def terrain_mix() -> list[tuple[str, terrain.EnvParams]]:
         ("all", terrain.make(roughness=3.0, pit_gap=(1.0, 3.0), stump_height=(0.5, 1.5),
                              stair_height=(0.4, 1.0), stair_steps=4)),
     ]
+
+
+def obstacle_mix() -> list[tuple[str, terrain.EnvParams]]:
+    """The obstacle mix: stumps, stairs and pits at mid-range parameters (about half their mutation
+    bounds' reach above the first appearance, as POET's mutations grow them), where terrain corners
+    meet the legs' sides."""
+    return [
+        ("stumps_mid", terrain.make(stump_height=(1.0, 2.5))),
+        ("stairs_mid", terrain.make(stair_height=(1.0, 2.0), stair_steps=5)),
+        ("pits_mid", terrain.make(pit_gap=(2.0, 5.0))),
+        ("obstacles_mid", terrain.make(roughness=1.0, pit_gap=(1.5, 4.0), stump_height=(1.0, 2.0),
+                                       stair_height=(0.8, 1.6), stair_steps=4)),
+    ]
+
+
+MIXES = {"flat_mix": terrain_mix, "obstacle_mix": obstacle_mix}  # penetration sections
 
 
 BODY_KINDS = ("low", "high", "default", "random")
@@ -226,9 +245,11 @@ def bench_throughput(states: env.WalkerState, weights: jax.Array, steps: int,
 # --------------------------------------------------------------------------------------------------
 
 
-def bench_penetration(key: jax.Array, min_batch: int, horizon: int) -> dict:
-    """Random-controller episodes (1 rollout each) on every terrain of the mix, >= min_batch in all."""
-    mix = terrain_mix()
+def bench_penetration(key: jax.Array, min_batch: int, horizon: int, mix=terrain_mix) -> dict:
+    """Random-controller episodes (1 rollout each) on every terrain of ``mix()``, >= min_batch in
+    all: box corners into the ground (``*_penetration_m``, ``max_pen``) and terrain corners into
+    the leg boxes (``*_vertex_penetration_m``, ``max_vpen``), both past the contact skin."""
+    mix = mix()
     g = len(mix)
     per = max(len(BODY_KINDS), math.ceil(min_batch / g))
     k_lvl, k_w, k_ep = jax.random.split(key, 3)
@@ -245,9 +266,10 @@ def bench_penetration(key: jax.Array, min_batch: int, horizon: int) -> dict:
     compiled, trace_s, xla_s = _aot(run, keys, weights, legs, params)
     stats, run_s = _timed(compiled, keys, weights, legs, params)
     pen = np.asarray(stats.max_pen)[..., 0]  # (g, per)
+    vpen = np.asarray(stats.max_vpen)[..., 0]
     lim = np.asarray(stats.max_limit)[..., 0]
     length = np.asarray(stats.length)[..., 0]
-    flat_pen = pen.reshape(-1)
+    flat_pen, flat_vpen = pen.reshape(-1), vpen.reshape(-1)
     return {
         "episodes": int(flat_pen.size), "horizon": horizon, "rollouts": 1,
         "terrains": [name for name, _ in mix], "body_kinds": list(BODY_KINDS),
@@ -256,12 +278,17 @@ def bench_penetration(key: jax.Array, min_batch: int, horizon: int) -> dict:
         "mean_length": float(length.mean()),
         "frac_fell": float(np.asarray(stats.fell).mean()),
         "frac_nonfinite": float(np.asarray(stats.nonfinite).mean()),
+        "nonfinite_episodes": int(np.asarray(stats.nonfinite).sum()),
         "p95_penetration_m": float(np.percentile(flat_pen, 95)),
         "worst_penetration_m": float(flat_pen.max()),
         "median_penetration_m": float(np.median(flat_pen)),
-        "frac_past_5cm": float(np.mean(flat_pen > PAST_5CM)),
-        "frac_past_20cm": float(np.mean(flat_pen > PAST_20CM)),
+        "p95_vertex_penetration_m": float(np.percentile(flat_vpen, 95)),
+        "worst_vertex_penetration_m": float(flat_vpen.max()),
+        "frac_past_5cm": float(np.mean(np.maximum(flat_pen, flat_vpen) > PAST_5CM)),
+        "frac_past_20cm": float(np.mean(np.maximum(flat_pen, flat_vpen) > PAST_20CM)),
         "worst_by_terrain_m": {name: float(pen[i].max()) for i, (name, _) in enumerate(mix)},
+        "worst_vertex_by_terrain_m": {name: float(vpen[i].max())
+                                      for i, (name, _) in enumerate(mix)},
         "worst_by_body_m": {b: float(pen[:, kind == j].max()) for j, b in enumerate(BODY_KINDS)},
         "p95_limit_overshoot_rad": float(np.percentile(lim, 95)),
         "worst_limit_overshoot_rad": float(lim.max()),
@@ -620,15 +647,22 @@ def run(args: argparse.Namespace) -> dict:
     res["compile_s"] = {k: v["compile_s"] for k, v in tp.items()}
     res["peak_mem_mb"] = {k: v["peak_mem_mb"] for k, v in tp.items()}
 
-    pen = bench_penetration(k_pen, args.pen_batch, pen_steps)
-    res["penetration"] = pen
+    for name, mix in MIXES.items():  # "penetration": the flat mix, as before
+        pen = bench_penetration(jax.random.fold_in(k_pen, len(res.get("mixes", {}))),
+                                args.pen_batch, pen_steps, mix)
+        res.setdefault("mixes", {})[name] = pen
+        print(f"[bench] {name}: corners p95 {pen['p95_penetration_m']:.3f} m, worst "
+              f"{pen['worst_penetration_m']:.3f} m; terrain corners p95 "
+              f"{pen['p95_vertex_penetration_m']:.3f} m, worst "
+              f"{pen['worst_vertex_penetration_m']:.3f} m over {pen['episodes']} episodes; "
+              f"joint-limit overshoot p95 {pen['p95_limit_overshoot_rad']:.3f} rad, worst "
+              f"{pen['worst_limit_overshoot_rad']:.3f} rad; non-finite "
+              f"{pen['nonfinite_episodes']}", flush=True)
+    res["penetration"] = pen = res["mixes"]["flat_mix"]
     for k in ("p95_penetration_m", "worst_penetration_m", "frac_past_5cm", "frac_past_20cm",
               "p95_limit_overshoot_rad", "worst_limit_overshoot_rad"):
         res[k] = pen[k]
-    print(f"[bench] penetration: p95 {pen['p95_penetration_m']:.3f} m, worst "
-          f"{pen['worst_penetration_m']:.3f} m over {pen['episodes']} episodes; joint-limit overshoot "
-          f"p95 {pen['p95_limit_overshoot_rad']:.3f} rad, worst {pen['worst_limit_overshoot_rad']:.3f} rad",
-          flush=True)
+    res["nonfinite_episodes"] = sum(m["nonfinite_episodes"] for m in res["mixes"].values())
 
     res["ratio_batch"] = ratio_batch
     if args.skip_gym:
@@ -722,13 +756,16 @@ def table(res: dict) -> str:
     if res.get("stages"):
         lines.append("stages, us per batch of " + str(res["stages"]["batch"]) + ": " + ", ".join(
             f"{k} {v:.0f}" for k, v in res["stages"]["us_per_batch"].items()))
-    p = res["penetration"]
-    lines += ["",
-              f"penetration ({p['episodes']} random-controller episodes, horizon {p['horizon']}, "
-              f"mean length {p['mean_length']:.0f}): p95 {p['p95_penetration_m']:.3f} m, worst "
-              f"{p['worst_penetration_m']:.3f} m, past 5 cm {100 * p['frac_past_5cm']:.1f}%, past 20 cm "
-              f"{100 * p['frac_past_20cm']:.1f}%; joint-limit overshoot p95 "
-              f"{p['p95_limit_overshoot_rad']:.3f} rad, worst {p['worst_limit_overshoot_rad']:.3f} rad"]
+    lines.append("")
+    for name, p in res["mixes"].items():
+        lines.append(
+            f"{name} ({p['episodes']} random-controller episodes, horizon {p['horizon']}, mean "
+            f"length {p['mean_length']:.0f}): corners p95 {p['p95_penetration_m']:.3f} m, worst "
+            f"{p['worst_penetration_m']:.3f} m; terrain corners p95 "
+            f"{p['p95_vertex_penetration_m']:.3f} m, worst {p['worst_vertex_penetration_m']:.3f} m; "
+            f"past 5 cm {100 * p['frac_past_5cm']:.1f}%, past 20 cm {100 * p['frac_past_20cm']:.1f}%;"
+            f" joint-limit overshoot p95 {p['p95_limit_overshoot_rad']:.3f} rad, worst "
+            f"{p['worst_limit_overshoot_rad']:.3f} rad; non-finite {p['nonfinite_episodes']}")
     g = res["gym"]
     if g is not None:
         lines.append(f"gymnasium {g['env_id']}: {g['env_steps_per_s']:.0f} env-steps/s one process "

@@ -112,6 +112,30 @@ class ParityWalker(bw.BipedalWalker):
         return float(p.x), float(p.y), float(self.hull.angle), self.ground_height(float(p.x))
 
 
+def assemble(env: ParityWalker, clearance: float) -> None:
+    """Re-pose a reset walker as poetjax starts: every joint satisfied at angle 0 (thighs and shins
+    at Box2D's +-0.05 rad leg angles, knees straight), at rest, the hull level at its x and
+    ``clearance`` (m) above the height at which the lowest box corner touches the ground line.
+    gymnasium's own spawn is dislocated (docs/design.md): its reset step folds the knees to -0.88."""
+    hull = env.hull
+    x0 = float(hull.position.x)
+    deepest = 0.0
+    for i in (-1, 1):  # the lowest corner below the hull origin of a straight leg at angle 0.05 i
+        c, s = np.cos(0.05 * i), abs(np.sin(0.05 * i))
+        deepest = max(deepest, -bw.LEG_DOWN + 2 * bw.LEG_H * c + bw.LEG_W * 0.8 / 2 * s)
+    y0 = bw.TERRAIN_HEIGHT + deepest + clearance
+    hull.position, hull.angle = (x0, y0), 0.0
+    hip = np.array([x0, y0 + bw.LEG_DOWN])
+    for k, i in enumerate((-1, 1)):
+        a = 0.05 * i
+        axis = np.array([np.sin(a), -np.cos(a)])  # down the leg
+        upper, lower = env.legs[2 * k], env.legs[2 * k + 1]
+        upper.position, upper.angle = tuple(hip + axis * bw.LEG_H / 2), a
+        lower.position, lower.angle = tuple(hip + axis * bw.LEG_H * 1.5), a
+    for b in [hull] + env.legs:
+        b.linearVelocity, b.angularVelocity, b.awake = (0.0, 0.0), 0.0, True
+
+
 def _check_terrain(terrain: str) -> None:
     if terrain not in TERRAINS:
         raise ValueError(f"terrain = {terrain!r} is invalid: must be one of {TERRAINS}")

@@ -214,6 +214,56 @@ def settled_stance(gym_env: b2.ParityWalker | None = None) -> dict:
     return out
 
 
+LIMP_STEPS = (25, 60)  # steps of the limp comparisons at which hull heights are compared
+KNEEL_STEP = 20  # ... and knee angles
+
+
+def _limp_figures(heights, knees) -> dict:
+    """{height_25, height_60 (m), knees_20 (rad, the two knees)} of a limp run: hull height above
+    the ground (T + 1,) and knee angles (T + 1, 2) from the start state on."""
+    out = {f"height_{t}": float(heights[min(t, len(heights) - 1)]) for t in LIMP_STEPS}
+    out[f"knees_{KNEEL_STEP}"] = [float(k) for k in knees[min(KNEEL_STEP, len(knees) - 1)]]
+    return out
+
+
+def limp_walker(steps: int = max(LIMP_STEPS)) -> dict:
+    """Zero action (zero motor torque) on flat ground, push 0, default body, from two starts that
+    both simulators share: ``box2d_reset``, Box2D's own state after its reset step (gymnasium's
+    dislocated spawn leaves the knees at -0.88 rad there), copied into poetjax; and ``assembled``,
+    each simulator's walker with every joint satisfied at angle 0 (poetjax's start,
+    ``box2d_walker.assemble``). Per start and simulator: ``_limp_figures``; ``gap`` = poetjax -
+    gymnasium heights."""
+    out = {}
+    for start in ("box2d_reset", "assembled"):
+        e = b2.ParityWalker(flat=True)
+        e.reset(seed=0, options={"push": 0.0})
+        if start == "assembled":
+            b2.assemble(e, walker.CONTACT_SKIN + 0.01)
+        e.step(np.zeros(4))  # the reset step
+        q0, qd0 = box2d_generalized(e)
+        s = _step_one(initial_states(_flat_y()[None], [0.0]), jnp.zeros(4))
+        if start == "box2d_reset":
+            s = s.replace(phys=walker.Physics(q=jnp.asarray(q0)[None], qd=jnp.asarray(qd0)[None],
+                                              lam=jnp.zeros((1, walker.NUM_LAM))))
+        ground = float(b2.bw.TERRAIN_HEIGHT)
+        gh, gk, ph, pk = [q0[1] - ground], [q0[[4, 6]]], [], []
+        ph.append(float(s.phys.q[0, 1]) - ground)
+        pk.append(np.asarray(s.phys.q[0, [4, 6]]))
+        for _ in range(int(steps)):
+            e.step(np.zeros(4))
+            s = _step_one(s, jnp.zeros(4))
+            g, _ = box2d_generalized(e)
+            gh.append(g[1] - ground)
+            gk.append(g[[4, 6]])
+            ph.append(float(s.phys.q[0, 1]) - ground)
+            pk.append(np.asarray(s.phys.q[0, [4, 6]]))
+        gf, pf = _limp_figures(gh, gk), _limp_figures(ph, pk)
+        out[start] = {"gymnasium": gf, "poetjax": pf,
+                      "gap": {f"height_{t}": pf[f"height_{t}"] - gf[f"height_{t}"]
+                              for t in LIMP_STEPS}}
+    return out
+
+
 @functools.partial(jax.jit, static_argnames="steps")
 def _hold_scan(states, steps: int):
     stp = jax.vmap(env.step)
@@ -452,6 +502,10 @@ def table(res: dict) -> str:
                          f"{p['height'] - g['height']:+8.3f}")
             lines.append(f"hull angle (rad), {label:13s} {g['angle']:9.3f} {p['angle']:9.3f} "
                          f"{p['angle'] - g['angle']:+8.3f}")
+    for start, lp in (res.get("limp") or {}).items():
+        for t in LIMP_STEPS:
+            g, p = lp["gymnasium"][f"height_{t}"], lp["poetjax"][f"height_{t}"]
+            lines.append(f"limp from {start:11s}, height step {t}: {g:9.3f} {p:9.3f} {p - g:+8.3f}")
     ga = res.get("gait")
     if ga:
         r = ga["rms"]
@@ -511,6 +565,7 @@ def main(argv=None) -> dict:
                        "gymnasium": __import__("gymnasium").__version__}}
     t0 = time.perf_counter()
     res["stance"] = settled_stance()
+    res["limp"] = limp_walker()
     res["gait"] = scripted_gait()
     res["heuristic"] = heuristic_walk()
     res["tracking"] = heuristic_tracking()

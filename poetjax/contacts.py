@@ -70,41 +70,85 @@ def sphere_contact(tx: jax.Array, ty: jax.Array, centre: jax.Array, radius: jax.
     return dist, n, centre - radius * n
 
 
+RUN = 4  # the longest run of repeated points of a terrain polyline (terrain.POINTS_PER_STEP)
+CONVEX_TURN = 0.05  # rad: a terrain vertex whose edges turn downwards by more is a corner
+
+
+def _distinct(px, py, i, step):
+    """The first point from ``i`` in direction ``step`` (+-1) that differs from point ``i``
+    (repeated points pad the polyline), within RUN points: (x, y) arrays like ``i``."""
+    n = px.shape[0]
+    ox, oy = px[i], py[i]
+    for k in range(RUN, 0, -1):  # nearest distinct wins: visited last
+        j = jnp.clip(i + step * k, 0, n - 1)
+        diff = (jnp.abs(px[j] - px[i]) + jnp.abs(py[j] - py[i])) > _EPS
+        ox, oy = jnp.where(diff, px[j], ox), jnp.where(diff, py[j], oy)
+    return ox, oy
+
+
+def convex_vertices(tx: jax.Array, ty: jax.Array, idx: jax.Array):
+    """For the polyline points ``idx`` (W,): whether each is a convex corner of the solid (its
+    edges turn downwards by more than CONVEX_TURN: a stump's top corners, a stair's nose, a pit's
+    rim; not flat ground) and the unit bisector (W, 2) of its two edges' outward normals."""
+    ax, ay = _distinct(tx, ty, idx, -1)
+    bx, by = _distinct(tx, ty, idx, 1)
+    vx, vy = tx[idx], ty[idx]
+    e1x, e1y, e2x, e2y = vx - ax, vy - ay, bx - vx, by - vy
+    l1 = jnp.sqrt(e1x * e1x + e1y * e1y)
+    l2 = jnp.sqrt(e2x * e2x + e2y * e2y)
+    ok = (l1 > 1e-6) & (l2 > 1e-6)
+    l1, l2 = jnp.maximum(l1, 1e-6), jnp.maximum(l2, 1e-6)
+    cross = (e1x * e2y - e1y * e2x) / (l1 * l2)  # sin of the turn; < 0: clockwise (convex)
+    nx, ny = -e1y / l1 - e2y / l2, e1x / l1 + e2x / l2  # outward normals (solid below) summed
+    ln = jnp.maximum(jnp.sqrt(nx * nx + ny * ny), 1e-6)
+    return ok & (cross < -jnp.sin(CONVEX_TURN)), jnp.stack([nx / ln, ny / ln], -1)
+
+
 def box_vertex_contact(tx: jax.Array, ty: jax.Array, origin: jax.Array, ex: jax.Array,
-                       ez: jax.Array, half_w: jax.Array, h: jax.Array, window: int = 10,
-                       sides_only: bool = False):
-    """The terrain vertex deepest in (or nearest to) a leg segment's box.
+                       ez: jax.Array, half_w: jax.Array, h: jax.Array, window: int = 24):
+    """The VERTEX_CANDS = 2 convex terrain corners deepest in (or nearest to) a leg segment's box.
 
     The box is ``[-half_w, half_w] x [-h, 0]`` in the frame (origin (2,), unit axes ex, ez (2,)):
     a segment hangs from its joint at ``origin`` along ``-ez``. A terrain corner (a stump's edge, a
-    stair's nose, a pit's rim) can poke into a segment's side with every box corner above ground;
-    this finds it. Returns ``(dist, normal, point)`` like ``sphere_contact``: dist < 0 is the depth
-    to the nearest face, normal (2,) the direction that moves the box off the vertex, point (2,)
-    the contact point on the box.
+    stair's nose, a pit's rim) can poke into a segment with every box corner above ground (and a
+    box meets terrain with no box corner inside it only through such a corner); flat or concave
+    vertices are left to the box corners. A corner inside the box leaves it through the nearest
+    face among those that move the box away from the solid (push direction . the corner's
+    bisector > 0), so its normal does not flip as it crosses a thin segment's middle. Returns
+    ``(dist (2,), normal (2, 2), point (2, 2))``, each like ``sphere_contact``'s: dist < 0 is the
+    depth, normal the direction that moves the box off the corner, point the contact point; two,
+    so a box lying across a stump rests on both its top corners (FAR: none). ``window``
+    points from the box's lowest x cover a 2.5 m box at 8.6 points per metre.
     """
-    x_lo = jnp.min(origin[0] + jnp.array([-1.0, 1.0, -1.0, 1.0]) * half_w * ex[0]
-                   - jnp.array([0.0, 0.0, 1.0, 1.0]) * h * ez[0])
+    sx = jnp.array([-1.0, 1.0, -1.0, 1.0]) * half_w
+    sz = jnp.array([0.0, 0.0, 1.0, 1.0]) * h
+    x_lo = jnp.min(origin[0] + sx * ex[0] - sz * ez[0])
     idx = _window(tx, x_lo, window, back=1)
+    convex, bis = convex_vertices(tx, ty, idx)
     v = jnp.stack([tx[idx], ty[idx]], -1)  # (window, 2)
     rel = v - origin
     u, t = rel @ ex, rel @ ez
     cu, ct = jnp.clip(u, -half_w, half_w), jnp.clip(t, -h, 0.0)
     out = jnp.sqrt((cu - u) ** 2 + (ct - t) ** 2 + 1e-12)
-    d_side, d_bot, d_top = half_w - jnp.abs(u), t + h, -t
-    depth = jnp.minimum(d_side, jnp.minimum(d_bot, d_top))
-    inside = (d_side > 0) & (d_bot > 0) & (d_top > 0)
-    dist = jnp.where(inside, -depth, out)
-    if sides_only:  # a vertex nearest the bottom or top face is left to the corner contacts
-        through_end = inside & (d_side > jnp.minimum(d_bot, d_top))
-        dist = jnp.where(through_end, FAR, dist)
-    k = jnp.argmin(dist)
-    # leaving through the nearest face: side -> -sign(u) ex, bottom -> +ez, top -> -ez
-    n_side = -jnp.sign(u[k]) * ex
-    n_in = jnp.where(d_side[k] <= jnp.minimum(d_bot[k], d_top[k]), n_side,
-                     jnp.where(d_bot[k] <= d_top[k], ez, -ez))
-    n_out = ((cu[k] - u[k]) * ex + (ct[k] - t[k]) * ez) / out[k]
-    point = jnp.where(inside[k], v[k], origin + cu[k] * ex + ct[k] * ez)
-    return dist[k], jnp.where(inside[k], n_in, n_out), point
+    # faces: +u side, -u side, bottom, top; the box's push direction leaving through each
+    depth = jnp.stack([half_w - u, half_w + u, t + h, -t], -1)  # (window, 4)
+    push = jnp.stack([-ex, ex, ez, -ez])  # (4, 2)
+    allowed = (bis @ push.T) > 0.0  # (window, 4)
+    inside = jnp.all(depth > 0.0, -1)
+    face = jnp.argmin(jnp.where(allowed, depth, jnp.inf), -1)
+    d_in = jnp.take_along_axis(depth, face[:, None], -1)[:, 0]
+    dist = jnp.where(convex, jnp.where(inside, -d_in, out), FAR)
+    first = jnp.argmin(dist)
+    # the second deepest distinct corner (a repeated point is the same corner)
+    same = jnp.abs(v[:, 0] - v[first, 0]) + jnp.abs(v[:, 1] - v[first, 1]) < 1e-6
+    ks = jnp.stack([first, jnp.argmin(jnp.where(same, FAR, dist))])
+
+    def pick(k):
+        n_out = ((cu[k] - u[k]) * ex + (ct[k] - t[k]) * ez) / out[k]
+        point = jnp.where(inside[k], v[k], origin + cu[k] * ex + ct[k] * ez)
+        return dist[k], jnp.where(inside[k], push[face[k]], n_out), point
+
+    return jax.vmap(pick)(ks)
 
 
 def point_inside_polygon(p: jax.Array, poly: jax.Array, margin: float = 0.0) -> jax.Array:

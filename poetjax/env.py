@@ -36,7 +36,7 @@ VIEW_W, VIEW_H = 600.0 / walker.SCALE, 400.0 / walker.SCALE
 @flax.struct.dataclass
 class WalkerState:
     """One episode's state. Shapes: obs (24,), legs (8,), tx/ty (N,) terrain polyline; scalars:
-    reward/ret/shaping/max_pen/max_limit/push float32, t int32,
+    reward/ret/shaping/max_pen/max_vpen/max_limit/push float32, t int32,
     done/fell/finished/nonfinite/started bool."""
 
     phys: Physics
@@ -52,7 +52,8 @@ class WalkerState:
     finished: jax.Array
     nonfinite: jax.Array
     t: jax.Array
-    max_pen: jax.Array  # deepest leg penetration (m) before any fall
+    max_pen: jax.Array  # deepest leg-box corner in the ground (m, past the skin) before any fall
+    max_vpen: jax.Array  # deepest terrain corner in a leg box (m, past the skin) before any fall
     max_limit: jax.Array  # largest joint-limit overshoot (rad) before any fall, from LIMIT_GRACE on
     push: jax.Array  # hull x force (N) of the reset step
     started: jax.Array  # False until the reset step has been taken
@@ -121,13 +122,15 @@ def _advance(st: WalkerState, action: jax.Array, max_steps: int) -> WalkerState:
     reward = jnp.where(fell, FALL_REWARD, reward)
     reward = jnp.where(first, 0.0, reward)
     done = fell | finished | (nxt.t >= max_steps)
-    pen = jnp.where(fell, st.max_pen, jnp.maximum(st.max_pen, -jnp.min(dmin)))
+    deep = lambda cands, old: jnp.where(fell, old, jnp.maximum(old, -jnp.min(dmin[cands])))
+    pen = deep(jnp.asarray(walker.CORNER_CANDS), st.max_pen)
+    vpen = deep(jnp.asarray(walker.VERTEX_CANDS), st.max_vpen)
     qh = q[walker.HINGE_DOFS]
     over = jnp.max(jnp.maximum(qh - walker.LIMIT_HI, walker.LIMIT_LO - qh))
     lim = jnp.where(fell | (nxt.t < LIMIT_GRACE), st.max_limit, jnp.maximum(st.max_limit, over))
     return nxt.replace(obs=obs, reward=reward, ret=st.ret + reward, shaping=shaping, done=done,
                        fell=fell, finished=finished, nonfinite=st.nonfinite | ~finite,
-                       max_pen=pen, max_limit=lim)
+                       max_pen=pen, max_vpen=vpen, max_limit=lim)
 
 
 def init(key: jax.Array, legs: jax.Array, env_params: terrain.EnvParams) -> WalkerState:
@@ -144,7 +147,7 @@ def init(key: jax.Array, legs: jax.Array, env_params: terrain.EnvParams) -> Walk
     return WalkerState(
         phys=phys, tx=tr.x, ty=tr.y, legs=legs, obs=jnp.zeros(24), reward=f32(0.0),
         ret=f32(0.0), shaping=_shaping(q0), done=no, fell=no, finished=no, nonfinite=no,
-        t=jnp.int32(0), max_pen=f32(0.0), max_limit=f32(0.0),
+        t=jnp.int32(0), max_pen=f32(0.0), max_vpen=f32(0.0), max_limit=f32(0.0),
         push=jax.random.uniform(k_push, (), jnp.float32, -PUSH_FORCE, PUSH_FORCE), started=no)
 
 

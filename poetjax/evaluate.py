@@ -42,8 +42,9 @@ CPU_SLOTS = 128
 @flax.struct.dataclass
 class EpisodeStats:
     """Per-episode results, each with the batch shape (P, R): return, length (env steps),
-    fell/finished/nonfinite flags, deepest leg penetration (m) and largest joint-limit overshoot
-    (rad, from env.LIMIT_GRACE on) before any fall, final hull x."""
+    fell/finished/nonfinite flags, deepest penetration (m, past the contact skin) of a leg-box corner
+    into the ground (max_pen) and of a terrain corner into a leg box (max_vpen), largest joint-limit
+    overshoot (rad, from env.LIMIT_GRACE on) before any fall, final hull x."""
 
     ret: jax.Array
     length: jax.Array
@@ -51,6 +52,7 @@ class EpisodeStats:
     finished: jax.Array
     nonfinite: jax.Array
     max_pen: jax.Array
+    max_vpen: jax.Array
     max_limit: jax.Array
     final_x: jax.Array
 
@@ -107,7 +109,7 @@ def check_inputs(weights, legs, env_params, rollouts=ROLLOUTS, max_steps=env.MAX
 
 def _stats(s: env.WalkerState) -> EpisodeStats:
     return EpisodeStats(ret=s.ret, length=s.t, fell=s.fell, finished=s.finished,
-                        nonfinite=s.nonfinite, max_pen=s.max_pen,
+                        nonfinite=s.nonfinite, max_pen=s.max_pen, max_vpen=s.max_vpen,
                         max_limit=s.max_limit, final_x=s.phys.q[..., 0])
 
 
@@ -247,5 +249,12 @@ def _eval_fn(rollouts_: int, max_steps: int, devices: int = 1, slots: int | None
         return ordered_mean(st.ret), st.nonfinite.sum(-1, dtype=jnp.int32)
 
     eval_fn.__name__ = f"eval_fn_r{rollouts_}_t{max_steps}" + (f"_d{devices}" if devices > 1 else "")
+    def with_counts(key, weights, legs, env_params):
+        """(fitness (P,), nonfinite (P,) int32, env steps (P,) int32 of each one's episodes)."""
+        st = episodes(key, weights, legs, env_params, rollouts_, max_steps, devices, slots)
+        return (ordered_mean(st.ret), st.nonfinite.sum(-1, dtype=jnp.int32),
+                st.length.sum(-1, dtype=jnp.int32))
+
     eval_fn.with_nonfinite = with_nonfinite
+    eval_fn.with_counts = with_counts
     return eval_fn

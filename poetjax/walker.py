@@ -54,7 +54,6 @@ SOLREF = (2 * DT, 1.0)  # time constant >= 2 dt is the stable minimum of soft co
 SOLIMP = (0.99, 0.99, 0.001, 0.5, 2.0)  # near-hard contacts: light legs carry a 5.4 kg hull
 SPECULATIVE_MARGIN = 0.25  # m
 CONTACT_BAUMGARTE = 0.2  # hard rows' velocity push-out without POSITION_SOLVE; 0: MuJoCo soft rows
-VERTEX_CONTACTS = False  # terrain vertices against the segment boxes' sides: off, see docs/design.md
 CONTACT_SKIN = 0.02  # m: Box2D's polygon radius + edge radius; contact acts within it
 SPECULATIVE_DEPTH = 0.001  # m inside the skin a speculative row lets its corner land (< CONTACT_SLOP)
 LIMIT_MARGIN = 0.1  # rad: a limit this close may not be crossed within a substep (speculative)
@@ -67,17 +66,20 @@ LIMIT_HI = np.array([HIP_LIMIT[1], KNEE_LIMIT[1], HIP_LIMIT[1], KNEE_LIMIT[1]], 
 MOTOR_SPEED = np.array([SPEED_HIP, SPEED_KNEE, SPEED_HIP, SPEED_KNEE], np.float32)
 # Each leg segment (links 1..4 = thigh_l, shin_l, thigh_r, shin_r) collides as its Box2D box w x h:
 # its contact candidates are the box's four corners (top -w/2, top +w/2, bottom -w/2, bottom +w/2)
-# against the terrain polyline and the terrain vertex deepest in the box (a stump's edge against a
-# shin's side). The NUM_SLOTS deepest of the NUM_CAND candidates get constraint rows each substep.
+# against the terrain polyline and the two convex terrain corners deepest in (or nearest to) the box
+# (a stump's edge against a shin's side). The NUM_SLOTS deepest of the NUM_CAND candidates get constraint rows each substep.
 SEG_LINK = np.array([1, 2, 3, 4])
-CAND_PER_SEG = 5
+CAND_PER_SEG = 6  # 4 box corners, then 2 terrain corners
 NUM_CAND = 4 * CAND_PER_SEG
 CAND_LINK = np.repeat(SEG_LINK, CAND_PER_SEG)
 CORNER_U = np.array([-0.5, 0.5, -0.5, 0.5], np.float32)  # times w, along the segment's x axis
 CORNER_T = np.array([0.0, 0.0, -1.0, -1.0], np.float32)  # times h, along its z axis (joint at 0)
 # stored forces (warm start): two pyramid rows per candidate, then the limit and motor rows
 NUM_LAM = 2 * NUM_CAND + 8
-SHIN_CANDS = np.concatenate([np.arange(5, 10), np.arange(15, 20)]).reshape(2, CAND_PER_SEG)
+CORNER_CANDS = np.flatnonzero(np.arange(NUM_CAND) % CAND_PER_SEG < 4)  # (16,) box corners
+VERTEX_CANDS = np.flatnonzero(np.arange(NUM_CAND) % CAND_PER_SEG >= 4)  # (8,) terrain corners
+SHIN_CANDS = np.concatenate([np.arange(CAND_PER_SEG, 2 * CAND_PER_SEG),
+                             np.arange(3 * CAND_PER_SEG, 4 * CAND_PER_SEG)]).reshape(2, CAND_PER_SEG)
 
 
 def _polygon_mass(poly: np.ndarray, density: float):
@@ -248,19 +250,16 @@ def box_corners(legs: jax.Array, x: brax_base.Transform) -> jax.Array:
 
 def candidates(tx, ty, legs, x: brax_base.Transform):
     """Contact candidates of the leg boxes: (dist (NUM_CAND,), normal (NUM_CAND, 2), point
-    (NUM_CAND, 2)), per segment its 4 corners then its deepest terrain vertex; dist < 0 is depth."""
+    (NUM_CAND, 2)), per segment its 4 corners then the 2 convex terrain corners deepest in (or
+    nearest to) its box; dist < 0 is depth."""
     w, h = segment_sizes(legs)
     corners = box_corners(legs, x).reshape(-1, 2)
     dc, nc, pc = jax.vmap(contacts.sphere_contact, in_axes=(None, None, 0, None))(
         tx, ty, corners, jnp.float32(0.0))
-    if VERTEX_CONTACTS:
-        o, ex, ez = segment_frames(x)
-        vertex = functools.partial(contacts.box_vertex_contact, sides_only=True)
-        dv, nv, pv = jax.vmap(vertex, in_axes=(None, None, 0, 0, 0, 0, 0))(
-            tx, ty, o, ex, ez, w / 2, h)
-    else:  # switched off: never among the deepest, so normal and point are never read
-        dv, nv, pv = jnp.full(4, contacts.FAR), jnp.zeros((4, 2)), jnp.zeros((4, 2))
-    cat = lambda c, v: jnp.concatenate([c.reshape((4, 4) + c.shape[1:]), v[:, None]], 1).reshape(
+    o, ex, ez = segment_frames(x)
+    dv, nv, pv = jax.vmap(contacts.box_vertex_contact, in_axes=(None, None, 0, 0, 0, 0, 0))(
+        tx, ty, o, ex, ez, w / 2, h)
+    cat = lambda c, v: jnp.concatenate([c.reshape((4, 4) + c.shape[1:]), v], 1).reshape(
         (NUM_CAND,) + c.shape[1:])
     return cat(dc, dv), cat(nc, nv), cat(pc, pv)
 

@@ -62,7 +62,7 @@ def test_make_eval_fn_with_nonfinite_counts_per_individual(monkeypatch):
         assert (rollouts, max_steps, devices, slots) == (3, 10, 1, None)
         z = jnp.zeros_like(ret)
         return evaluate.EpisodeStats(ret=ret, length=z, fell=nonf, finished=nonf & False,
-                                     nonfinite=nonf, max_pen=z, max_limit=z, final_x=z)
+                                     nonfinite=nonf, max_pen=z, max_vpen=z, max_limit=z, final_x=z)
 
     monkeypatch.setattr(evaluate, "episodes", fake_episodes)
     fitness, count = fn(None, None, None, None)

@@ -11,7 +11,7 @@ from scipy import stats
 
 from experiments import box2d_walker as b2
 from experiments import parity
-from poetjax import contacts, policy, terrain
+from poetjax import contacts, policy, terrain, walker
 
 
 def test_numpy_policy_equals_poetjax_policy():
@@ -113,6 +113,23 @@ def test_settled_stance_runs_and_box2d_stands_on_the_hold(stance):
 def test_held_stance_height_within_1cm_of_box2d(stance):
     assert abs(stance["held"]["gap"]["height"]) < 0.01, stance["held"]
     assert abs(stance["held"]["gap"]["angle"]) < 0.05, stance["held"]
+
+
+def test_limp_walker_kneels_as_box2d_from_the_same_state():
+    """Zero motor torque from Box2D's state after its reset step (knees at -0.88 rad): both
+    walkers fold their knees to the lower limit (-1.6) within 20 steps and their hulls stay within
+    10 cm at steps 25 and 60 (measured 2 cm); from the assembled start (knees straight, every joint
+    satisfied) neither kneels: both stand on straight knees and tip over as one body."""
+    r = parity.limp_walker()
+    low = walker.KNEE_LIMIT[0]
+    for side in ("gymnasium", "poetjax"):
+        assert max(r["box2d_reset"][side]["knees_20"]) < low + 0.1, (side, r["box2d_reset"])
+        assert min(r["assembled"][side]["knees_20"]) > -0.2, (side, r["assembled"])
+    for start in ("box2d_reset", "assembled"):
+        for t in parity.LIMP_STEPS:
+            assert abs(r[start]["gap"][f"height_{t}"]) < 0.10, (start, r[start])
+    # kneeling drops the hull by about 0.5 m; the straight-kneed walker stays up
+    assert r["box2d_reset"]["poetjax"]["height_25"] < r["assembled"]["poetjax"]["height_25"] - 0.4
 
 
 def test_heuristic_walk_plays_gymnasiums_controller_in_both():

@@ -15,7 +15,7 @@ from poetjax import evaluate, morphology, policy, terrain
 P, R, HORIZON = 6, 2, 60
 
 
-FIELDS = ("ret", "length", "fell", "finished", "nonfinite", "max_pen", "max_limit", "final_x")
+FIELDS = ("ret", "length", "fell", "finished", "nonfinite", "max_pen", "max_vpen", "max_limit", "final_x")
 
 
 def _inputs():

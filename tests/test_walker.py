@@ -178,13 +178,14 @@ def test_boxes_are_the_segments_w_by_h_and_the_start_pose_is_flat_footed(legs):
     np.testing.assert_allclose(np.linalg.norm(c[:, 1] - c[:, 0], axis=-1), w, rtol=1e-5)
     np.testing.assert_allclose(np.linalg.norm(c[:, 2] - c[:, 0], axis=-1), h, rtol=1e-5)
     tx, ty = _flat(200, 1.0)
-    d = np.asarray(walker.leg_distances(walker.body_system(legs), legs, tx, ty, q)).reshape(4, 5)
+    d = np.asarray(walker.leg_distances(walker.body_system(legs), legs, tx, ty, q)).reshape(
+        4, walker.CAND_PER_SEG)
     feet = d[[1, 3]][:, 2:4]  # bottom corners of both shins
     lowest = walker.CONTACT_SKIN + 0.01
     np.testing.assert_allclose(feet.min(), lowest, atol=1e-5)
     np.testing.assert_allclose(np.abs(feet[:, 0] - feet[:, 1]), w[[1, 3]] * np.sin(0.05),
                                rtol=1e-3, atol=1e-6)
-    assert d.min() >= lowest - 1e-5 and d.argmin() % 5 in (2, 3)  # a shin's bottom corner
+    assert d.min() >= lowest - 1e-5 and d.argmin() % walker.CAND_PER_SEG in (2, 3)  # a shin bottom
 
 
 def test_no_body_at_the_bounds_corners_sinks_into_flat_ground():
@@ -210,7 +211,7 @@ def test_no_body_at_the_bounds_corners_sinks_into_flat_ground():
             assert float(jnp.max(s.max_pen)) < 0.005, np.asarray(s.max_pen)
         wide = jax.tree.map(lambda a: a[-1], s)
         d = np.asarray(walker.leg_distances(walker.body_system(wide.legs), wide.legs, wide.tx,
-                                            wide.ty, wide.phys.q)).reshape(4, 5)
+                                            wide.ty, wide.phys.q)).reshape(4, walker.CAND_PER_SEG)
         feet = d[[1, 3]][:, 2:4] - walker.CONTACT_SKIN  # bottom corners of both shins, off the skin
         assert feet.min() > -0.005, (t, d)
         # a flat foot: both bottom corners of a shin on the ground (the other leg, splayed +-0.05
@@ -220,26 +221,54 @@ def test_no_body_at_the_bounds_corners_sinks_into_flat_ground():
 
 
 def test_terrain_corner_against_a_segment_side():
-    """A stump's top corner poking into a vertical shin's side, every box corner above ground:
-    the box-vertex contact sees it, with the depth to the side and a horizontal normal."""
-    tx = jnp.array([0, 2, 2, 2.5, 2.5, 10] + [10] * 10, jnp.float32)
-    ty = jnp.array([0, 0, 0.5, 0.5, 0, 0] + [0] * 10, jnp.float32)
+    """A stump's top corner poking into a box with every box corner above ground: the box-vertex
+    contact sees it, leaving through the nearest face that moves the box off the solid."""
+    tx = jnp.array([0, 2, 2, 2.5, 2.5, 10] + [10] * 20, jnp.float32)
+    ty = jnp.array([0, 0, 0.5, 0.5, 0, 0] + [0] * 20, jnp.float32)
+    ex, ez = jnp.array([1.0, 0.0]), jnp.array([0.0, 1.0])
+    box = lambda o, hw, h: contacts.box_vertex_contact(tx, ty, jnp.array(o), ex, ez,
+                                                       jnp.float32(hw), jnp.float32(h))
     # a 0.2 m wide box hanging from (2.05, 1.0) down to z = 0.45 (its bottom beside the stump's
     # top at 0.5, its left part over the gap left of x = 2): the corner (2, 0.5) is 0.05 m in
-    origin, ex, ez = jnp.array([2.05, 1.0]), jnp.array([1.0, 0.0]), jnp.array([0.0, 1.0])
-    d, n, p = contacts.box_vertex_contact(tx, ty, origin, ex, ez, jnp.float32(0.1),
-                                          jnp.float32(0.55))
-    np.testing.assert_allclose(d, -0.05, atol=1e-5)  # the bottom face is 0.05 m below the corner
-    np.testing.assert_allclose(n, [0.0, 1.0], atol=1e-5)  # leaves upwards, through the bottom
+    d, n, p = box([2.05, 1.0], 0.1, 0.55)
+    np.testing.assert_allclose(d[0], -0.05, atol=1e-5)  # the bottom face is 0.05 m below it
+    np.testing.assert_allclose(n[0], [0.0, 1.0], atol=1e-5)  # leaves upwards, through the bottom
+    np.testing.assert_allclose(p[0], [2.0, 0.5], atol=1e-6)
+    assert float(d[1]) > 0.3  # the stump's other top corner, 0.35 m right of the box
     # the same box higher, its side against the stump's corner from the left: pushed left
-    d, n, _ = contacts.box_vertex_contact(tx, ty, jnp.array([1.93, 1.2]), ex, ez,
+    d, n, _ = box([1.93, 1.2], 0.1, 1.0)
+    np.testing.assert_allclose(d[0], -0.03, atol=1e-5)
+    np.testing.assert_allclose(n[0], [-1.0, 0.0], atol=1e-5)
+    # a thin box whose middle the corner has passed: still pushed back left, 4 cm deep (the
+    # nearer right face would push it further onto the stump)
+    d, n, _ = box([2.01, 1.2], 0.03, 1.0)
+    np.testing.assert_allclose(d[0], -0.04, atol=1e-5)
+    np.testing.assert_allclose(n[0], [-1.0, 0.0], atol=1e-5)
+    # clear of the stump: a positive distance to the nearest corner
+    d, _, _ = box([1.5, 2.0], 0.1, 1.0)
+    assert float(d[0]) > 0.3
+
+
+def test_only_convex_terrain_corners_are_vertex_contacts():
+    """Flat ground and a pit's floor corners (concave) give no vertex contact; a pit's rims and a
+    stair's nose (convex) do, with bisector normals."""
+    flat_x = jnp.arange(40, dtype=jnp.float32).repeat(4) * 0.25
+    idx = jnp.arange(8, 40)
+    convex, _ = contacts.convex_vertices(flat_x, jnp.zeros_like(flat_x), idx)
+    assert not bool(jnp.any(convex))
+    # a pit from x = 2 to 3, 1 m deep, each point repeated as the terrain pads its slots
+    tx = jnp.array([0, 1, 2, 2, 3, 3, 4, 5], jnp.float32).repeat(4)
+    ty = jnp.array([0, 0, 0, -1, -1, 0, 0, 0], jnp.float32).repeat(4)
+    convex, bis = contacts.convex_vertices(tx, ty, jnp.arange(32))
+    kinds = np.asarray(convex).reshape(8, 4)
+    np.testing.assert_array_equal(kinds.any(1), [0, 0, 1, 0, 0, 1, 0, 0])  # the two rims only
+    np.testing.assert_allclose(np.asarray(bis).reshape(8, 4, 2)[2, 0], [2 ** -0.5, 2 ** -0.5],
+                               atol=1e-6)  # the near rim: ground to the left, wall below
+    # a box lying flat on flat ground: no vertex contact at all
+    d, _, _ = contacts.box_vertex_contact(flat_x, jnp.zeros_like(flat_x), jnp.array([2.0, 0.1]),
+                                          jnp.array([0.0, 1.0]), jnp.array([-1.0, 0.0]),
                                           jnp.float32(0.1), jnp.float32(1.0))
-    np.testing.assert_allclose(d, -0.03, atol=1e-5)
-    np.testing.assert_allclose(n, [-1.0, 0.0], atol=1e-5)
-    # clear of the stump: a positive distance to the nearest vertex
-    d, _, _ = contacts.box_vertex_contact(tx, ty, jnp.array([1.5, 2.0]), ex, ez,
-                                          jnp.float32(0.1), jnp.float32(1.0))
-    assert float(d) > 0.3
+    np.testing.assert_array_equal(np.asarray(d), contacts.FAR)
 
 
 @pytest.mark.parametrize("side", [1.0, -1.0])
