@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from experiments import quiet
+from poetjax import quiet
 
 
 def _positive(name):

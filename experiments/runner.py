@@ -6,21 +6,21 @@ Usage::
     python -m experiments.poet --resume runs/poet-quick-1          # continue after a crash / kill
     python -m experiments.poet --preset smoke --evaluation stand-in --out runs/look  # seconds
 
-The flags are ``poetjax.run.flags`` (``--help``); what a run does is the run library,
-``poetjax.run`` (presets, checks, resume planning, run files, the generation loop). This program
-parses the flags, checks them, runs and prints the progress lines (``poetjax.run.session.main``).
+The flags are ``poetjax.run.flags`` (``--help``); the program parses them and calls
+``poetjax.train`` with them (``poetjax.run.train.main``), which checks them, runs and prints the
+progress lines.
 """
 
 from __future__ import annotations
 
 import sys
 
-from poetjax.run import session
+from poetjax.run import train
 
 
 def main(method: str, argv=None):
     """``python -m experiments.<method> ARGV``: returns the run directory."""
-    return session.main(method, argv)
+    return train.main(method, argv)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -2,7 +2,7 @@
 
 A run directory holds::
 
-    config.json       the run config (``poetjax.runfiles``: layout, fingerprint, atomic writes)
+    config.json       the run config (``poetjax.runfiles``: every run file's name and format)
     checkpoints/<g>/  orbax checkpoints of the whole state pytree after g generations (last k kept)
     metrics.jsonl, lineage.json, final_population.npz   the run's records (the run library writes them)
 
@@ -44,15 +44,10 @@ import jax
 import numpy as np
 
 import poetjax
-from poetjax.runfiles import (CONFIG_FILE, FORMAT_VERSION, IDENTITY_KEYS,  # noqa: F401 re-exported
-                              CheckpointError, CheckpointSaveError, ConfigMismatchError,
-                              NoCheckpointError, check_config, check_writable, config_from_dict,
-                              config_to_dict, describe_os_error, diff_configs, file_mode,
-                              fingerprint, free_bytes, make_run_config, read_config, write_config,
-                              write_json_atomic)
+from poetjax.runfiles import (CHECKPOINT_DIR, FORMAT_VERSION, QUARANTINE_DIR, CheckpointError,
+                              CheckpointSaveError, NoCheckpointError, describe_os_error,
+                              fingerprint, free_bytes, read_config)
 
-CHECKPOINT_DIR = "checkpoints"
-QUARANTINE_DIR = "quarantine"
 FREE_SPACE_MARGIN = 1 << 20  # bytes of free space kept beyond a checkpoint's size
 # an array name that only an earlier state layout has -> what that layout was
 LAYOUT_NOTES = {

@@ -6,7 +6,8 @@ namespace (``poetjax.poet``, ``curricula.Static``, ``curricula.RRI``) that adds 
 library, ``seeds``, ``programs`` and ``sharding`` need to know about it: its ``schedule`` (POET's
 periodic pieces; None for a curriculum, whose every generation is the same program) and
 ``pop_axis`` (where the individual axis is in ``state.pop``'s leaves: 1 behind POET's pair axis,
-0 for a curriculum's one population). ``entry(x)`` takes a name, an entry or a method namespace.
+0 for a curriculum's one population) and ``key_id`` (its run key's ``fold_in`` data). ``entry(x)``
+takes a name, an entry or a method namespace; a run resolves its method once and passes the entry.
 """
 
 from __future__ import annotations
@@ -54,6 +55,7 @@ class MethodEntry:
     impl: Any
     pop_axis: int
     scheduled: bool  # whether ``impl.step`` takes a ``dispatch`` from ``impl.schedule``
+    key_id: int  # fold_in data of the method's run key (``poetjax.run.presets.method_key``)
 
     @property
     def Config(self) -> type:  # noqa: N802 - the protocol's name for the config class
@@ -90,9 +92,9 @@ class MethodEntry:
 
 
 METHODS = {
-    "static": MethodEntry("static", curricula.Static, pop_axis=0, scheduled=False),
-    "rri": MethodEntry("rri", curricula.RRI, pop_axis=0, scheduled=False),
-    "poet": MethodEntry("poet", poet, pop_axis=1, scheduled=True),
+    "static": MethodEntry("static", curricula.Static, pop_axis=0, scheduled=False, key_id=0),
+    "rri": MethodEntry("rri", curricula.RRI, pop_axis=0, scheduled=False, key_id=1),
+    "poet": MethodEntry("poet", poet, pop_axis=1, scheduled=True, key_id=2),
 }
 NAMES = tuple(sorted(METHODS))
 

@@ -174,13 +174,15 @@ def generation_step(method, cfg, eval_fn, key: str):
 
         return program(f"{key}|{getattr(eval_fn, '__name__', eval_fn)}|{dispatch}", make)(state)
 
-    def stored(state) -> bool:
-        """Whether the program of ``state``'s next generation is stored (a start that loads)."""
+    def pending(state) -> str | None:
+        """What the next generation's program costs before it runs: None (this process has run it
+        already), "stored" (loaded from the cache) or "new" (traced and compiled now)."""
         dispatch = method.schedule(state, cfg)
         k = f"{key}|{getattr(eval_fn, '__name__', eval_fn)}|{dispatch}"
+        if k in _MEMO and _MEMO[k].status is not None:
+            return None
         leaves, tree = jax.tree.flatten((state,))
-        return (_MEMO[k].status is not None if k in _MEMO
-                else Program(None, k).path(leaves, tree).is_file())
+        return "stored" if Program(None, k).path(leaves, tree).is_file() else "new"
 
-    step.stored = stored
+    step.pending = pending
     return step

@@ -1,4 +1,4 @@
-"""A run directory's config.json and the checked, atomic writing of its files.
+"""A run directory's files: every name, config.json, the readers, and checked atomic writes.
 
 ``config.json`` layout: ``{"format_version", "poetjax_version", "method", "run": {...},
 "config": {...}, "options": {...}}``. ``method``, ``run`` (seed, preset, horizon, ...) and ``config``
@@ -6,10 +6,12 @@
 *fingerprint*) is stored in every checkpoint, so a checkpoint can only be restored under the config
 that wrote it. ``options`` (e.g. the generation limit, checkpoint interval) may change on resume.
 
-JSON files are written to a temporary file and ``os.replace``-d (``write_json_atomic``);
-``check_writable`` probes a directory before a run starts; ``free_bytes`` is what ``Checkpointer``
-checks before a save. The errors of run directories and checkpoints are defined here
-(``poetjax.checkpoint`` re-exports every name).
+The other files: ``metrics.jsonl`` (one JSON object per generation; a record cut by a kill ends
+it), ``checkpoints/`` (orbax, ``poetjax.checkpoint``), ``quarantine/`` (refused checkpoints),
+``lineage.json``, ``final_population.npz``, ``morphologies.bin`` (``poetjax.analysis.history``),
+``clips/`` and, above a batch of seeds' run directories, ``seeds.json``. The run library writes
+them (``poetjax.run.rundir.RunDir``); the analysis reads them with the readers here. Nothing here
+imports jax, so a program can read a run directory before jax starts.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import dataclasses
 import errno
 import hashlib
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -28,6 +31,14 @@ import poetjax
 
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
+CHECKPOINT_DIR = "checkpoints"
+QUARANTINE_DIR = "quarantine"
+METRICS_FILE = "metrics.jsonl"
+MORPHOLOGIES_FILE = "morphologies.bin"
+LINEAGE_FILE = "lineage.json"
+FINAL_FILE = "final_population.npz"
+CLIPS_DIR = "clips"
+SEEDS_FILE = "seeds.json"  # marks a batched-seeds directory: {"method", "seeds", "runs"}
 IDENTITY_KEYS = ("method", "run", "config")
 
 
@@ -214,3 +225,83 @@ def free_bytes(directory) -> int:
     while not d.exists() and d != d.parent:
         d = d.parent
     return int(shutil.disk_usage(d).free)
+
+
+def _complete_lines(path: Path):
+    """(line, record) of metrics.jsonl up to the first unparsable line (a record cut by a kill)."""
+    if not path.exists():
+        return
+    for line in path.read_text().splitlines():
+        try:
+            yield line, json.loads(line)
+        except ValueError:
+            return
+
+
+def read_metrics(run_dir) -> list[dict]:
+    """The complete records of ``run_dir/metrics.jsonl`` ([] if it does not exist)."""
+    return [rec for _, rec in _complete_lines(Path(run_dir) / METRICS_FILE)]
+
+
+def count_records(path) -> int:
+    """How many complete records metrics.jsonl at ``path`` holds (0 if missing); reads only."""
+    return sum(1 for _ in _complete_lines(Path(path)))
+
+
+def committed_steps(run_dir) -> list:
+    """The committed checkpoint steps of a run directory (integer-named step directories)."""
+    d = Path(run_dir) / CHECKPOINT_DIR
+    if not d.is_dir():
+        return []
+    return sorted(int(c.name) for c in d.iterdir() if c.is_dir() and c.name.isdigit())
+
+
+def status(path) -> str:
+    """'missing', 'finished' or 'unfinished' (has a config but did not reach its generations /
+    budget, or has no final population)."""
+    path = Path(path)
+    if not (path / CONFIG_FILE).exists():
+        return "missing"
+    if not (path / FINAL_FILE).exists():
+        return "unfinished"
+    cfg = read_config(path)
+    metrics = read_metrics(path)
+    if not metrics:
+        return "unfinished"
+    last = metrics[-1]
+    cap = (cfg.get("options") or {}).get("generations")
+    budget = cfg["config"].get("budget")
+    if (budget is not None and last["evaluations"] >= budget) or (cap is not None and
+                                                                  last["generation"] >= cap):
+        return "finished"
+    return "unfinished"
+
+
+def truncate_metrics(path, generation: int) -> int:
+    """Keep the complete metrics.jsonl records with generation <= ``generation``; returns how many.
+
+    Stops at the first unparsable line (a record cut by a kill). Rewritten atomically.
+    """
+    path = Path(path)
+    if not path.exists():
+        return 0
+    kept = [line for line, rec in _complete_lines(path)
+            if rec.get("generation", math.inf) <= generation]
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".metrics.", suffix=".tmp")
+    os.fchmod(fd, file_mode())  # as a plain open would (mkstemp: 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write("".join(line + "\n" for line in kept))
+    os.replace(tmp, path)
+    return len(kept)
+
+
+def save_npz_atomic(path, arrays: dict) -> None:
+    """``np.savez`` to ``path`` atomically, with a plain ``open``'s permissions."""
+    import numpy as np
+
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.npz")
+    os.fchmod(fd, file_mode())  # as a plain open would (mkstemp: 0o600)
+    os.close(fd)
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)

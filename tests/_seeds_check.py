@@ -14,17 +14,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from runhelpers import assert_same_files, records  # noqa: E402
 
-from poetjax.run import rundir, session  # noqa: E402
+from poetjax import runfiles  # noqa: E402
+from poetjax.run import train  # noqa: E402
 
 SMOKE = ["--preset", "smoke", "--evaluation", "stand-in", "--budget", "1200"]
 base = Path(sys.argv[1])
 
 
 def run(*flags) -> str:
-    """session.main("poet", flags) with its output captured (and echoed)."""
+    """train.main("poet", flags) with its output captured (and echoed)."""
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        session.main("poet", list(flags))
+        train.main("poet", list(flags))
     print(buf.getvalue(), end="")
     return buf.getvalue()
 
@@ -32,7 +33,7 @@ def run(*flags) -> str:
 def same(a: Path, b: Path) -> None:
     assert (b / "morphologies.bin").exists()
     assert_same_files(a, b)
-    assert rundir.committed_steps(a) == rundir.committed_steps(b), (a, b)
+    assert runfiles.committed_steps(a) == runfiles.committed_steps(b), (a, b)
 
 
 # reference: each seed alone
@@ -45,7 +46,7 @@ top = base / "batch"
 out = run(*SMOKE, "--seeds", "0-1", "--out", str(top))
 assert "2 seeds [0, 1] in one program" in out
 assert "seeds 2 running" in out and "seeds 1 running" in out
-assert json.loads((top / rundir.SEEDS_FILE).read_text())["seeds"] == [0, 1]
+assert json.loads((top / runfiles.SEEDS_FILE).read_text())["seeds"] == [0, 1]
 assert [records(top / f"seed{s}")[-1]["generation"] for s in (0, 1)] == [14, 13]
 for s in (0, 1):
     same(top / f"seed{s}", alone / f"seed{s}")
@@ -53,7 +54,7 @@ for s in (0, 1):
 # 2. stopped at generation 8, seed 1's newest checkpoint damaged: the batch resumes at 6
 top = base / "resumed"
 run(*SMOKE, "--seeds", "0,1", "--out", str(top), "--generations", "8")
-assert rundir.committed_steps(top / "seed0") == [4, 6, 8]
+assert runfiles.committed_steps(top / "seed0") == [4, 6, 8]
 next((top / "seed1" / "checkpoints" / "8").rglob("_METADATA")).write_text("{")
 out = run("--resume", str(top), "--generations", "1000")  # the budget ends it
 assert "checkpoint 8 refused" in out

@@ -64,13 +64,13 @@ for name, method in (("static", curricula.Static), ("poet", poet)):
 import tempfile  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from poetjax.run import session  # noqa: E402
+from poetjax.run import train  # noqa: E402
 from tests.runhelpers import records  # noqa: E402
 
 d = Path(tempfile.mkdtemp())
 flags = ["--preset", "smoke", "--evaluation", "stand-in", "--generations", "6"]
-session.main("poet", flags + ["--seed", "2", "--out", str(d / "plain")])
-session.main("poet", flags + ["--seeds", "1-2", "--shard", "--out", str(d / "sharded")])
+train.main("poet", flags + ["--seed", "2", "--out", str(d / "plain")])
+train.main("poet", flags + ["--seeds", "1-2", "--shard", "--out", str(d / "sharded")])
 a, b = d / "plain", d / "sharded" / "seed2"
 fa, fb = np.load(a / "final_population.npz"), np.load(b / "final_population.npz")
 out["runner_shard_equal"] = (records(a) == records(b)

@@ -85,9 +85,9 @@ def restored_pair(run, ref, generations: int):
     import chex
     import jax
 
-    from poetjax import checkpoint, poet
+    from poetjax import checkpoint, poet, runfiles
 
-    cfg = checkpoint.config_from_dict(poet.POETConfig, checkpoint.read_config(ref)["config"])
+    cfg = runfiles.config_from_dict(poet.POETConfig, runfiles.read_config(ref)["config"])
     template = poet.init(jax.random.PRNGKey(0), cfg)
     (s_run, g_run), (s_ref, g_ref) = (checkpoint.restore(d, template) for d in (run, ref))
     assert g_run == g_ref == generations

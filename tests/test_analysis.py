@@ -4,7 +4,7 @@ import shutil
 
 import numpy as np
 
-from poetjax import ga, morphology
+from poetjax import ga, morphology, runfiles
 from poetjax.analysis import diversity, feature_maps, history
 
 
@@ -88,7 +88,7 @@ def test_history_roundtrip_truncate_and_tracked(tmp_path):
     legs, fit, gen = h.bodies()
     assert legs.shape == (9 * 5, 8) and fit.shape == gen.shape == (45,)
     # a record cut short by a kill is ignored, then removed by truncate
-    with open(tmp_path / history.HISTORY_FILE, "ab") as f:
+    with open(tmp_path / runfiles.MORPHOLOGIES_FILE, "ab") as f:
         f.write(b"\x00" * 20)
     assert len(history.load(tmp_path).generation) == 9
     assert history.truncate(tmp_path, 1) == 3
@@ -103,11 +103,11 @@ def test_history_roundtrip_truncate_and_tracked(tmp_path):
 
 
 def test_runner_writes_history_and_resume_truncates(tmp_path):
-    from poetjax.run import session
+    from poetjax.run import train
     from poetjax.analysis import rundirs
 
     d = tmp_path / "st"
-    session.main("static", ["--preset", "smoke", "--evaluation", "stand-in", "--generations", "5",
+    train.main("static", ["--preset", "smoke", "--evaluation", "stand-in", "--generations", "5",
                            "--checkpoint-every", "2", "--out", str(d)])
     h = history.load(d)
     assert list(h.generation) == list(range(6))
@@ -118,10 +118,10 @@ def test_runner_writes_history_and_resume_truncates(tmp_path):
     np.testing.assert_array_equal(h.legs[-1], run.final["legs"])
     # as if killed after writing generation 5 (and part of 6) but before checkpointing it:
     # resume truncates the history back to the checkpoint (4) and rewrites 5, 6, 7 once each
-    with open(d / history.HISTORY_FILE, "ab") as f:
+    with open(d / runfiles.MORPHOLOGIES_FILE, "ab") as f:
         f.write(np.full(10, 6, np.float32).tobytes())
     shutil.rmtree(d / "checkpoints" / "5")
-    session.main("static", ["--resume", str(d), "--generations", "7"])
+    train.main("static", ["--resume", str(d), "--generations", "7"])
     h = history.load(d)
     assert list(h.generation) == list(range(8))
 

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from poetjax import checkpoint, curricula, ga, poet
+from poetjax import checkpoint, curricula, ga, poet, runfiles
 from runhelpers import assert_same_files, kill_at, records, restored_pair, subprocess_env
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -100,26 +100,26 @@ def test_interrupted_save_leaves_previous_checkpoint(tmp_path):
 
 
 def test_config_json_and_mismatch_names_field(tmp_path):
-    conf = checkpoint.make_run_config("poet", {"seed": 1, "preset": "smoke"}, CFG,
+    conf = runfiles.make_run_config("poet", {"seed": 1, "preset": "smoke"}, CFG,
                                       {"generations": 10})
-    checkpoint.write_config(tmp_path, conf)
-    saved = checkpoint.read_config(tmp_path)
+    runfiles.write_config(tmp_path, conf)
+    saved = runfiles.read_config(tmp_path)
     assert saved["format_version"] == checkpoint.FORMAT_VERSION
-    assert checkpoint.config_from_dict(poet.POETConfig, saved["config"]) == CFG
+    assert runfiles.config_from_dict(poet.POETConfig, saved["config"]) == CFG
     # options (e.g. the generation limit) may differ; identity fields may not
-    checkpoint.check_config(tmp_path, dict(conf, options={"generations": 99}))
-    other = checkpoint.make_run_config(
+    runfiles.check_config(tmp_path, dict(conf, options={"generations": 99}))
+    other = runfiles.make_run_config(
         "poet", {"seed": 2, "preset": "smoke"},
         dataclasses.replace(CFG, ga=ga.GAConfig(pop_size=16)), {})
-    with pytest.raises(checkpoint.ConfigMismatchError) as e:
-        checkpoint.check_config(tmp_path, other)
+    with pytest.raises(runfiles.ConfigMismatchError) as e:
+        runfiles.check_config(tmp_path, other)
     msg = str(e.value)
     assert "config.ga.pop_size" in msg and "run.seed" in msg and "saved 8, requested 16" in msg
-    assert checkpoint.config_from_dict(curricula.RRIConfig, checkpoint.config_to_dict(
+    assert runfiles.config_from_dict(curricula.RRIConfig, runfiles.config_to_dict(
         curricula.RRIConfig(ga=GCFG))) == curricula.RRIConfig(ga=GCFG)
     (tmp_path / "config.json").write_text("{not json")
     with pytest.raises(checkpoint.CheckpointError, match="corrupted"):
-        checkpoint.read_config(tmp_path)
+        runfiles.read_config(tmp_path)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -133,12 +133,12 @@ def _cmd(*args):
 
 
 def _flags(*args):
-    """``_cmd``'s run flags (for the in-process ``poetjax.run.session.main``); later flags override."""
+    """``_cmd``'s run flags (for the in-process ``poetjax.run.train.main``); later flags override."""
     return _cmd(*args)[3:]
 
 
 def test_kill_and_resume_is_bit_identical(tmp_path, tmp_path_factory, reference):
-    from poetjax.run import session
+    from poetjax.run import train
 
     env = subprocess_env(tmp_path_factory)
     ref, run = reference, tmp_path / "run"  # the uninterrupted reference: an in-process run
@@ -152,9 +152,9 @@ def test_kill_and_resume_is_bit_identical(tmp_path, tmp_path_factory, reference)
     # resuming with a different identity flag is refused, naming the field; so is starting a new
     # run in an existing run directory
     with pytest.raises(SystemExit, match=r"run\.seed: saved 0, requested 5"):
-        session.main("poet", ["--resume", str(run), "--seed", "5"])
+        train.main("poet", ["--resume", str(run), "--seed", "5"])
     with pytest.raises(SystemExit, match="--resume"):
-        session.main("poet", _flags("--out", str(run)))
+        train.main("poet", _flags("--out", str(run)))
 
     out = subprocess.run([sys.executable, "-m", "experiments.poet", "--resume", str(run)],
                          cwd=ROOT, env=env, check=True, capture_output=True, text=True, timeout=300)
@@ -264,17 +264,17 @@ def test_no_usable_checkpoint_is_refused_and_nothing_changes(tmp_path):
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """An uninterrupted in-process run: 12 generations, fake evaluation."""
-    from poetjax.run import session
+    from poetjax.run import train
 
     ref = tmp_path_factory.mktemp("reference") / "ref"
-    session.main("poet", _flags("--out", str(ref)))
+    train.main("poet", _flags("--out", str(ref)))
     return ref
 
 
 def _assert_same_run(run, ref):
     assert_same_files(run, ref)
     assert [r["generation"] for r in records(run)] == list(range(1, GENS + 1))
-    cfg = checkpoint.config_from_dict(poet.POETConfig, checkpoint.read_config(run)["config"])
+    cfg = runfiles.config_from_dict(poet.POETConfig, runfiles.read_config(run)["config"])
     template = poet.init(jax.random.PRNGKey(0), cfg)
     s_run, g_run = checkpoint.restore(run, template)
     s_ref, g_ref = checkpoint.restore(ref, template)
@@ -284,15 +284,15 @@ def _assert_same_run(run, ref):
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_runner_falls_back_to_newest_good_checkpoint(tmp_path, reference, capsys):
-    from poetjax.run import rundir, session
+    from poetjax.run import train
 
     run = tmp_path / "run"
-    session.main("poet", _flags("--generations", "9", "--out", str(run)))
-    assert rundir.committed_steps(run) == [3, 6, 9]
+    train.main("poet", _flags("--generations", "9", "--out", str(run)))
+    assert runfiles.committed_steps(run) == [3, 6, 9]
     _truncate(run, 9)
     _set_meta(run, 6, fingerprint="0" * 64)  # "from another config"
     capsys.readouterr()
-    session.main("poet", ["--resume", str(run), "--generations", str(GENS)])
+    train.main("poet", ["--resume", str(run), "--generations", str(GENS)])
     out = capsys.readouterr().out
     assert "checkpoint 9 refused" in out and "checkpoint 6 refused" in out
     assert "newest good checkpoint, generation 3" in out and "resumed" in out
@@ -301,18 +301,18 @@ def test_runner_falls_back_to_newest_good_checkpoint(tmp_path, reference, capsys
 
 
 def test_runner_resumes_a_run_killed_before_its_first_checkpoint(tmp_path, reference):
-    from poetjax.run import session
+    from poetjax.run import train
 
     run = tmp_path / "run"
-    session.main("poet", _flags("--out", str(run), "--generations", "0"))
+    train.main("poet", _flags("--out", str(run), "--generations", "0"))
     shutil.rmtree(run / "checkpoints")  # as if killed between config.json and checkpoint 0
     (run / "metrics.jsonl").write_text("")
-    session.main("poet", ["--resume", str(run), "--generations", str(GENS)])
+    train.main("poet", ["--resume", str(run), "--generations", str(GENS)])
     _assert_same_run(run, reference)
     # but a run with records and no checkpoint is never overwritten
     shutil.rmtree(run / "checkpoints")
     with pytest.raises(SystemExit, match="no checkpoint but its metrics.jsonl has records"):
-        session.main("poet", ["--resume", str(run)])
+        train.main("poet", ["--resume", str(run)])
 
 
 def _proc(cmd, env):
@@ -365,16 +365,16 @@ def test_random_kills_then_resume_are_bit_identical(tmp_path, tmp_path_factory, 
 
 
 def runner_steps(run):
-    from poetjax.run import rundir
+    from poetjax import runfiles
 
-    return rundir.committed_steps(run)
+    return runfiles.committed_steps(run)
 
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_disk_full_during_save_stops_cleanly_and_loses_nothing(tmp_path, reference, monkeypatch):
     import orbax.checkpoint as ocp
 
-    from poetjax.run import rundir, session
+    from poetjax.run import train
 
     run = tmp_path / "run"
     real_save = ocp.CheckpointManager.save
@@ -389,20 +389,20 @@ def test_disk_full_during_save_stops_cleanly_and_loses_nothing(tmp_path, referen
 
     monkeypatch.setattr(ocp.CheckpointManager, "save", full_disk)
     with pytest.raises(SystemExit) as e:
-        session.main("poet", _flags("--out", str(run)))
+        train.main("poet", _flags("--out", str(run)))
     msg = str(e.value)
     assert "No space left on device" in msg and "ENOSPC" in msg and str(run / "checkpoints") in msg
     assert "latest complete checkpoint is generation 3" in msg and f"--resume {run}" in msg
     monkeypatch.undo()
-    assert rundir.committed_steps(run) == [0, 3]
-    session.main("poet", ["--resume", str(run)])  # space freed: the run continues, nothing lost
+    assert runfiles.committed_steps(run) == [0, 3]
+    train.main("poet", ["--resume", str(run)])  # space freed: the run continues, nothing lost
     _assert_same_run(run, reference)
     assert not list((run / "checkpoints").glob("*tmp*"))  # the partial save was cleaned up
 
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_not_enough_free_space_is_refused_before_writing(tmp_path, monkeypatch):
-    from poetjax.run import session
+    from poetjax.run import train
 
     st = _state()
     with checkpoint.Checkpointer(tmp_path / "ck", FP) as ck:
@@ -414,8 +414,9 @@ def test_not_enough_free_space_is_refused_before_writing(tmp_path, monkeypatch):
         assert ck.all_steps() == [1]
     with checkpoint.Checkpointer(tmp_path / "ck", FP) as ck:
         _assert_equal(ck.restore(st), st)
+    monkeypatch.setattr(runfiles, "free_bytes", lambda d: 1000)  # the run's check before any work
     with pytest.raises(SystemExit, match="MB free, a checkpoint needs about"):
-        session.main("poet", _flags("--out", str(tmp_path / "run")))
+        train.main("poet", _flags("--out", str(tmp_path / "run")))
     assert not (tmp_path / "run" / "config.json").exists()
 
 
@@ -432,41 +433,41 @@ def _deny_writes_under(monkeypatch, root):
 
 
 def test_read_only_run_directory_is_refused_before_any_work(tmp_path, monkeypatch):
-    from poetjax.run import session
+    from poetjax.run import train
 
     run = tmp_path / "run"
-    session.main("poet", _flags("--generations", "3", "--out", str(run)))
+    train.main("poet", _flags("--generations", "3", "--out", str(run)))
     snapshot = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
     os.chmod(run, 0o555)
     try:
         _deny_writes_under(monkeypatch, run)
         with pytest.raises(SystemExit, match=rf"cannot resume the run: {run} is not writable "
                                              r"\(PermissionError EACCES"):
-            session.main("poet", ["--resume", str(run), "--generations", "6"])
+            train.main("poet", ["--resume", str(run), "--generations", "6"])
         with pytest.raises(SystemExit, match="cannot start the run: .* is not writable"):
-            session.main("poet", _flags("--out", str(run / "sub")))
+            train.main("poet", _flags("--out", str(run / "sub")))
     finally:
         os.chmod(run, 0o755)
     assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == snapshot
 
 
 def test_disk_full_on_other_run_files_names_the_path(tmp_path, reference, monkeypatch):
-    from poetjax.run import session
+    from poetjax.run import train
 
     run = tmp_path / "run"
-    real = checkpoint.write_json_atomic
+    real = runfiles.write_json_atomic
 
     def full(path, obj):
         if Path(path).name == "lineage.json":
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
         return real(path, obj)
 
-    monkeypatch.setattr(checkpoint, "write_json_atomic", full)
+    monkeypatch.setattr(runfiles, "write_json_atomic", full)
     with pytest.raises(SystemExit) as e:
-        session.main("poet", _flags("--out", str(run)))
+        train.main("poet", _flags("--out", str(run)))
     msg = str(e.value)
     assert f"OSError ENOSPC: No space left on device ({run / 'lineage.json'})" in msg
     assert "latest complete checkpoint is generation 3" in msg  # saved just before lineage.json
     monkeypatch.undo()
-    session.main("poet", ["--resume", str(run)])
+    train.main("poet", ["--resume", str(run)])
     _assert_same_run(run, reference)

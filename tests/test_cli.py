@@ -234,9 +234,9 @@ def test_signal_saves_a_checkpoint_and_resume_finishes_the_same(tmp_path, tmp_pa
     import chex
     import jax
 
-    from poetjax import checkpoint, curricula
+    from poetjax import checkpoint, curricula, runfiles
 
-    cfg = checkpoint.config_from_dict(curricula.StaticConfig, _config(run)["config"])
+    cfg = runfiles.config_from_dict(curricula.StaticConfig, _config(run)["config"])
     template = curricula.Static.init(jax.random.PRNGKey(0), cfg)
     (s_run, g_run), (s_ref, g_ref) = (checkpoint.restore(d, template) for d in (run, ref))
     assert g_run == g_ref == 9

@@ -21,9 +21,10 @@ import numpy as np
 import optax
 import pytest
 
-from poetjax.run import presets, session
+from poetjax.run import presets, train
 from poetjax.stand_in import fake_eval_fn
-from poetjax import checkpoint, curricula, es, morphology, optimizers, poet, policy, terrain
+from poetjax import (checkpoint, curricula, es, morphology, optimizers, poet, policy, runfiles,
+                     terrain)
 from runhelpers import kill_at, records, restored_pair, subprocess_env
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -56,7 +57,7 @@ def test_config_defaults_validation_and_legs():
     legs = [10.0, 30.0, 5.0, 30.0, 10.0, 30.0, 5.0, 30.0]
     d = es.ESConfig(legs=legs)  # a list, as read back from config.json
     assert d.legs == tuple(legs) and hash(d) == hash(es.ESConfig(legs=tuple(legs)))
-    assert checkpoint.config_from_dict(es.ESConfig, checkpoint.config_to_dict(d)) == d
+    assert runfiles.config_from_dict(es.ESConfig, runfiles.config_to_dict(d)) == d
     for field, value in [("antithetic_pairs", 0), ("sigma", 0.0), ("learning_rate", -1.0),
                          ("sigma_decay", 1.5), ("sigma_limit", 0.5), ("weight_decay", -0.1),
                          ("reset_on_transfer", 1)]:
@@ -299,8 +300,8 @@ def _cmd(*args):
 def test_es_run_killed_and_resumed_is_bit_identical(tmp_path, tmp_path_factory):
     env = subprocess_env(tmp_path_factory)
     ref, run = tmp_path / "ref", tmp_path / "run"
-    session.main("poet", _cmd("--out", str(ref))[3:])  # the uninterrupted reference, in-process
-    saved = checkpoint.read_config(ref)
+    train.main("poet", _cmd("--out", str(ref))[3:])  # the uninterrupted reference, in-process
+    saved = runfiles.read_config(ref)
     assert saved["config"]["optimizer"] == "es" and saved["config"]["es"]["antithetic_pairs"] == K
 
     rc = kill_at(_cmd("--out", str(run), "--step-delay", "0.2"), "checkpoint saved: generation 6",
@@ -309,7 +310,7 @@ def test_es_run_killed_and_resumed_is_bit_identical(tmp_path, tmp_path_factory):
     assert 6 <= len((run / "metrics.jsonl").read_text().splitlines()) < 12
 
     with pytest.raises(SystemExit, match=r"config\.optimizer: saved 'es', requested 'ga'"):
-        session.main("poet", ["--resume", str(run), "--optimizer", "ga"])
+        train.main("poet", ["--resume", str(run), "--optimizer", "ga"])
     out = subprocess.run([sys.executable, "-m", "experiments.poet", "--resume", str(run)],
                          cwd=ROOT, env=env, check=True, capture_output=True, text=True, timeout=300)
     assert "resumed" in out.stdout

@@ -12,13 +12,14 @@ import pytest
 from runhelpers import assert_same_files, records
 
 from poetjax import stand_in
-from poetjax.run import presets, session
+from poetjax.run import presets, train
 from poetjax import curricula
+from poetjax.methods import METHODS
 from poetjax.analysis import history
 
 
 def _run(method, out, *flags):
-    session.main(method, ["--evaluation", "stand-in", "--out", str(out), *flags])
+    train.main(method, ["--evaluation", "stand-in", "--out", str(out), *flags])
     return json.loads((out / "config.json").read_text())
 
 
@@ -69,7 +70,7 @@ def test_budget_is_an_optional_cap_and_generations_extend_on_resume(tmp_path):
     smoke = presets.GENERATIONS["smoke"]
     _run("static", tmp_path / "short", "--preset", "smoke")
     assert records(tmp_path / "short")[-1]["generation"] == smoke
-    session.main("static", ["--resume", str(tmp_path / "short"), "--generations", str(smoke + 4)])
+    train.main("static", ["--resume", str(tmp_path / "short"), "--generations", str(smoke + 4)])
     _run("static", tmp_path / "long", "--preset", "smoke", "--generations", str(smoke + 4))
     assert records(tmp_path / "short")[-1]["generation"] == smoke + 4
     assert_same_files(tmp_path / "short", tmp_path / "long")
@@ -89,7 +90,7 @@ def test_static_and_rri_of_one_seed_are_independent(tmp_path):
     assert np.all(np.isfinite(f_s)) and np.all(np.isfinite(f_r))
     assert not np.any(f_s == f_r)  # every first-generation fitness differs
 
-    keys = {m: presets.method_key(m, 0) for m in presets.METHOD_IDS}
+    keys = {m: presets.method_key(m, 0) for m in METHODS}
     assert len({tuple(np.asarray(k).tolist()) for k in keys.values()}) == 3
     # the pairing the per-method keys remove: one shared key gives identical first generations
     cfg_s = presets.build_config("static", "smoke")

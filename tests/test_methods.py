@@ -82,19 +82,19 @@ def test_entries_are_found_by_name_entry_or_namespace():
         seeds.step("static", None, None, None, "pmap")
 
 
-def test_in_memory_loop_equals_the_run_program(tmp_path):
-    """``poetjax.run.loop.run`` (no files) gives the records a run program writes to metrics.jsonl
-    (without its wall time), and ``on_generation`` returning False stops it."""
-    from poetjax.run import loop, session
+def test_in_memory_train_equals_the_run_program(tmp_path):
+    """``poetjax.train`` without ``out`` (no files) returns the records a run program writes to
+    metrics.jsonl (without their wall time), and its progress_fn sees each of them."""
+    import poetjax
+    from poetjax.run import train
     from runhelpers import records
 
     d = tmp_path / "run"
-    session.main("rri", ["--preset", "smoke", "--evaluation", "stand-in", "--generations", "3",
-                         "--out", str(d)])
-    cfg = presets.build_config("rri", "smoke")
-    state = METHODS["rri"].init(presets.method_key("rri", 0), cfg)
+    train.main("rri", ["--preset", "smoke", "--evaluation", "stand-in", "--generations", "3",
+                       "--out", str(d)])
     seen = []
-    _, recs = loop.run("rri", cfg, state, stand_in.eval_fn, 3, seen.append)
-    assert recs == seen == records(d)
-    _, two = loop.run("rri", cfg, state, stand_in.eval_fn, 3, lambda r: r["generation"] < 2)
-    assert two == recs[:2]
+    state, recs = poetjax.train("rri", overrides={"evaluation": "stand-in", "generations": 3},
+                                progress_fn=lambda g, r: seen.append((g, r)))
+    strip = [{k: v for k, v in r.items() if k != "step_seconds"} for r in recs]
+    assert strip == records(d) and [g for g, _ in seen] == [1, 2, 3]
+    assert [r for _, r in seen] == recs and int(state.generation) == 3

@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 
+from poetjax import runfiles
 from poetjax.analysis import report, rundirs
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -20,7 +21,7 @@ def test_study_then_report_end_to_end(tmp_path):
                 evaluation="stand-in")
     dirs = study.run(**args)
     assert [d.name for d in dirs] == ["static-seed0", "poet-seed0"]
-    assert all(study.status(d) == "finished" for d in dirs)
+    assert all(runfiles.status(d) == "finished" for d in dirs)
     log = json.loads((out / "study.json").read_text())
     assert set(log["runs"]) == {"static-seed0", "poet-seed0"}
     assert all(r["seconds"] > 0 and r["generations"] == 3 for r in log["runs"].values())
@@ -28,7 +29,7 @@ def test_study_then_report_end_to_end(tmp_path):
     mtime = (dirs[0] / "metrics.jsonl").stat().st_mtime
     study.run(**args)
     assert (dirs[0] / "metrics.jsonl").stat().st_mtime == mtime
-    assert study.status(out / "rri-seed0") == "missing"
+    assert runfiles.status(out / "rri-seed0") == "missing"
 
     rep = tmp_path / "report"
     cfg = report.ReportConfig(suite=suites.SuiteConfig(per_category=3), local_per_class=2,
@@ -89,13 +90,13 @@ def test_report_matches_generations_refuses_unequal_runs_and_names_the_tracked_s
     window 0-10 (report.md names it and flags the runs) and the suites are not measured. The smoke
     POET run evicts its root pair (4 pairs at most), and the report says from which generation the
     tracked pair is another one."""
-    from poetjax.run import session
+    from poetjax.run import train
     from poetjax.analysis.report import run_eval_fn as eval_fn_for
     from poetjax.analysis import diversity, matching
 
     poet_dir, static_dir = tmp_path / "poet-seed0", tmp_path / "static-seed0"
-    session.main("poet", ["--preset", "smoke", "--evaluation", "stand-in", "--out", str(poet_dir)])
-    session.main("static", ["--preset", "smoke", "--evaluation", "stand-in", "--generations", "10", "--out",
+    train.main("poet", ["--preset", "smoke", "--evaluation", "stand-in", "--out", str(poet_dir)])
+    train.main("static", ["--preset", "smoke", "--evaluation", "stand-in", "--generations", "10", "--out",
                            str(static_dir)])
     dirs = [static_dir, poet_dir]
     with pytest.raises(ValueError, match=r"comparing methods needs runs of equal length(.|\n)*"

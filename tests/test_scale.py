@@ -126,17 +126,17 @@ def test_runner_seeds_batches_and_resumes_like_lone_runs(tmp_path, tmp_path_fact
 
 
 def test_runner_seeds_flags_are_validated(tmp_path):
-    from poetjax.run import session
+    from poetjax.run import train
 
     for bad in ("", "a", "3-1", "1,1", "-1"):
         with pytest.raises(SystemExit, match="--seeds"):
-            session.main("poet", SMOKE + ["--seeds", bad, "--out", str(tmp_path / "x")])
+            train.main("poet", SMOKE + ["--seeds", bad, "--out", str(tmp_path / "x")])
     with pytest.raises(SystemExit, match="--seed = 3 is invalid: must be omitted with --seeds"):
-        session.main("poet", SMOKE + ["--seeds", "0-1", "--seed", "3", "--out", str(tmp_path / "y")])
+        train.main("poet", SMOKE + ["--seeds", "0-1", "--seed", "3", "--out", str(tmp_path / "y")])
     with pytest.raises(SystemExit, match="--num-processes, --process-id missing"):
-        session.main("poet", SMOKE + ["--coordinator", "127.0.0.1:1", "--out", str(tmp_path / "z")])
+        train.main("poet", SMOKE + ["--coordinator", "127.0.0.1:1", "--out", str(tmp_path / "z")])
     with pytest.raises(SystemExit, match="--process-id = 2 is invalid: must be an int in"):
-        session.main("poet", SMOKE + ["--coordinator", "127.0.0.1:1", "--num-processes", "2",
+        train.main("poet", SMOKE + ["--coordinator", "127.0.0.1:1", "--num-processes", "2",
                                      "--process-id", "2"])
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
 

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from poetjax.run import session
+from poetjax.run import train
 from poetjax import evaluate, morphology, policy, terrain
 
 FAKE = ["--preset", "smoke", "--evaluation", "stand-in"]
@@ -26,7 +26,7 @@ FAKE = ["--preset", "smoke", "--evaluation", "stand-in"]
 @pytest.mark.parametrize("flags, message", [
     (["--budget", "-5"], "--budget = -5 is invalid: must be an int in [1, 2000000000]"),
     (["--budget", "0"], "--budget = 0 is invalid: must be an int in [1, 2000000000]"),
-    (["--generations", "-1"], "--generations = -1 is invalid: must be None or an int >= 0"),
+    (["--generations", "-1"], "--generations = -1 is invalid: must be an integer >= 0"),
     (["--checkpoint-every", "0"], "--checkpoint-every = 0 is invalid: must be an int >= 1"),
     (["--keep", "0"], "--keep = 0 is invalid: must be an int >= 1"),
     (["--max-steps", "0"], "--max-steps = 0 is invalid: must be an int in [1, 10000]"),
@@ -37,7 +37,7 @@ FAKE = ["--preset", "smoke", "--evaluation", "stand-in"]
 def test_bad_flag_values_are_named(tmp_path, flags, message):
     out = tmp_path / "run"
     with pytest.raises(SystemExit) as e:
-        session.main("poet", FAKE + ["--out", str(out)] + flags)
+        train.main("poet", FAKE + ["--out", str(out)] + flags)
     assert message in str(e.value)
     assert not out.exists()  # refused before anything was written
 
@@ -50,7 +50,7 @@ def test_bad_flag_values_are_named(tmp_path, flags, message):
 ])
 def test_bad_flag_types_and_choices_are_named(tmp_path, capsys, flags, message):
     with pytest.raises(SystemExit) as e:
-        session.main("poet", FAKE + ["--out", str(tmp_path / "run")] + flags)
+        train.main("poet", FAKE + ["--out", str(tmp_path / "run")] + flags)
     assert e.value.code == 2
     assert message in capsys.readouterr().err
 
@@ -59,19 +59,19 @@ def test_bad_run_directories_are_named(tmp_path):
     missing = tmp_path / "missing"
     with pytest.raises(SystemExit, match=r"--resume = '.*missing' is invalid: must be an existing "
                                          r"run directory \(it does not exist\)"):
-        session.main("poet", ["--resume", str(missing)])
+        train.main("poet", ["--resume", str(missing)])
     f = tmp_path / "file"
     f.write_text("x")
     with pytest.raises(SystemExit, match="--resume = .* is invalid: must be a run directory"):
-        session.main("poet", ["--resume", str(f)])
+        train.main("poet", ["--resume", str(f)])
     with pytest.raises(SystemExit, match="--out = .* is invalid: must be a directory"):
-        session.main("poet", FAKE + ["--out", str(f)])
+        train.main("poet", FAKE + ["--out", str(f)])
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(SystemExit, match="is not a run directory: config.json not found"):
-        session.main("poet", ["--resume", str(empty)])
+        train.main("poet", ["--resume", str(empty)])
     with pytest.raises(SystemExit, match="--out = .* is invalid: must be omitted with --resume"):
-        session.main("poet", ["--resume", str(empty), "--out", str(tmp_path / "elsewhere")])
+        train.main("poet", ["--resume", str(empty), "--out", str(tmp_path / "elsewhere")])
 
 
 # --------------------------------------------------------------------------------------------------
@@ -82,7 +82,7 @@ def test_bad_run_directories_are_named(tmp_path):
 @pytest.fixture(scope="module")
 def base_run(tmp_path_factory):
     run = tmp_path_factory.mktemp("validation") / "run"
-    session.main("poet", FAKE + ["--generations", "0", "--out", str(run)])
+    train.main("poet", FAKE + ["--generations", "0", "--out", str(run)])
     return run
 
 
@@ -129,8 +129,9 @@ def _set(path, value):
                            "'smoke')"),
     ("run.max_steps", KeyError, "missing field run.max_steps (an int in [1, 10000])"),
     ("options.checkpoint_every", 0, "options.checkpoint_every = 0 is invalid: must be an int >= 1"),
-    ("options.generations", -2, "options.generations = -2 is invalid: must be None or an int >= 0"),
-    ("options.generations", None, "options.generations = None is invalid: must be an int >= 0 "
+    ("options.generations", -2, "options.generations = -2 is invalid: must be null or an integer "
+                                ">= 0"),
+    ("options.generations", None, "options.generations = None is invalid: must be an integer >= 0 "
                                   "(config.budget is None: the generations are the run's only"),
     ("run.limit", "budget", "run.limit = 'budget' is invalid: must be one of ('generations', "
                             "'generations or budget')"),
@@ -146,7 +147,7 @@ def test_bad_config_json_is_named(base_run, tmp_path, path, value, message):
     run = _tampered(base_run, tmp_path, _set(path, value))
     before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
     with pytest.raises(SystemExit) as e:
-        session.main("poet", ["--resume", str(run)])
+        train.main("poet", ["--resume", str(run)])
     assert message in str(e.value)
     assert "config.json" in str(e.value)
     assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before  # untouched
@@ -156,13 +157,13 @@ def test_edited_or_foreign_config_json_is_refused(base_run, tmp_path):
     # a valid but edited config no longer matches the fingerprint of its checkpoints
     run = _tampered(base_run, tmp_path, _set("run.seed", 5))
     with pytest.raises(SystemExit, match=r"no usable checkpoint(.|\n)*different run config"):
-        session.main("poet", ["--resume", str(run)])
+        train.main("poet", ["--resume", str(run)])
     # another method's run
     with pytest.raises(SystemExit, match="method: saved 'poet', requested 'rri'"):
-        session.main("rri", ["--resume", str(base_run)])
+        train.main("rri", ["--resume", str(base_run)])
     (run / "config.json").write_text('{"format_version": 1, "method": "po')  # truncated
     with pytest.raises(SystemExit, match="unreadable or corrupted"):
-        session.main("poet", ["--resume", str(run)])
+        train.main("poet", ["--resume", str(run)])
 
 
 # --------------------------------------------------------------------------------------------------

@@ -30,7 +30,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-HISTORY_FILE = "morphologies.bin"
+from poetjax.runfiles import MORPHOLOGIES_FILE
+
 _HEAD = 4
 
 
@@ -94,7 +95,7 @@ class HistoryWriter:
     """Appends ``state``'s populations to ``run_dir/morphologies.bin`` (opened per call)."""
 
     def __init__(self, run_dir, fresh: bool = False):
-        self.path = Path(run_dir) / HISTORY_FILE
+        self.path = Path(run_dir) / MORPHOLOGIES_FILE
         if fresh:
             self.path.write_bytes(b"")
 
@@ -114,7 +115,7 @@ def _read(path: Path) -> np.ndarray:
 
 def load(run_dir) -> History:
     """The history of a run directory (empty arrays when there is none)."""
-    rec = _read(Path(run_dir) / HISTORY_FILE)
+    rec = _read(Path(run_dir) / MORPHOLOGIES_FILE)
     p = int(rec[0, 0]) if len(rec) else 0
     return History(generation=rec[:, 1].astype(np.int64), env_id=rec[:, 2].astype(np.int64),
                    slot=rec[:, 3].astype(np.int64), fitness=rec[:, _HEAD:_HEAD + p].copy(),
@@ -123,7 +124,7 @@ def load(run_dir) -> History:
 
 def truncate(run_dir, generation: int) -> int:
     """Keep the complete records of generations <= ``generation`` (atomically); returns how many."""
-    path = Path(run_dir) / HISTORY_FILE
+    path = Path(run_dir) / MORPHOLOGIES_FILE
     if not path.exists():
         return 0
     rec = _read(path)

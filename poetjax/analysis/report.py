@@ -39,11 +39,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from poetjax import stand_in
+from poetjax import runfiles, stand_in
 from poetjax.analysis import (diversity, feature_maps, figures, findings, matching, rundirs,
                               scoring, stats, suites)
 from poetjax.jsonable import jsonable
-from poetjax.run import rundir
 
 FIGURES = ("diversity_over_generations.png", "final_diversity.png", "feature_maps.png",
            "generalisation.png", "local_generalisation.png", "morphology_strip.png")
@@ -329,7 +328,7 @@ def _lineage_pictures(groups, out: Path, log) -> list[dict]:
     pics = []
     for m, rs in groups.items():
         for r in rs:
-            path = Path(r.path) / rundir.LINEAGE_FILE
+            path = Path(r.path) / runfiles.LINEAGE_FILE
             if not m.startswith("poet") or not path.exists():
                 continue
             name = f"lineage_{m}-seed{r.seed}.png"

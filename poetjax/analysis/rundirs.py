@@ -1,5 +1,5 @@
-"""Reading a run directory written by the run library (``poetjax.run.rundir``: config.json,
-metrics.jsonl, final_population.npz, morphologies.bin) into one ``Run`` record for the analysis."""
+"""Reading a run directory (``poetjax.runfiles``: config.json, metrics.jsonl,
+final_population.npz, morphologies.bin) into one ``Run`` record for the analysis."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ from typing import NamedTuple
 
 import numpy as np
 
+from poetjax import runfiles
 from poetjax.analysis import history as _history
 from poetjax.analysis import suites
-from poetjax.run import rundir
 from poetjax.stand_in import evaluation_of
 
 METHOD_ORDER = ("static", "rri", "poet")
@@ -86,14 +86,14 @@ class Run(NamedTuple):
 def load(run_dir) -> Run:
     """Read one run directory; raises FileNotFoundError naming the missing file."""
     path = Path(run_dir)
-    if not (path / rundir.CONFIG_FILE).exists():
+    if not (path / runfiles.CONFIG_FILE).exists():
         raise FileNotFoundError(f"{path}: no config.json (not a run directory)")
-    config = rundir.read_config(path)
-    final_path = path / rundir.FINAL_FILE
+    config = runfiles.read_config(path)
+    final_path = path / runfiles.FINAL_FILE
     if not final_path.exists():
         raise FileNotFoundError(f"{path}: no final_population.npz (the run has not finished; "
                                 f"resume it with --resume {path})")
-    metrics = rundir.read_metrics(path)
+    metrics = runfiles.read_metrics(path)
     with np.load(final_path) as z:
         final = {k: z[k] for k in z.files}
     run = config["run"]
@@ -121,17 +121,17 @@ def expand(paths) -> list[Path]:
     finished (with final_population.npz); SystemExit naming the first that is neither."""
     out = []
     for p in map(Path, paths):
-        if (p / rundir.CONFIG_FILE).exists():
+        if (p / runfiles.CONFIG_FILE).exists():
             out.append(p)
         elif p.is_dir():
-            subs = sorted(q for q in p.iterdir() if (q / rundir.CONFIG_FILE).exists())
+            subs = sorted(q for q in p.iterdir() if (q / runfiles.CONFIG_FILE).exists())
             if not subs:
                 raise SystemExit(f"{p}: neither a run directory nor a folder of them")
             out.extend(subs)
         else:
             raise SystemExit(f"{p}: no such run directory")
     for d in out:
-        if not (d / rundir.FINAL_FILE).exists():
+        if not (d / runfiles.FINAL_FILE).exists():
             raise SystemExit(f"{d}: no final_population.npz (the run has not finished; resume "
                              f"it with --resume {d})")
     return out

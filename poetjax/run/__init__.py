@@ -1,14 +1,16 @@
-"""The run library: everything ``python -m experiments.{poet,rri,static,study}`` does, importable.
+"""The run library: everything ``poetjax.train`` and ``python -m experiments.{poet,rri,static,study}``
+do, importable.
 
 * ``presets``    method x preset -> config; run length, horizon, checkpoint period, method keys.
 * ``flags``      the run options (argparse), their one definition.
 * ``overrides``  ``--set FIELD=VALUE`` / ``--config FILE.json`` onto the options and the config.
 * ``validate``   every option checked before any work (SystemExit naming field, value, range).
 * ``resume``     planning: a new run's config.json, or a resumed one's checked against its own.
-* ``rundir``     every run file's name, writer (``RunDir``) and readers (shared with the analysis).
+* ``rundir``     one run's files over its life (``RunDir``; names and readers: ``poetjax.runfiles``).
 * ``processes``  devices, ``jax.distributed``, process 0's plan shared, the state's layout.
 * ``loop``       the generation loop (records, progress, checkpoints, signals; ``Hooks``).
-* ``session``    one invocation end to end: ``main(method, argv, hooks)`` / ``start(method, args)``.
+* ``session``    one run end to end: ``start(method, args, hooks, files)`` -> ``Trained``.
+* ``train``      ``train(method, preset, seed, out, overrides, progress_fn)`` and the CLI's ``main``.
 * ``study``      N seeds of every method, resumable, with its timing log (``study.json``).
 
 The methods and optimisers it runs are ``poetjax.methods.METHODS`` and

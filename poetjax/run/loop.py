@@ -1,15 +1,14 @@
 """The generation loop: step, records, progress line, checkpoints, signals, preemption.
 
-``run(method, cfg, state, eval_fn, generations, on_generation)`` is the loop in memory (no files:
-a notebook's or a test's). ``loop`` is a run program's, over run directories: generations until
-every run has reached its generations or spent its budget (either may be None, not both), each
-generation's records written whole (``RunDir.record``), a progress line and, every
-``checkpoint_every`` generations, a checkpoint. ``Hooks`` let a caller watch or pace it (in the
-style of brax's ``train(progress_fn=...)``): ``on_generation(generation, records)`` after every
-generation (its records, checkpoint and clip written), ``before_checkpoint(run, generation)``
-before every periodic save. SIGINT (Ctrl-C) and SIGTERM (a cluster's preemption) save a checkpoint
-of the last complete generation and exit with status 128 + the signal's number; with several
-processes SIGTERM is jax.distributed's preemption notice, so every process saves the same one.
+``loop`` runs generations until every run has reached its generations or spent its budget (either
+may be None, not both), each generation's records written whole (``RunDir.record``; a run in
+memory writes nothing), a progress line and, every ``checkpoint_every`` generations, a checkpoint.
+``Hooks`` let a caller watch or pace it (``poetjax.train``'s ``progress_fn`` is one):
+``on_generation(generation, records)`` after every generation (its records, checkpoint and clip
+written), ``before_checkpoint(run, generation)`` before every periodic save. SIGINT (Ctrl-C) and
+SIGTERM (a cluster's preemption) save a checkpoint of the last complete generation and exit with
+status 128 + the signal's number; with several processes SIGTERM is jax.distributed's preemption
+notice, so every process saves the same one.
 """
 
 from __future__ import annotations
@@ -22,8 +21,8 @@ from typing import Callable
 
 import jax
 
-from poetjax import methods
-from poetjax.run import processes, rundir
+from poetjax import runfiles
+from poetjax.run import processes
 
 LONG_RUN_S = 15 * 60
 
@@ -34,20 +33,6 @@ class Hooks:
 
     on_generation: Callable[[int, list], None] | None = None  # (generation, [metrics record])
     before_checkpoint: Callable[[object, int], None] | None = None  # (RunDir, generation)
-
-
-def run(method, cfg, state, eval_fn, generations: int, on_generation=None):
-    """In memory, no run files: ``generations`` more generations of ``method`` (a name, entry or
-    namespace, ``poetjax.methods``) from ``state``; returns (state, [metrics.jsonl record per
-    generation]). ``on_generation(record)`` after each; returning False stops early."""
-    mod = methods.entry(method)
-    records = []
-    for _ in range(int(generations)):
-        state, metrics = mod.step(state, cfg, eval_fn, mod.schedule(state, cfg))
-        records.append(rundir.record_of(mod, state, metrics))
-        if on_generation is not None and on_generation(records[-1]) is False:
-            break
-    return state, records
 
 
 def reached(mod, state, budget, generations) -> str | None:
@@ -142,27 +127,33 @@ def _preempted(gen: int, ctx: dict) -> bool:
 @dataclasses.dataclass
 class Batch:
     """The runs one loop advances together and how to read each one's slice of the state:
-    ``views(host_state) -> [state per run]``, ``pick(metrics, i) -> run i's metrics``."""
+    ``views(host_state) -> [state per run]``, ``pick(metrics, i) -> run i's metrics``. ``say``:
+    this process prints (process 0); ``files``: the runs have run directories (not in memory)."""
 
-    method: str
     mod: object  # the methods.METHODS entry
     runs: list  # rundir.RunDir, one per seed
     views: Callable
     pick: Callable
     batched: bool
+    say: bool = True
+    files: bool = True
+
+    @property
+    def method(self) -> str:
+        return self.mod.name
 
 
 def loop(batch: Batch, state, step, budget, generations, options: dict,
-         render_every: int | None = None, hooks: Hooks = Hooks()) -> None:
+         render_every: int | None = None, hooks: Hooks = Hooks()):
     """Generations until every run has reached ``generations`` or spent its ``budget``; a batched
-    run's seeds advance in lockstep (a finished seed's slot is ignored)."""
+    run's seeds advance in lockstep (a finished seed's slot is ignored). Returns the last state."""
     # several processes: SIGTERM is left to jax.distributed's preemption notifier (``_preempted``)
     with Signals((signal.SIGINT,) if processes.multi() else (signal.SIGINT, signal.SIGTERM)) as sig:
-        _loop_body(batch, state, step, budget, generations, options, render_every, hooks, sig)
+        return _loop_body(batch, state, step, budget, generations, options, render_every, hooks,
+                          sig)
 
 
-def _loop_body(b: Batch, state, step, budget, generations, options, render_every, hooks,
-               sig) -> None:
+def _loop_body(b: Batch, state, step, budget, generations, options, render_every, hooks, sig):
     method, mod, runs = b.method, b.mod, b.runs
     host = processes.to_host(state)
     gen = int(host.generation if host.generation.ndim == 0 else host.generation[0])
@@ -204,7 +195,7 @@ def _loop_body(b: Batch, state, step, budget, generations, options, render_every
                 left_g = (math.inf if generations is None
                           else max(generations - gen, 0) / max(gen_rate, 1e-9))
                 eta = min(left_e, left_g)
-                if not estimated and runs[0].write:
+                if not estimated and b.say:
                     estimated = True
                     print(f"[{method}] estimated duration: ~{fmt_duration(eta)} more "
                           f"({rate * len(recs):.0f} evaluations/s after compilation, backend "
@@ -212,9 +203,9 @@ def _loop_body(b: Batch, state, step, budget, generations, options, render_every
                     if eta > LONG_RUN_S and jax.default_backend() == "cpu":
                         print(f"[{method}] this is a long run on a CPU; a GPU, a smaller preset "
                               f"(quick, smoke) or --generations shortens it", flush=True)
-            if runs[0].write:
+            if b.say:
                 print(progress_line(b, metrics, recs, budget, generations, dt, eta), flush=True)
-            if gen % int(options["checkpoint_every"]) == 0:
+            if b.files and gen % int(options["checkpoint_every"]) == 0:
                 with sig.protect():
                     for r, s in zip(runs, per_run):
                         if not r.done:
@@ -234,16 +225,26 @@ def _loop_body(b: Batch, state, step, budget, generations, options, render_every
                 r.close()
         name = signal.Signals(signum).name
         gen = int(per_run[0].generation)
-        print(f"\n[{method}] {name} received: checkpoint saved at generation {gen}; resume with "
-              f"--resume {runs[0].run_dir.parent if b.batched else runs[0].run_dir}", flush=True)
+        if not b.files:
+            print(f"\n[{method}] {name} received at generation {gen} (a run in memory: nothing "
+                  f"saved)", flush=True)
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt from None
+            raise SystemExit(128 + int(signum))
+        if b.say:
+            print(f"\n[{method}] {name} received: checkpoint saved at generation {gen}; resume "
+                  f"with --resume {runs[0].run_dir.parent if b.batched else runs[0].run_dir}",
+                  flush=True)
         raise SystemExit(128 + int(signum))
     for r in runs:
         r.close()
+    return state
 
 
 def progress_line(b: Batch, metrics, recs, budget, generations, dt, eta) -> str:
     """One line per generation: generation (of ``generations``), evaluations (of the budget, if
-    any; POET: by kind, training / transfer / minimal criterion), pairs, best fitness, ETA
+    any; POET: by kind, training / transfer / minimal criterion), pairs, the generation's best
+    fitness (labelled: every generation evaluates its population afresh, so it can fall), ETA
     (a batch: the least-advanced seed's evaluations, the range of pairs, the best over seeds)."""
     method, batched = b.method, b.batched
     gen = int(recs[0][1]["generation"])
@@ -269,8 +270,8 @@ def progress_line(b: Batch, metrics, recs, budget, generations, dt, eta) -> str:
     if not batched and method == "poet" and kinds:
         evals_txt += (f" (train {kinds['training']}, transfer {kinds['transfer']}, "
                       f"MC {kinds['mc']})")
-    return (f"[{method}] {head} | {evals_txt} | pairs "
-            f"{pairs_txt} | best {_fmt(best)} | ANNECS {annecs}{' | ' + extra if extra else ''} "
+    return (f"[{method}] {head} | {evals_txt} | pairs {pairs_txt} | best this gen {_fmt(best)} "
+            f"(re-evaluated) | ANNECS {annecs}{' | ' + extra if extra else ''} "
             f"| {dt:.2f} s | ETA {fmt_duration(eta)}")
 
 
@@ -283,7 +284,7 @@ def _render_clips(method: str, runs, per_run, gen: int) -> None:
     for r, s in zip(runs, per_run):
         if r.done:
             continue
-        path = r.run_dir / "clips" / f"gen{gen:05d}.gif"
+        path = r.run_dir / runfiles.CLIPS_DIR / f"gen{gen:05d}.gif"
         t0 = time.perf_counter()
         res = clips.best_walkers_clip(r.mod.final_arrays(s), method, path,
                                       int(r.config["run"]["max_steps"]),

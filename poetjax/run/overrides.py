@@ -15,7 +15,8 @@ run library's flag checks (``validate``); every refusal names the ``--set`` / ``
 
 A ``--config`` file is either a run's config.json (its ``method`` must match; its
 ``format_version`` / ``poetjax_version`` are ignored) or a JSON object of settings, nested or
-dotted: ``{"ga": {"pop_size": 12}, "mc_high": 250, "max_steps": 80}``.
+dotted: ``{"ga": {"pop_size": 12}, "mc_high": 250, "max_steps": 80}``. ``poetjax.train``'s
+``overrides`` is such an object too (values taken as they are), applied as ``--set`` is.
 """
 
 from __future__ import annotations
@@ -147,19 +148,21 @@ def read_config_file(path: str, method: str) -> list[tuple[str, object, str]]:
                                   f"{method!r}")
         data = {k: v for k, v in data.items() if k != "method"}
     data = {k: v for k, v in data.items() if k not in IGNORED_FILE_KEYS}
-    flat: list = []
-
-    def walk(d, prefix):
-        for k, v in d.items():
-            name = f"{prefix}{k}"
-            if isinstance(v, dict):
-                walk(v, name + ".")
-            else:
-                flat.append((name, v, f"{source}: {name}"))
-
-    walk(data, "")
     # run.limit is derived from the budget (which governs), not a setting of its own
-    return [f for f in flat if f[0] not in DERIVED_KEYS]
+    return [f for f in flatten(data, lambda name: f"{source}: {name}")
+            if f[0] not in DERIVED_KEYS]
+
+
+def flatten(data: dict, source, prefix: str = "") -> list[tuple[str, object, str]]:
+    """A nested JSON object of settings as ``[(dotted name, value, source(name))]``."""
+    flat: list = []
+    for k, v in data.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, dict):
+            flat += flatten(v, source, name + ".")
+        else:
+            flat.append((name, v, source(name)))
+    return flat
 
 
 def _resolve(name: str, fields: dict, source: str) -> tuple[str, str]:
@@ -183,17 +186,22 @@ def _resolve(name: str, fields: dict, source: str) -> tuple[str, str]:
                           f"{sorted(ARG_KEYS)})")
 
 
-def apply_to_args(method: str, args, config_cls) -> None:
-    """Fold ``args.config_file`` and ``args.set`` into ``args``: run options onto their flag
-    attributes, config fields into ``args.config_overrides`` (``{dotted: value}``, applied by
-    ``apply_to_config``); ``args.override_sources`` maps each to the item it came from."""
-    fields = config_fields(config_cls)
+def apply_to_args(method, args) -> None:
+    """Fold ``args.config_file``, ``args.set`` and ``args.overrides`` (a dict: ``poetjax.train``'s)
+    into ``args``: run options onto their flag attributes, config fields into
+    ``args.config_overrides`` (``{dotted: value}``, applied by ``apply_to_config``);
+    ``args.override_sources`` maps each to the item it came from. ``method``: a METHODS entry."""
+    fields = config_fields(method.Config)
     items: list = []
     if getattr(args, "config_file", None):
-        items += [(n, v, s, "file") for n, v, s in read_config_file(args.config_file, method)]
+        items += [(n, v, s, "file") for n, v, s in read_config_file(args.config_file, method.name)]
     for item in getattr(args, "set", None) or []:
         key, raw = parse_set(item)
         items.append((key, raw, f"--set {item}", "set"))
+    given = getattr(args, "overrides", None) or {}
+    if not isinstance(given, dict):
+        raise _refuse("overrides", f"must be a dict of settings, not {type(given).__name__}")
+    items += [(n, v, s, "dict") for n, v, s in flatten(given, lambda name: f"overrides[{name!r}]")]
     config, sources = {}, {}
     for name, raw, source, origin in items:
         where, key = _resolve(name, fields, source)
@@ -202,7 +210,7 @@ def apply_to_args(method: str, args, config_cls) -> None:
             sources[key] = source
             continue
         value = parse_value(ARG_KEYS[key], raw, source, origin == "set")
-        if origin == "file" and not _json_kind_ok(ARG_KEYS[key], value):
+        if origin != "set" and not _json_kind_ok(ARG_KEYS[key], value):
             raise _refuse(source, f"must be {ARG_KEYS[key].replace('|None', ' or null')}")
         if key in ("preset", "optimizer", "evaluation") and value is not None and not isinstance(value, str):
             raise _refuse(source, "must be a string")

@@ -15,8 +15,8 @@ config.json's ``run.limit`` says which govern: ``"generations"`` or ``"generatio
   ~3 minutes on 2 CPU cores including compilation.
 
 Methods are independent: a run's key is ``method_key(method, seed)`` = ``fold_in(PRNGKey(seed),
-METHOD_IDS[method])``, so no two methods of one seed share random draws (initial population
-included; docs/design.md "Independent methods").
+method.key_id)``, so no two methods of one seed share random draws (initial population included;
+docs/design.md "Independent methods"). ``method`` is a ``poetjax.methods`` entry or its name.
 """
 
 from __future__ import annotations
@@ -25,11 +25,9 @@ import dataclasses
 
 import jax
 
-from poetjax import checkpoint, curricula, es, ga, optimizers, poet
-from poetjax.methods import METHODS
+from poetjax import es, ga, methods, optimizers, runfiles
 
 PRESETS = ("paper", "quick", "smoke")
-METHOD_IDS = {"static": 0, "rri": 1, "poet": 2}  # fold_in data of each method's key
 GENERATIONS = {"paper": 1000, "quick": 50, "smoke": 16}  # the run length of every method
 LIMITS = ("generations", "generations or budget")  # config.json run.limit
 HORIZON = {"paper": 1000, "quick": 400, "smoke": 100}
@@ -43,11 +41,11 @@ MAX_STEPS_MAX = 10_000
 SEED_MAX = 2**63 - 1
 
 
-def method_key(method: str, seed: int) -> jax.Array:
-    """The root key of a run of ``method``: ``fold_in(PRNGKey(seed), METHOD_IDS[method])``, so two
+def method_key(method, seed: int) -> jax.Array:
+    """The root key of a run of ``method``: ``fold_in(PRNGKey(seed), method.key_id)``, so two
     methods of one seed draw independent streams (partitionable threefry would otherwise make
     ``split(k, 2)[:2] == split(k, 4)[:2]``, pairing Static's and RRI's draws)."""
-    return jax.random.fold_in(jax.random.PRNGKey(seed), METHOD_IDS[method])
+    return jax.random.fold_in(jax.random.PRNGKey(seed), methods.entry(method).key_id)
 
 
 def run_limit(budget) -> str:
@@ -55,7 +53,7 @@ def run_limit(budget) -> str:
     return LIMITS[0] if budget is None else LIMITS[1]
 
 
-def build_config(method: str, preset: str, budget: int | None = None,
+def build_config(method, preset: str, budget: int | None = None,
                  optimizer: str | None = None):
     """The method's config dataclass for a preset; ``budget``: an optional evaluation cap (no
     preset has one: runs are as long as ``GENERATIONS[preset]``).
@@ -71,15 +69,14 @@ def build_config(method: str, preset: str, budget: int | None = None,
         cfg = build_config(method, preset, budget)
         return dataclasses.replace(cfg, optimizer=optimizer,
                                    es=es.ESConfig(antithetic_pairs=ES_PAIRS[preset]))
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}: one of {sorted(METHODS)}")
+    m = methods.entry(method)
     if preset not in PRESETS:
         raise ValueError(f"--preset = {preset!r} is invalid: must be one of {PRESETS}")
     scale = HORIZON[preset] / 1000.0
     gcfg = {"paper": ga.GAConfig(), "quick": ga.GAConfig(pop_size=32),
             "smoke": ga.GAConfig(pop_size=8)}[preset]
     extra = {} if budget is None else {"budget": int(budget)}
-    if method == "poet":
+    if m.name == "poet":
         kw = {"paper": {},
               "quick": dict(max_pairs=8, num_children=8, create_every=20,
                             repro_threshold=200.0 * scale, mc_low=50.0 * scale,
@@ -87,14 +84,14 @@ def build_config(method: str, preset: str, budget: int | None = None,
               "smoke": dict(max_pairs=4, transfer_every=2, create_every=4, num_children=4,
                             repro_threshold=-90.0, mc_low=-200.0, mc_high=400.0,
                             archive_capacity=64)}[preset]
-        return poet.POETConfig(ga=gcfg, **kw, **extra)
-    if method == "rri":
+    elif m.name == "rri":
         kw = {"paper": {}, "quick": {"harden_threshold": 150.0 * scale},
               "smoke": {"harden_threshold": -50.0}}[preset]
-        return curricula.RRIConfig(ga=gcfg, **kw, **extra)
-    return curricula.StaticConfig(ga=gcfg, **extra)
+    else:
+        kw = {}
+    return m.Config(ga=gcfg, **kw, **extra)
 
 
-def config_from_saved(method: str, saved: dict):
-    """The method's config dataclass from a config.json dict (``poetjax.checkpoint``)."""
-    return checkpoint.config_from_dict(METHODS[method].Config, saved["config"])
+def config_from_saved(method, saved: dict):
+    """The method's config dataclass from a config.json dict (``poetjax.runfiles``)."""
+    return runfiles.config_from_dict(methods.entry(method).Config, saved["config"])

@@ -15,9 +15,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from poetjax import devices
+from poetjax import devices, runfiles
 from poetjax.checks import is_int
-from poetjax.run import rundir
 from poetjax.run.validate import invalid
 
 
@@ -54,16 +53,17 @@ def join(args) -> None:
 def _recorded_devices(args) -> int | None:
     """The device count the ``--resume`` run was made with (options.devices of its config.json, of
     a batch's first run; 1 when not recorded), or None for a new run or an unreadable directory
-    (``resume.plan`` then reports what is wrong). Plain JSON: jax must not start before the devices
-    are configured."""
+    (``resume.plan`` then reports what is wrong). ``runfiles`` imports no jax: jax must not start
+    before the devices are configured."""
     if args.resume is None:
         return None
     top = Path(args.resume)
     try:
-        if (top / rundir.SEEDS_FILE).is_file():
-            top = top / json.loads((top / rundir.SEEDS_FILE).read_text())["runs"][0]
-        n = rundir.read_config(top).get("options", {}).get("devices", 1)
-    except (OSError, ValueError, KeyError, IndexError, TypeError, AttributeError):
+        if (top / runfiles.SEEDS_FILE).is_file():
+            top = top / json.loads((top / runfiles.SEEDS_FILE).read_text())["runs"][0]
+        n = runfiles.read_config(top).get("options", {}).get("devices", 1)
+    except (OSError, ValueError, KeyError, IndexError, TypeError, AttributeError,
+            runfiles.CheckpointError):
         return None
     return n if is_int(n) and n >= 1 else None
 
@@ -124,7 +124,7 @@ def share(payload_fn):
     return msg["ok"]
 
 
-def place(state, method: str, cfg, shard: bool, batched: bool):
+def place(state, method, cfg, shard: bool, batched: bool):
     """Lay ``state`` (host values, identical on every process) out for the step: individuals over
     every device (``shard``, and always with several processes), else as it is."""
     if not (shard or multi()):

@@ -14,7 +14,7 @@ import datetime
 import json
 from pathlib import Path
 
-from poetjax import checkpoint, stand_in
+from poetjax import runfiles, stand_in
 from poetjax.checks import is_int
 from poetjax.methods import METHODS
 from poetjax.run import overrides, rundir
@@ -27,9 +27,10 @@ RUN_FIELDS = ("seed", "preset", "max_steps", "evaluation", "limit")  # config.js
 LEGACY_RUN_FIELDS = ("fake_eval",)  # written before run.evaluation: true = the stand-in
 
 
-def run_config(method: str, args, base_cfg=None) -> dict:
-    """The config.json dict of a run from its options (``base_cfg``: the config to apply ``--set``
-    / ``--config`` to instead of the preset's, e.g. a resumed run's saved one)."""
+def run_config(method, args, base_cfg=None) -> dict:
+    """The config.json dict of a run of ``method`` (a METHODS entry) from its options
+    (``base_cfg``: the config to apply ``--set`` / ``--config`` to instead of the preset's, e.g. a
+    resumed run's saved one)."""
     preset = args.preset or "paper"
     cfg = (build_config(method, preset, args.budget, args.optimizer)
            if base_cfg is None else base_cfg)
@@ -43,7 +44,7 @@ def run_config(method: str, args, base_cfg=None) -> dict:
                                   else args.generations),
                "checkpoint_every": int(args.checkpoint_every or CHECKPOINT_EVERY[preset]),
                "keep": int(args.keep or KEEP), "devices": int(args.devices or 1)}
-    return checkpoint.make_run_config(method, run, cfg, options)
+    return runfiles.make_run_config(method.name, run, cfg, options)
 
 
 def _check_run(run: dict, where: str) -> None:
@@ -74,7 +75,7 @@ def _check_run(run: dict, where: str) -> None:
             raise invalid(f"run.{key}", run[key], allowed, where)
 
 
-def read_saved(method: str, run_dir: Path) -> dict:
+def read_saved(method, run_dir: Path) -> dict:
     """Read and validate ``run_dir/config.json`` for ``--resume``: the directory must exist and hold
     a run of ``method``; ``run``, ``options`` and ``config`` must have only known fields with valid
     values. Raises SystemExit naming the file, the field, the value and the allowed range."""
@@ -83,15 +84,15 @@ def read_saved(method: str, run_dir: Path) -> dict:
     if not run_dir.is_dir():
         raise invalid("--resume", str(run_dir), "a run directory (it is not a directory)")
     try:
-        saved = checkpoint.read_config(run_dir)
-    except checkpoint.CheckpointError as e:
+        saved = runfiles.read_config(run_dir)
+    except runfiles.CheckpointError as e:
         raise SystemExit(f"--resume = {str(run_dir)!r} is invalid: {e}") from None
-    where = f"cannot resume {run_dir}: {run_dir / rundir.CONFIG_FILE}: "
+    where = f"cannot resume {run_dir}: {run_dir / runfiles.CONFIG_FILE}: "
     if saved["method"] not in METHODS:
         raise invalid("method", saved["method"], f"one of {sorted(METHODS)}", where)
-    if saved["method"] != method:
-        raise SystemExit(str(checkpoint.ConfigMismatchError(
-            run_dir, [("method", saved["method"], method)])))
+    if saved["method"] != method.name:
+        raise SystemExit(str(runfiles.ConfigMismatchError(
+            run_dir, [("method", saved["method"], method.name)])))
     _check_run(saved["run"], where)
     options = saved.get("options", {})
     if not isinstance(options, dict):
@@ -104,14 +105,14 @@ def read_saved(method: str, run_dir: Path) -> dict:
                    **options}, where, style="config")
     try:
         cfg = config_from_saved(method, saved)
-    except (checkpoint.CheckpointError, ValueError, TypeError) as e:
+    except (runfiles.CheckpointError, ValueError, TypeError) as e:
         raise SystemExit(f"{where}config: {e}") from None
     run = saved["run"]
     if run["limit"] != run_limit(cfg.budget):
         raise invalid("run.limit", run["limit"], f"{run_limit(cfg.budget)!r} (config.budget is "
                       f"{cfg.budget})", where)
     if cfg.budget is None and options.get("generations") is None:
-        raise invalid("options.generations", None, "an int >= 0 (config.budget is None: the "
+        raise invalid("options.generations", None, "an integer >= 0 (config.budget is None: the "
                       "generations are the run's only limit)", where)
     return saved
 
@@ -130,7 +131,7 @@ def _as_saved(requested: dict, saved: dict) -> dict:
     return dict(requested, run=run)
 
 
-def resume_config(method: str, args, run_dir: Path) -> dict:
+def resume_config(method, args, run_dir: Path) -> dict:
     """The saved config of ``run_dir`` with the changeable options of ``args`` applied; identity
     options given must match it (SystemExit naming the differing fields)."""
     saved = read_saved(method, run_dir)
@@ -158,8 +159,8 @@ def resume_config(method: str, args, run_dir: Path) -> dict:
             except ValueError as e:
                 raise SystemExit(str(e)) from None
         try:
-            checkpoint.check_config(run_dir, _as_saved(run_config(method, merged, base), saved))
-        except checkpoint.ConfigMismatchError as e:
+            runfiles.check_config(run_dir, _as_saved(run_config(method, merged, base), saved))
+        except runfiles.ConfigMismatchError as e:
             raise SystemExit(str(e)) from None
     options = dict(saved.get("options", {}))
     for flag in OPTION_NAMES:
@@ -173,24 +174,24 @@ def resume_config(method: str, args, run_dir: Path) -> dict:
     return dict(saved, options=options)
 
 
-def _resume_plan(method: str, args, top: Path) -> dict:
-    seeds_file = top / rundir.SEEDS_FILE
+def _resume_plan(method, args, top: Path) -> dict:
+    seeds_file = top / runfiles.SEEDS_FILE
     if not seeds_file.is_file():
         if args.seeds is not None:
             raise invalid("--seeds", args.seeds, f"omitted when resuming a single run ({top} "
-                          f"holds no {rundir.SEEDS_FILE})")
+                          f"holds no {runfiles.SEEDS_FILE})")
         return {"top": str(top), "batched": False,
                 "runs": [{"dir": str(top), "config": resume_config(method, args, top),
                           "resume": True}]}
     try:
         batch = json.loads(seeds_file.read_text())
         names, listed = list(batch["runs"]), [int(s) for s in batch["seeds"]]
-        if batch["method"] != method or len(names) != len(listed):
+        if batch["method"] != method.name or len(names) != len(listed):
             raise ValueError(f"method {batch['method']!r}, {len(names)} runs for "
                              f"{len(listed)} seeds")
     except (ValueError, KeyError, TypeError) as e:
         raise SystemExit(f"cannot resume {top}: {seeds_file} is damaged or not a "
-                         f"{method} batch ({e})") from None
+                         f"{method.name} batch ({e})") from None
     if args.seeds is not None and parse_seeds(args.seeds) != listed:
         raise SystemExit(f"--seeds = {args.seeds!r} does not match the batch in {top} "
                          f"(seeds {listed})")
@@ -199,29 +200,35 @@ def _resume_plan(method: str, args, top: Path) -> dict:
     return {"top": str(top), "batched": True, "runs": runs}
 
 
-def plan(method: str, args) -> dict:
+def plan(method, args, files: bool = True) -> dict:
     """Every run of this invocation, decided (on process 0) before any work: ``{"top": dir,
-    "batched": bool, "runs": [{"dir", "config", "resume"}, ...]}``."""
+    "batched": bool, "runs": [{"dir", "config", "resume"}, ...]}``; ``method``: a METHODS entry.
+    ``files=False`` (a run in memory): no directories (``top`` and every ``dir`` None)."""
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     if args.resume is not None:
         return _resume_plan(method, args, Path(args.resume))
     if args.seeds is None:
         config = run_config(method, args)
         run = config["run"]
-        top = Path(args.out or Path("runs") / f"{method}-{run['preset']}-seed{run['seed']}-{stamp}")
-        rundir.check_new(top)
-        return {"top": str(top), "batched": False,
-                "runs": [{"dir": str(top), "config": config, "resume": False}]}
+        top = None if not files else Path(args.out or Path("runs") / (
+            f"{method.name}-{run['preset']}-seed{run['seed']}-{stamp}"))
+        if files:
+            rundir.check_new(top)
+        return {"top": top and str(top), "batched": False,
+                "runs": [{"dir": top and str(top), "config": config, "resume": False}]}
     if args.seed is not None:
         raise invalid("--seed", args.seed, "omitted with --seeds (the batch's seeds)")
     listed = parse_seeds(args.seeds)
     preset = args.preset or "paper"
-    top = Path(args.out or Path("runs") / f"{method}-{preset}-seeds{listed[0]}-{listed[-1]}-{stamp}")
-    rundir.check_new(top)
+    top = None if not files else Path(args.out or Path("runs") / (
+        f"{method.name}-{preset}-seeds{listed[0]}-{listed[-1]}-{stamp}"))
+    if files:
+        rundir.check_new(top)
     runs = []
     for s in listed:
         config = run_config(method, argparse.Namespace(**dict(vars(args), seed=s)))
-        rundir.check_new(top / f"seed{s}")
-        runs.append({"dir": str(top / f"seed{s}"), "config": config, "resume": False})
-    return {"top": str(top), "batched": True, "runs": runs}
-
+        d = top and top / f"seed{s}"
+        if files:
+            rundir.check_new(d)
+        runs.append({"dir": d and str(d), "config": config, "resume": False})
+    return {"top": top and str(top), "batched": True, "runs": runs}

@@ -1,6 +1,6 @@
 """The paper's study as a library: N seeds of Static, RRI and POET, resumable, with a timing log.
 
-Each run goes to ``OUT/<method>-seed<s>`` through ``session.main`` (the same run directories as
+Each run goes to ``OUT/<method>-seed<s>`` through ``poetjax.train`` (the same run directories as
 ``python -m experiments.<method>``). Running the study again continues it: a finished run is
 skipped, an unfinished one is resumed from its latest checkpoint, a missing one is started. Runs go
 seed by seed (seed 0 of every method first), so a partial study already compares the methods.
@@ -18,9 +18,9 @@ from pathlib import Path
 
 import jax
 
-from poetjax import optimizers
+from poetjax import optimizers, runfiles
 from poetjax.methods import METHODS
-from poetjax.run import rundir, session
+from poetjax.run.train import train
 
 STUDY_METHODS = ("static", "rri", "poet")
 LOG_FILE = "study.json"
@@ -48,24 +48,15 @@ def run_dir(out, method: str, seed: int) -> Path:
     return Path(out) / f"{method}-seed{seed}"
 
 
-status = rundir.status  # 'missing', 'finished' or 'unfinished'
-
-
 def _options(m: str, seed: int, d: Path, st: str, preset: str, budget, generations, devices,
-             sets, evaluation) -> list[str]:
-    """The run program's options of run ``d`` (a new run's identity, or ``--resume``)."""
+             sets, evaluation) -> dict:
+    """``train``'s arguments for run ``d`` (a new run's identity, or ``resume``)."""
     if st == "missing":
-        opts = ["--preset", preset, "--seed", str(seed), "--out", str(d)]
-        opts += [] if budget is None else ["--budget", str(budget)]
-        opts += [] if evaluation is None else ["--evaluation", evaluation]
-        opts += [] if devices is None else ["--devices", str(devices)]
-        opts += [] if variant(m)[1] is None else ["--optimizer", variant(m)[1]]
+        opts = dict(preset=preset, seed=seed, out=d, budget=budget, evaluation=evaluation,
+                    devices=devices, optimizer=variant(m)[1])
     else:
-        opts = ["--resume", str(d)]
-    opts += [] if generations is None else ["--generations", str(generations)]
-    for item in sets:
-        opts += ["--set", item]
-    return opts
+        opts = dict(preset=None, seed=None, resume=str(d))
+    return dict(opts, generations=generations, set=list(sets) or None)
 
 
 def run(out, seeds, methods=STUDY_METHODS, preset: str = "paper", budget: int | None = None,
@@ -83,19 +74,19 @@ def run(out, seeds, methods=STUDY_METHODS, preset: str = "paper", budget: int | 
         for m in methods:
             d = run_dir(out, m, seed)
             dirs.append(d)
-            st = status(d)
+            st = runfiles.status(d)
             if st == "finished":
                 print(f"[study] {d}: finished, skipped", flush=True)
                 continue
             if st == "unfinished":
                 print(f"[study] {d}: unfinished, resuming", flush=True)
             t0 = time.perf_counter()
-            session.main(variant(m)[0], _options(m, seed, d, st, preset, budget, generations,
-                                                 devices, sets, evaluation))
+            train(variant(m)[0], **_options(m, seed, d, st, preset, budget, generations, devices,
+                                            sets, evaluation))
             dt = time.perf_counter() - t0
-            metrics = rundir.read_metrics(d)
+            metrics = runfiles.read_metrics(d)
             entry = log["runs"].get(d.name, {"seconds": 0.0})
-            entry.update(method=m, seed=seed, preset=rundir.read_config(d)["run"]["preset"],
+            entry.update(method=m, seed=seed, preset=runfiles.read_config(d)["run"]["preset"],
                          seconds=round(entry.get("seconds", 0.0) + dt, 2),
                          backend=jax.default_backend(), device=str(jax.devices()[0].device_kind),
                          generations=metrics[-1]["generation"] if metrics else 0,

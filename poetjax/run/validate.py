@@ -31,7 +31,8 @@ def check_options(options: dict, where: str = "", style: str = "flag") -> None:
             ("checkpoint_every", "an int >= 1", lambda v: is_int(v) and v >= 1),
             ("keep", "an int >= 1", lambda v: is_int(v) and v >= 1),
             ("devices", "an int >= 1", lambda v: is_int(v) and v >= 1),
-            ("generations", "None or an int >= 0", lambda v: v is None or (is_int(v) and v >= 0))):
+            ("generations", "an integer >= 0" if style == "flag" else "null or an integer >= 0",
+             lambda v: v is None or (is_int(v) and v >= 0))):
         if not ok(options.get(key)):
             raise invalid(name(key), options.get(key), allowed, where)
 
