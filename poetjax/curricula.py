@@ -123,7 +123,9 @@ def _generation_metrics(state, stats, extra=None) -> dict:
             "evals_train": state.evals_train, "active_pairs": jnp.int32(1), **(extra or {}),
             "best_fitness": stats.best_fitness, "mean_fitness": stats.mean_fitness,
             "median_fitness": stats.median_fitness, "diversity": stats.diversity,
-            "nonfinite": ga.nonfinite_of(stats), "best_legs": stats.best_legs}
+            "nonfinite": ga.nonfinite_of(stats), "best_legs": stats.best_legs,
+            "fresh_best": jnp.asarray(stats.fresh_best, jnp.float32),
+            "env_steps": jnp.asarray(stats.env_steps, jnp.int32)}
 
 
 def _static_step(state: StaticState, cfg: StaticConfig, eval_fn: EvalFn):
@@ -142,6 +144,7 @@ def _record(m: dict, pairs: list, **extra) -> dict:
             "evaluations_by_kind": {"training": int(m["evals_train"]), "transfer": 0, "mc": 0},
             "active_pairs": 1, **extra, "best_fitness": _num(m["best_fitness"]),
             "mean_fitness": _num(m["mean_fitness"]), "median_fitness": _num(m["median_fitness"]),
+            "fresh_best": _num(m["fresh_best"]), "env_steps": int(m["env_steps"]),
             "diversity": _num(m["diversity"]), "annecs": 0,
             "best_legs": [float(v) for v in m["best_legs"]], "pairs": pairs}
 

@@ -266,7 +266,7 @@ def generation(key: jax.Array, state: ESState, env_params: Any, cfg: ESConfig,
     eps, offsets = antithetic(k_noise, k, sigma)
     rows = jnp.concatenate([theta[None, :] + offsets, theta[None, :]], axis=0)  # (2K + 1, W)
     legs = jnp.broadcast_to(state.legs[0], (2 * k + 1, morphology.NUM_LEG_PARAMS))
-    fitness, nonfinite = eval_with_nonfinite(k_eval, rows, legs, env_params, eval_fn)
+    fitness, nonfinite, _ = eval_with_nonfinite(k_eval, rows, legs, env_params, eval_fn)
     f = _clean(fitness)
     f_pert, f_mean = f[:2 * k], f[2 * k]
 

@@ -130,6 +130,10 @@ class GenStats:
     # () int32: non-finite episodes + non-finite fitness values among this generation's 2P
     # evaluations (see ``eval_with_nonfinite``); None where an optimiser does not count them
     nonfinite: jax.Array | None = None
+    # () float32: the best individual going into the generation (by its stored fitness), freshly
+    # re-evaluated in step 1 (as POET scores a population: a new 4-rollout mean); NaN if unknown
+    fresh_best: jax.Array | float = float("nan")
+    env_steps: jax.Array | int = 0  # () int32: env steps of the generation's episodes (0: unknown)
 
 
 def _clean(fitness: jax.Array) -> jax.Array:
@@ -172,11 +176,13 @@ def evaluate(key: jax.Array, pop: Population, env_params: Any, eval_fn: EvalFn) 
 
 
 class Evaluation(NamedTuple):
-    """Every optimiser's evaluation result: raw fitness (P,) float32 (NaN / inf kept) and
-    nonfinite () int32, the non-finite episodes and fitness values among them."""
+    """Every optimiser's evaluation result: raw fitness (P,) float32 (NaN / inf kept), nonfinite
+    () int32, the non-finite episodes and fitness values among them, and env_steps () int32, the
+    env steps its episodes took (0 where the eval_fn does not report them)."""
 
     fitness: jax.Array
     nonfinite: jax.Array
+    env_steps: jax.Array = 0
 
 
 def eval_with_nonfinite(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params: Any,
@@ -186,14 +192,19 @@ def eval_with_nonfinite(key: jax.Array, weights: jax.Array, legs: jax.Array, env
     ``nonfinite`` = the episodes whose physics went non-finite (``eval_fn.with_nonfinite``, if the
     eval_fn has it; 0 otherwise) plus the fitness values that are not finite (NaN / inf).
     """
-    fn = getattr(eval_fn, "with_nonfinite", None)
-    if fn is None:
+    counts, fn = getattr(eval_fn, "with_counts", None), getattr(eval_fn, "with_nonfinite", None)
+    steps = jnp.int32(0)
+    if counts is not None:  # (fitness, nonfinite (P,), env steps (P,))
+        fitness, per, per_steps = counts(key, weights, legs, env_params)
+        episodes = jnp.sum(jnp.asarray(per, jnp.int32), dtype=jnp.int32)
+        steps = jnp.sum(jnp.asarray(per_steps, jnp.int32), dtype=jnp.int32)
+    elif fn is None:
         fitness, episodes = eval_fn(key, weights, legs, env_params), jnp.int32(0)
     else:
         fitness, per = fn(key, weights, legs, env_params)
         episodes = jnp.sum(jnp.asarray(per, jnp.int32), dtype=jnp.int32)
     fitness = jnp.asarray(fitness, jnp.float32)
-    return Evaluation(fitness, episodes + jnp.sum(~jnp.isfinite(fitness), dtype=jnp.int32))
+    return Evaluation(fitness, episodes + jnp.sum(~jnp.isfinite(fitness), dtype=jnp.int32), steps)
 
 
 def nonfinite_of(stats: GenStats) -> jax.Array:
@@ -201,9 +212,9 @@ def nonfinite_of(stats: GenStats) -> jax.Array:
     return jnp.int32(0) if stats.nonfinite is None else jnp.asarray(stats.nonfinite, jnp.int32)
 
 
-def _evaluate_counted(key, pop: Population, env_params, eval_fn) -> tuple[Population, jax.Array]:
-    fitness, n = eval_with_nonfinite(key, pop.weights, pop.legs, env_params, eval_fn)
-    return pop.replace(fitness=_clean(fitness)), n
+def _evaluate_counted(key, pop: Population, env_params, eval_fn) -> tuple[Population, Evaluation]:
+    ev = eval_with_nonfinite(key, pop.weights, pop.legs, env_params, eval_fn)
+    return pop.replace(fitness=_clean(ev.fitness)), ev
 
 
 def _sample_distinct(key: jax.Array, pop_size: int, n: int, size: int) -> jax.Array:
@@ -377,15 +388,17 @@ def diversity(legs: jax.Array) -> jax.Array:
     return (ordered_sum(d, axis=None) / (p * (p - 1))).astype(jnp.float32)
 
 
-def stats(pop: Population, evaluations, nonfinite=0) -> GenStats:
+def stats(pop: Population, evaluations, nonfinite=0, fresh_best=jnp.nan, env_steps=0) -> GenStats:
     """Statistics of a population (best, mean, median fitness, diversity, best individual) and the
-    generation's ``nonfinite`` count."""
+    generation's ``nonfinite`` count, ``fresh_best`` and ``env_steps`` (see GenStats)."""
     f = _clean(pop.fitness)
     i = jnp.argmax(f)
     return GenStats(best_fitness=f[i], mean_fitness=ordered_mean(f), median_fitness=jnp.median(f),
                     diversity=diversity(pop.legs), evaluations=jnp.asarray(evaluations, jnp.int32),
                     best_legs=pop.legs[i], best_weights=pop.weights[i],
-                    nonfinite=jnp.asarray(nonfinite, jnp.int32))
+                    nonfinite=jnp.asarray(nonfinite, jnp.int32),
+                    fresh_best=jnp.asarray(fresh_best, jnp.float32),
+                    env_steps=jnp.asarray(env_steps, jnp.int32))
 
 
 def generation(key: jax.Array, pop: Population, env_params: Any, cfg: GAConfig,
@@ -408,7 +421,8 @@ def generation(key: jax.Array, pop: Population, env_params: Any, cfg: GAConfig,
         raise ValueError(f"population has {p} individuals but cfg.pop_size = {cfg.pop_size}")
     k_eval, k_tour, k_shuf, k_cross, k_mut, k_child, k_crowd = jax.random.split(key, 7)
 
-    pop, nf_pop = _evaluate_counted(k_eval, pop, env_params, eval_fn)
+    best_in = jnp.argmax(_clean(pop.fitness))  # the best going in (by its stored fitness)
+    pop, ev_pop = _evaluate_counted(k_eval, pop, env_params, eval_fn)
     winners = jax.random.permutation(k_shuf, tournament(k_tour, pop.fitness, p, cfg.tournament_size))
     idx_a, idx_b = winners[: p // 2], winners[p // 2:]
     parents_a, parents_b = _take(pop, idx_a), _take(pop, idx_b)
@@ -416,12 +430,14 @@ def generation(key: jax.Array, pop: Population, env_params: Any, cfg: GAConfig,
     c1, c2 = crossover(k_cross, parents_a, parents_b)
     children = _interleave(c1, c2)
     w, l = mutate(k_mut, children.weights, children.legs, cfg)
-    children, nf_child = _evaluate_counted(
+    children, ev_child = _evaluate_counted(
         k_child, Population(weights=w, legs=l, fitness=children.fitness), env_params, eval_fn)
     c1, c2 = _take(children, slice(0, None, 2)), _take(children, slice(1, None, 2))
 
     new_pop = crowd(parents_a, parents_b, c1, c2, cfg, k_crowd, pop=pop, idx_a=idx_a, idx_b=idx_b)
-    return new_pop, stats(new_pop, 2 * p, nf_pop + nf_child)
+    return new_pop, stats(new_pop, 2 * p, ev_pop.nonfinite + ev_child.nonfinite,
+                          fresh_best=pop.fitness[best_in],
+                          env_steps=ev_pop.env_steps + ev_child.env_steps)
 
 
 def make_generation(cfg: GAConfig, eval_fn: EvalFn) -> Callable[[jax.Array, Population, Any],
