@@ -69,6 +69,9 @@ def main(argv=None) -> dict:
         raise SystemExit(f"--steps = {steps} is invalid: must be an int in [1, {run.max_steps}] "
                          f"(the run's horizon)")
     compile_cache.enable()
+    print(f"[render] {run.label}: rolling out on the real physics (the first episode traces and "
+          f"compiles the physics step: 20-40 s on a CPU, less from the compilation cache "
+          f"{compile_cache.directory()})", flush=True)
     t0 = time.perf_counter()
     try:
         res = clips.best_walkers_clip(run.final, run.method, args.out, run.max_steps,
@@ -79,7 +82,7 @@ def main(argv=None) -> dict:
     if res["note"]:
         print(f"[render] {res['note']}", flush=True)
     for s in res["segments"]:
-        print(f"[render] {s['label']}: individual {s['index']}, stored fitness "
+        print(f"[render] {s['label']}, #{s['rank']} (individual {s['index']}): stored fitness "
               f"{s['fitness']:.2f}, this episode's return {s['return']:.2f}", flush=True)
     print(f"[render] {res['frames']} frames -> {res['path']} ({time.perf_counter() - t0:.0f} s)",
           flush=True)

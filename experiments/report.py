@@ -24,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-from poetjax import devices, quiet
+from poetjax import compile_cache, devices, quiet
 from poetjax.analysis import report, rundirs, suites
 
 # flag -> (default, smallest value, what it is); each is refused below it before any work
@@ -70,6 +70,7 @@ def main(argv=None) -> dict:
     runs = rundirs.expand(args.runs)  # named errors for missing / unfinished runs, before any work
     quiet.third_party_warnings()
     devices.use_all_cores(args.devices)
+    compile_cache.enable()  # a second report loads the suite's and the clips' programs
     cfg = report.ReportConfig(suite=suites.SuiteConfig(per_category=args.per_category),
                               local_per_class=args.local_per_class, grid_bins=args.grid,
                               strip_every=args.strip_every, env_batch=args.env_batch,

@@ -149,7 +149,8 @@ def best_walkers_clip(final: dict, method: str, path, max_steps: int, *, pair: i
     """The clip of a run's final arrays: the ``k`` best walkers of each (or the ``pair``-th; or the
     first ``limit``) population in its own environment, written to ``path`` (see
     ``output_path``). Returns
-    ``{"path", "frames", "segments": [{"label", "index", "fitness", "return"}], "note"}``."""
+    ``{"path", "frames", "segments": [{"label", "rank", "index", "fitness", "return"}], "note"}``
+    (``rank`` 1 is a population's best, the GIF's "#1"; ``index`` its individual)."""
     pops = populations(final, method)
     if pair is not None:
         if not 0 <= int(pair) < len(pops):
@@ -167,11 +168,11 @@ def best_walkers_clip(final: dict, method: str, path, max_steps: int, *, pair: i
     for pop in pops:
         for rank, i in enumerate(best(pop, k)):
             ro = record(key, pop, i, steps, max_steps)
-            label = f"{title + ': ' if title else ''}{pop.label}, #{rank + 1} (fitness " \
-                    f"{float(pop.fitness[i]):.1f})"
+            label = f"{title + ': ' if title else ''}{pop.label}, #{rank + 1} (individual {i}, " \
+                    f"fitness {float(pop.fitness[i]):.1f})"
             segments.append((ro, label))
-            info.append({"label": pop.label, "index": i, "fitness": float(pop.fitness[i]),
-                         "return": float(ro.ret[-1])})
+            info.append({"label": pop.label, "rank": rank + 1, "index": i,
+                         "fitness": float(pop.fitness[i]), "return": float(ro.ret[-1])})
     out.parent.mkdir(parents=True, exist_ok=True)
     frames = write(segments, out, every)
     return {"path": str(out), "frames": frames, "segments": info, "note": note}

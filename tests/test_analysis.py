@@ -57,6 +57,18 @@ def test_features_and_qd_grid_brute_force():
     assert g2.best[0, 0] == 1.0 and g2.best[-1, -1] == 2.0
 
 
+def test_qd_good_cell_threshold_lies_inside_the_range_for_negative_fitness():
+    from poetjax.analysis.report import quality_threshold
+
+    corners = np.stack([morphology.LOW, morphology.HIGH])
+    grids = [feature_maps.qd_grid(corners, [-110.0, -90.0], bins=5),
+             feature_maps.qd_grid(corners, [-100.0, -105.0], bins=5)]
+    t = quality_threshold(grids, 0.5)
+    assert t == -100.0  # half-way from the worst filled cell (-110) to the best (-90)
+    assert [g.filled(t) for g in grids] == [1 / 25, 1 / 25]  # 0.5 x best (-45) would fill none
+    assert np.isnan(quality_threshold([feature_maps.qd_grid(corners, [-np.inf] * 2, bins=5)], 0.5))
+
+
 class _State:
     def __init__(self, gen, legs, fitness, active=None, env_id=None):
         self.generation = gen

@@ -13,17 +13,23 @@ import numpy as np
 from poetjax.analysis import figures, matching, stats, suites
 
 
+def _absent(a, b, present) -> str:
+    """Why a comparison of ``a`` and ``b`` is missing: the methods with no run in the report."""
+    gone = [figures.LABELS.get(m, m) for m in (a, b) if present is not None and m not in present]
+    if not gone:
+        return f"no comparison of {figures.LABELS.get(a, a)} and {figures.LABELS.get(b, b)}"
+    return f"no {' and no '.join(gone)} runs in this report"
 
 
-def _claim_greater(name, comps, a, b, what, paper, missing=None):
+def _greater(name, comps, a, b, what, paper, missing=None, present=None):
     if missing is not None:
         return {"finding": name, "paper": paper, "measured": f"not measured ({missing})",
                 "verdict": "not measured"}
     try:
         verdict, c = stats.greater(comps, a, b)
     except KeyError:
-        return {"finding": name, "paper": paper, "measured": f"not measured (no {a} or {b} runs)",
-                "verdict": "not measured"}
+        return {"finding": name, "paper": paper,
+                "measured": f"not measured ({_absent(a, b, present)})", "verdict": "not measured"}
     la, lb = figures.LABELS.get(a, a), figures.LABELS.get(b, b)
     sw = (c.a, c.b) != (a, b)
     u = c.n_a * c.n_b - c.u if sw else c.u
@@ -47,10 +53,14 @@ def _claim_similar(name, comps, what, paper, missing=None):
 
 
 def findings(cmp: dict, suites_missing: str | None = None,
-             window: tuple[int, int] | None = None) -> list[dict]:
+             window: tuple[int, int] | None = None, present=None) -> list[dict]:
     """The paper's findings (§4, §5) checked against this study's comparisons ``cmp``;
     ``suites_missing``: why the suites were not measured (their findings say so), or None;
-    ``window``: (end, first late generation) of the matched window, named in the texts."""
+    ``window``: (end, first late generation) of the matched window, named in the texts;
+    ``present``: the methods with runs in the report (a finding not measured names the absent)."""
+    def _claim_greater(*a, **kw):
+        return _greater(*a, present=present, **kw)
+
     d, dm = cmp["final_diversity"]["final"], cmp["mean_diversity"]["mean"]
     g, lo = cmp["generalisation"], cmp["local_generalisation"]
     sm = suites_missing
@@ -207,8 +217,8 @@ def markdown(results, runs, groups, cfg, figure_names) -> str:
               f"- local suites: {cfg.local_per_class} environments per class, mutations "
               f"{tuple(cfg.local_counts)}, offsets roughness {suites.LOCAL_OFFSETS[0]}, others "
               f"{suites.LOCAL_OFFSETS[1]}",
-              f"- QD grid {cfg.grid_bins} x {cfg.grid_bins}; good cell: best fitness >= "
-              f"{cfg.quality_fraction} x best cell of any run = "
+              f"- QD grid {cfg.grid_bins} x {cfg.grid_bins}; good cell: best fitness >= worst + "
+              f"{cfg.quality_fraction} x (best - worst) filled cell of any run = "
               f"{results['qd_quality_threshold']:.4g}",
               f"- late coverage: the last {cfg.late_fraction:.0%} of the matched window "
               f"(generations {matching.late_start(win['end'], cfg.late_fraction)}-{win['end']})",

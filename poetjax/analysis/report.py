@@ -12,8 +12,9 @@ morphologies.bin, and the suites, which score final populations, are not measure
   also against the evaluations spent; its mean over generations ``1..G``; the diversity at
   generation ``G`` (``diversity.population`` of the tracked population);
 * feature maps: every body of ``morphologies.bin`` (all populations) up to generation ``G``, the
-  QD grid per run, the fraction of cells holding a "good" body (best fitness >= ``quality_fraction``
-  x the best cell of any run) and the late coverage (fraction of cells visited by the tracked
+  QD grid per run, the fraction of cells holding a "good" body (best fitness >= lo +
+  ``quality_fraction`` x (hi - lo), lo and hi the worst and best filled cell of any run, so the
+  threshold lies inside the range whatever the sign of the fitness) and the late coverage (fraction of cells visited by the tracked
   population in the last ``late_fraction`` of the window: a low value = converged morphologies);
 * generalisation: the tracked final population scored in the 50 environments of the global suite
   (one batched call per run); local generalisation: each final population scored in mutations of
@@ -224,9 +225,7 @@ def build(run_dirs, out_dir, eval_fn_for=run_eval_fn, cfg: ReportConfig = Report
             grids[m].append(feature_maps.qd_grid(legs, fit, cfg.grid_bins))
             if r is rs[0]:
                 bodies[m] = (r.label, legs, fit, gen, grids[m][-1])
-    cell_best = [np.nanmax(gr.best) for gs in grids.values() for gr in gs
-                 if np.isfinite(gr.best).any()]
-    quality = cfg.quality_fraction * max(cell_best) if cell_best else float("nan")
+    quality = quality_threshold([gr for gs in grids.values() for gr in gs], cfg.quality_fraction)
     good_cells = {m: np.array([gr.filled(quality) for gr in gs]) for m, gs in grids.items()}
     late_cov = {m: np.array([_late_coverage(r, cfg, end) for r in rs])
                 for m, rs in groups.items()}
@@ -244,7 +243,8 @@ def build(run_dirs, out_dir, eval_fn_for=run_eval_fn, cfg: ReportConfig = Report
         "generalisation": _compare_groups(gen_data),
         "local_generalisation": _compare_groups(loc_data),
     }
-    found = findings.findings(cmp, suites_missing, (end, matching.late_start(end, cfg.late_fraction)))
+    found = findings.findings(cmp, suites_missing, (end, matching.late_start(end, cfg.late_fraction)),
+                              present=set(groups))
 
     # figures
     figs = {}
@@ -299,6 +299,17 @@ def build(run_dirs, out_dir, eval_fn_for=run_eval_fn, cfg: ReportConfig = Report
     return results
 
 
+def quality_threshold(grids, fraction: float) -> float:
+    """The QD "good cell" threshold: ``fraction`` of the way from the worst to the best filled cell
+    of any of ``grids`` (NaN when no cell is filled); a fraction of the best alone would sit above
+    every cell when all fitness is negative."""
+    cells = np.concatenate([gr.best[np.isfinite(gr.best)].ravel() for gr in grids] or [[]])
+    if not cells.size:
+        return float("nan")
+    lo, hi = float(cells.min()), float(cells.max())
+    return lo + fraction * (hi - lo)
+
+
 def score_suites(groups, eval_fn_for, cfg, log=print):
     """Score every run's tracked final population in the global suite and every final population
     in its own local suite: ({category: {method: scores}}, {k: {method: scores}}). The suites score
@@ -308,10 +319,15 @@ def score_suites(groups, eval_fn_for, cfg, log=print):
     suite_envs = suites.generalisation_suite(cfg.suite)
     gen_scores = {m: [] for m in groups}
     loc_scores = {m: [] for m in groups}
+    first = True
     for m, rs in groups.items():
         for r in rs:
             fn = eval_fn_for(r)
-            log(f"[report] scoring {r.label} ({r.path}) in the global and local suites")
+            log(f"[report] scoring {r.label} ({r.path}) in the global and local suites"
+                + (" (the first scoring traces and compiles the suites' episode programs: a minute"
+                   " or more on a CPU, less when the compilation cache holds them)" if first
+                   else ""))
+            first = False
             gen_scores[m].append(_generalisation(r, suite_envs, fn, cfg))
             loc_scores[m].append(_local(r, fn, cfg))
     gen_data = {c: {m: np.concatenate([s[c] for s in gen_scores[m]]) for m in groups}
@@ -349,6 +365,8 @@ def _walker_clips(groups, out: Path, cfg, log) -> list[dict]:
     from poetjax import clips
 
     made = []
+    log(f"[report] walker clips: rolling out the best walkers on the real physics (the first "
+        f"traces and compiles the physics step: 20-40 s on a CPU, less from the compilation cache)")
     for m, rs in groups.items():
         r = rs[0]
         n = len(clips.populations(r.final, r.method))

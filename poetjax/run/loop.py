@@ -281,6 +281,10 @@ def _render_clips(method: str, runs, per_run, gen: int) -> None:
     seed 0 so that clips of successive generations show the same terrains)."""
     from poetjax import clips
 
+    if not getattr(_render_clips, "announced", False):
+        _render_clips.announced = True
+        print(f"[{method}] clips: rolling out the best walkers on the real physics (the first clip "
+              f"traces and compiles the physics step: 20-40 s on a CPU)", flush=True)
     for r, s in zip(runs, per_run):
         if r.done:
             continue
