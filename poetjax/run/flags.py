@@ -9,7 +9,7 @@ many in total; default ``presets.GENERATIONS``; may be raised on ``--resume``) `
 ``poetjax.clips``) ``--step-delay S`` (pause S seconds after every generation and announce every
 checkpoint save before it starts: to watch a run, or to interrupt it at a known point, as the
 kill tests do); scale-out: ``--seeds``, ``--seed-batching``, ``--devices``, ``--shard``,
-``--coordinator/--num-processes/--process-id`` or ``--distributed`` (README "Scaling out").
+``--coordinator/--num-processes/--process-id`` or ``--distributed`` (docs/scaling.md).
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ config.json's ``run.limit`` says which govern: ``"generations"`` or ``"generatio
   Static run's 384 000 evaluations, and POET's root pair trains as long with up to 20 pairs).
 * ``quick``: for a CPU: P = 32, 400-step episodes, fewer POET pairs/children, thresholds scaled by
   the horizon (400/1000), 50 generations (a quick POET run is about an hour on a 2-core CPU;
-  README "Run time" says how that was estimated).
+  docs/benchmark.md "Run time" says how that was estimated).
 * ``smoke``: tiny (P = 8, 100-step episodes, <= 4 pairs, creation every 4 generations, thresholds
   lowered so that environments get created and RRI hardens), 16 generations: a whole run in under
   ~3 minutes on 2 CPU cores including compilation.
