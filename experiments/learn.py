@@ -44,7 +44,7 @@ import numpy as np
 from experiments import box2d_walker as b2
 from experiments import es_numpy
 from poetjax import devices, env, es, evaluate, morphology, terrain
-from poetjax.checkpoint import write_json_atomic
+from poetjax.runfiles import write_json_atomic
 from poetjax.jsonable import jsonable
 from poetjax.ordered import ordered_mean
 

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from poetjax import env, evaluate, morphology, policy, terrain
-from poetjax.checkpoint import write_json_atomic
+from poetjax.runfiles import write_json_atomic
 
 CRITERION = 200.0  # POET's "solved": mean return over 4 rollouts of 1000 steps, flat ground
 

@@ -33,6 +33,7 @@ def test_adapter_validates_inputs():
         WalkerEnv(None, terrain.make(roughness=20.0, check=False))
 
 
+@pytest.mark.slow
 def test_brax_ppo_trains_a_few_steps():
     e = WalkerEnv(max_steps=30)
     make_policy, params, metrics = train_ppo(

@@ -137,6 +137,7 @@ def _flags(*args):
     return _cmd(*args)[3:]
 
 
+@pytest.mark.slow
 def test_kill_and_resume_is_bit_identical(tmp_path, tmp_path_factory, reference):
     from poetjax.run import train
 
@@ -320,6 +321,7 @@ def _proc(cmd, env):
                             stderr=subprocess.STDOUT, text=True, bufsize=1)
 
 
+@pytest.mark.slow
 def test_random_kills_then_resume_are_bit_identical(tmp_path, tmp_path_factory, reference):
     """SIGKILL a runner subprocess 4 times at random points (seeded): right after it announces a
     checkpoint save (so mid-save) or a random delay into a generation; resume after each kill. The

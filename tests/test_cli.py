@@ -208,6 +208,7 @@ def _cmd(*args):
             "--checkpoint-every", "3", *args]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_signal_saves_a_checkpoint_and_resume_finishes_the_same(tmp_path, tmp_path_factory,
                                                                 signum):

@@ -297,6 +297,7 @@ def _cmd(*args):
             "--optimizer", "es", "--generations", "12", "--checkpoint-every", "3", *args]
 
 
+@pytest.mark.slow
 def test_es_run_killed_and_resumed_is_bit_identical(tmp_path, tmp_path_factory):
     env = subprocess_env(tmp_path_factory)
     ref, run = tmp_path / "ref", tmp_path / "run"
@@ -327,6 +328,7 @@ def test_es_run_killed_and_resumed_is_bit_identical(tmp_path, tmp_path_factory):
 # ----------------------------------------------------------------------------- real physics
 
 
+@pytest.mark.slow
 def test_learns_on_flat_ground():
     """ES with K = 8 (17 evaluations of 4 rollouts x 100 steps per generation) on flat ground,
     two seeds.

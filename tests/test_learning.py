@@ -28,6 +28,7 @@ the generation); up to ~90 s when the cores are heavily shared.
 
 import jax
 import numpy as np
+import pytest
 
 from poetjax import evaluate, ga, terrain
 
@@ -37,6 +38,7 @@ BEST_GAIN = 3.0  # measured +6.8 with key 2 at 7e5c46d (+2.9 to +3.2 with box le
 MEAN_GAIN = 15.0  # measured +34.3 with key 2 at 7e5c46d (+9 with box legs before, key 0)
 
 
+@pytest.mark.slow
 def test_ga_learns_to_walk_on_flat_ground():
     cfg = ga.GAConfig(pop_size=POP, rollouts=ROLLOUTS)
     generation = ga.make_generation(cfg, evaluate.make_eval_fn(ROLLOUTS, HORIZON))

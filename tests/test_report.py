@@ -12,6 +12,7 @@ from poetjax.analysis import report, rundirs
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_study_then_report_end_to_end(tmp_path):
     from poetjax.analysis import suites
     from poetjax.run import study

@@ -9,9 +9,12 @@ import pathlib
 import subprocess
 import sys
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_sharded_and_batched_runs_equal_plain_runs():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
                PYTHONPATH=str(ROOT))
@@ -30,6 +33,7 @@ def test_sharded_and_batched_runs_equal_plain_runs():
     assert out["runner_shard_equal"], out
 
 
+@pytest.mark.slow
 def test_batched_seeds_with_the_physics_equal_each_seed_alone():
     """With the real physics, ``seeds.step`` in its default ``map`` mode gives every seed the bits
     of its lone run (``vmap`` would change the physics' batch size, hence XLA's code and the
@@ -64,6 +68,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_processes_over_loopback_equal_one_process():
     """jax.distributed with 2 CPU processes on 127.0.0.1: a globally sharded GA run gives the
     single-process result exactly."""
@@ -104,13 +109,13 @@ def test_two_processes_over_loopback_equal_one_process():
 # jax.distributed processes; fake evaluation so that each run takes seconds.
 # --------------------------------------------------------------------------------------------------
 
-import pytest  # noqa: E402
 
 from runhelpers import assert_same_files, records, subprocess_env  # noqa: E402
 
 SMOKE = ["--preset", "smoke", "--evaluation", "stand-in", "--budget", "1200"]  # seeds 0 and 1 end at 14 and 13
 
 
+@pytest.mark.slow
 def test_runner_seeds_batches_and_resumes_like_lone_runs(tmp_path, tmp_path_factory):
     """``--seeds`` runs (batch == each seed alone, seeds ending at different generations; a batched
     resume after a damaged newest checkpoint; one seed of a batch resumed alone), driven by
@@ -145,6 +150,7 @@ def _runner_cmd(*flags):
     return [sys.executable, "-m", "experiments.poet", *SMOKE, *flags]
 
 
+@pytest.mark.slow
 def test_runner_two_processes_write_once_and_equal_one_process(tmp_path, tmp_path_factory):
     """Two jax.distributed CPU processes over loopback run one POET run (individuals split across
     them): process 0 alone writes the run directory, which equals the single-process run; the

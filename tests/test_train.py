@@ -15,6 +15,7 @@ from runhelpers import records
 ROOT = Path(__file__).resolve().parent.parent
 
 
+@pytest.mark.slow
 def test_train_returns_and_writes_what_the_command_line_writes(tmp_path):
     seen = []
     state, recs = poetjax.train("static", preset="smoke", seed=0, overrides={"generations": 2},
