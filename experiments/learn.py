@@ -23,7 +23,7 @@ episodes, env-steps (summed episode lengths) and wall time (cumulative; poetjax'
 ahead of time on the first generation of each process, is kept apart in ``compile_s``). State is
 saved after every generation (``OUT/state/<side>_seed<s>.npz``), so ``--resume`` continues an
 interrupted run, or extends a finished one to a larger ``--generations``. Outputs: ``OUT/learn.json`` (config, per-seed
-histories and summaries, the parity check of issue 18) and ``OUT/learn.png`` (mean-controller and
+histories and summaries, the learning-parity check of docs/learning.md) and ``OUT/learn.png`` (mean-controller and
 best-perturbation fitness against episodes and against wall time, both sides).
 """
 
@@ -251,7 +251,7 @@ def summarise(hist: dict, last: int = 5) -> dict:
 
 
 def parity_check(summaries: dict) -> dict:
-    """Issue 18's learning-parity criterion on the median over seeds of the final mean-controller
+    """The learning-parity criterion (docs/learning.md) on the median over seeds of the final mean-controller
     return: poetjax within 20% of gymnasium, or within 10 points where both are below 50. Only the
     seeds whose two sides ran the same number of generations count (an unfinished run's report)."""
     seeds = [k for k, v in summaries.items() if all(s in v for s in SIDES)

@@ -1,7 +1,7 @@
 """Small dense linear algebra for the physics step, written as plain array arithmetic.
 
 Under vmap on CPU, LAPACK calls (``jax.scipy.linalg.solve``) dominate a substep for our 7x7
-mass matrix; an unrolled Cholesky gives the same inverse as elementwise ops (physics-notes).
+mass matrix; an unrolled Cholesky gives the same inverse as elementwise ops (docs/design.md, Physics).
 ``pgs`` is a fixed-sweep projected Gauss-Seidel for the box-constrained LCP of the constraint
 forces: uniform cost under vmap, warm-startable, converges in a few sweeps on ~24 rows.
 ``pgs_impulse`` is the same iteration on A = J M^-1 J^T without forming A (Box2D's sequential

@@ -167,7 +167,7 @@ def test_kill_and_resume_is_bit_identical(tmp_path, tmp_path_factory, reference)
 
 
 # --------------------------------------------------------------------------------------------------
-# Reliability (issue 7): damaged checkpoints are refused and the newest good one is used; random
+# Reliability (README "Guarantees"): damaged checkpoints are refused and the newest good one is used; random
 # kills (also during saves) always leave a resumable directory; disk-full / read-only directories
 # stop a run with a clear message and lose nothing saved before.
 # --------------------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""The run programs as a researcher's tool (issue 17): every config field from the command line
+"""The run programs as a researcher's tool: every config field from the command line
 (``--set``, ``--config``), inputs refused before any work, SIGTERM / SIGINT saving a checkpoint that
 ``--resume`` finishes exactly, and run files readable under the user's umask. Stand-in evaluation
 (``--fake-eval``, the older spelling of ``--evaluation stand-in``) and tiny runs only."""

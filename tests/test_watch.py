@@ -1,4 +1,4 @@
-"""Watching walkers (issue 17): ``python -m experiments.render`` and the runner's
+"""Watching walkers (docs/cli.md): ``python -m experiments.render`` and the runner's
 ``--render-every`` write clips of the best walker of each population, on the real physics, each
 episode at least ``clips.MIN_FRAMES`` frames (a short or ended episode holds its last frame).
 
