@@ -92,11 +92,12 @@ def terrain_mix() -> list[tuple[str, terrain.EnvParams]]:
 def obstacle_mix() -> list[tuple[str, terrain.EnvParams]]:
     """The obstacle mix: stumps, stairs and pits at mid-range parameters (about half their mutation
     bounds' reach above the first appearance, as POET's mutations grow them), where terrain corners
-    meet the legs' sides."""
+    meet the legs' sides. Five terrains, as ``terrain_mix``: both mixes share one compiled program."""
     return [
         ("stumps_mid", terrain.make(stump_height=(1.0, 2.5))),
         ("stairs_mid", terrain.make(stair_height=(1.0, 2.0), stair_steps=5)),
         ("pits_mid", terrain.make(pit_gap=(2.0, 5.0))),
+        ("pits_stumps_mid", terrain.make(pit_gap=(1.5, 3.5), stump_height=(1.0, 2.0))),
         ("obstacles_mid", terrain.make(roughness=1.0, pit_gap=(1.5, 4.0), stump_height=(1.0, 2.0),
                                        stair_height=(0.8, 1.6), stair_steps=4)),
     ]

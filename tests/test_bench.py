@@ -95,6 +95,13 @@ def test_penetration(result):
     assert 0.0 <= res["p95_limit_overshoot_rad"] <= res["worst_limit_overshoot_rad"] < 1.0
     assert res["worst_limit_overshoot_rad"] == max(p["worst_limit_overshoot_by_body_rad"].values())
     assert 0 < p["env_steps"] <= p["episodes"] * p["horizon"]
+    assert set(res["mixes"]) == set(bench.MIXES) and res["mixes"]["flat_mix"] == p
+    for name, m in res["mixes"].items():  # box corners and terrain corners, both measured
+        assert 0.0 <= m["p95_vertex_penetration_m"] <= m["worst_vertex_penetration_m"] < 0.5, name
+        assert m["worst_vertex_penetration_m"] == max(m["worst_vertex_by_terrain_m"].values())
+        assert m["nonfinite_episodes"] == round(m["frac_nonfinite"] * m["episodes"])
+    assert res["mixes"]["obstacle_mix"]["terrains"] == [n for n, _ in bench.obstacle_mix()]
+    assert res["nonfinite_episodes"] == sum(m["nonfinite_episodes"] for m in res["mixes"].values())
 
 
 def test_ga(result):
