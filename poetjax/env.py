@@ -1,4 +1,4 @@
-"""The bipedal-walker episode: reset / step / observation / reward / termination (REFERENCE §2).
+"""The bipedal-walker episode: reset / step / observation / reward / termination (docs/spec.md §2).
 
 gymnax-style and pure: ``reset(key, legs, env_params)`` builds a fresh terrain and body and takes
 the zero-action first step (with the random push); ``step(state, action)`` advances one 20 ms env

@@ -31,7 +31,7 @@ from poetjax.constraints import (CONTACT_ROWS, CONTACT_SLOP, HINGE_DOFS, LIMIT_R
                                  NUM_ROWS, NUM_SLOTS)
 from poetjax.morphology import DEFAULT_LEGS, SCALE
 
-# ---- constants of the original walker (REFERENCE §1), SI units unless stated -----------------
+# ---- constants of the original walker (docs/spec.md §1), SI units unless stated -----------------
 FPS = 50
 DT = 0.01  # physics time step (Box2D original: one 20 ms step per frame)
 SUBSTEPS = 2  # physics steps per env step: 2 x 10 ms = 20 ms

@@ -1,0 +1,158 @@
+"""`python -m experiments.ga_walk`: does the paper's GA evolve walkers? Summary, curves, best walker.
+
+Usage::
+
+    python -m experiments.static --preset cpu --seed 0 --out runs/ga_walk/s0     # the runs
+    python -m experiments.ga_walk runs/ga_walk/s0 runs/ga_walk/s1 --out docs/ga_walk --export
+
+Reads Static run directories (any preset; each may still be running or be resumed later) and
+writes under ``--out``:
+
+* ``summary.json``: per run ``seed``, its settings (population, horizon, rollouts), ``generations``,
+  ``first_generation_200`` (the first generation whose fresh best reached ``CRITERION``, or
+  null), ``final_fresh_best``, ``best_fresh_best``, ``env_steps`` and ``wall_seconds`` summed
+  over its records, and ``legs`` (8,) of the last generation's best body;
+* ``curves.png``: best, mean and fresh best fitness per generation of every run;
+* with ``--export``: ``walker.npz`` (``weights`` (2720,), ``legs`` (8,)): of the run with the
+  highest fresh best, the population of its latest checkpoint's ``TOP`` fittest individuals
+  re-scored with 4 fresh 1000-step rollouts, the best of them; then checked on 4 more fresh
+  1000-step rollouts with a key neither the run nor the choice saw (``walker.json``, as
+  ``experiments.walker_check`` writes it) and drawn (``walker.gif``).
+
+A record's ``fresh_best`` is the best individual going into that generation re-evaluated with
+4 new rollouts (the GA's first step; ``GenStats.fresh_best``): what POET would score.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from poetjax import runfiles
+
+CRITERION = 200.0  # POET's reproduction criterion: a fresh 4-rollout mean above it
+TOP = 8  # individuals of the latest checkpoint re-scored to choose the exported walker
+CHOICE_SEED, CHECK_SEED = 1_000_003, 2_000_003  # keys no run uses (runs fold method ids in)
+
+
+def summarise(run_dir: Path) -> dict:
+    """The summary entry of one run directory (see the module docstring)."""
+    cfg = runfiles.read_config(run_dir)
+    recs = [r for r in runfiles.read_metrics(run_dir) if r.get("generation", 0) > 0]
+    fresh = [r.get("fresh_best") for r in recs]
+    first = next((r["generation"] for r, f in zip(recs, fresh) if f is not None and f >= CRITERION),
+                 None)
+    ga = cfg["config"]["ga"]
+    valid = [f for f in fresh if f is not None]
+    return {"run": run_dir.name, "seed": cfg["run"]["seed"], "preset": cfg["run"].get("preset"),
+            "pop_size": ga["pop_size"], "rollouts": ga.get("rollouts", 4),
+            "horizon": cfg["run"].get("max_steps"), "generations": len(recs),
+            "first_generation_200": first,
+            "final_fresh_best": recs[-1].get("fresh_best") if recs else None,
+            "best_fresh_best": max(valid) if valid else None,
+            "final_best": recs[-1]["best_fitness"] if recs else None,
+            "env_steps": int(sum(r.get("env_steps", 0) for r in recs)),
+            "wall_seconds": round(float(sum(r.get("step_seconds", 0.0) for r in recs)), 1),
+            "legs": recs[-1]["best_legs"] if recs else None}
+
+
+def plot(runs: list[Path], path: Path) -> None:
+    """curves.png: best, mean and fresh best per generation, one colour per run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 5))
+    for i, d in enumerate(runs):
+        recs = [r for r in runfiles.read_metrics(d) if r.get("generation", 0) > 0]
+        g = [r["generation"] for r in recs]
+        c = f"C{i}"
+        get = lambda k: [np.nan if r.get(k) is None else r[k] for r in recs]
+        ax.plot(g, get("best_fitness"), c, lw=1.0, label=f"{d.name}: best (this generation)")
+        ax.plot(g, get("fresh_best"), c, lw=2.0, alpha=0.6, label=f"{d.name}: fresh best")
+        ax.plot(g, get("mean_fitness"), c, lw=1.0, ls=":", label=f"{d.name}: mean")
+    ax.axhline(CRITERION, color="k", lw=0.8, ls="--", label="POET's criterion (200)")
+    ax.set_xlabel("generation")
+    ax.set_ylabel("fitness (mean return of 4 rollouts)")
+    ax.set_title("Static GA on flat ground: bodies and controllers evolving")
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _latest_population(run_dir: Path):
+    """(weights (P, 2720), legs (P, 8), stored fitness (P,)) of the run's latest checkpoint."""
+    import jax
+
+    from poetjax import checkpoint
+    from poetjax.methods import METHODS
+    from poetjax.run import presets
+
+    saved = runfiles.read_config(run_dir)
+    method = METHODS[saved["method"]]
+    cfg = presets.config_from_saved(saved["method"], saved)
+    state, _ = checkpoint.restore(run_dir, method.init(jax.random.PRNGKey(0), cfg))
+    return (np.asarray(state.pop.weights), np.asarray(state.pop.legs),
+            np.asarray(state.pop.fitness))
+
+
+def export(run_dir: Path, out: Path) -> dict:
+    """walker.npz / .json / .gif of ``run_dir``'s best individual (see the module docstring)."""
+    import jax
+    import jax.numpy as jnp
+
+    from experiments import walker_check
+    from poetjax import env, evaluate, terrain
+
+    weights, legs, fitness = _latest_population(run_dir)
+    top = np.argsort(-np.where(np.isfinite(fitness), fitness, -np.inf))[:TOP]
+    print(f"[ga_walk] re-scoring the {len(top)} fittest of {run_dir}'s latest checkpoint "
+          f"(4 fresh 1000-step rollouts each; compiling the evaluation first)", flush=True)
+    score = evaluate.evaluate(jax.random.PRNGKey(CHOICE_SEED), jnp.asarray(weights[top]),
+                              jnp.asarray(legs[top]), terrain.flat(), 4, env.MAX_STEPS)
+    best = int(top[int(np.argmax(np.asarray(score)))])
+    npz = out / "walker.npz"
+    np.savez(npz, weights=weights[best].astype(np.float32), legs=legs[best].astype(np.float32))
+    print(f"[ga_walk] checking individual {best} on 4 more fresh rollouts", flush=True)
+    res = walker_check.main([str(npz), "--out", str(npz), "--gif", str(out / "walker.gif"),
+                             "--seed", str(CHECK_SEED)])
+    res.update(source=str(run_dir), individual=best,
+               choice_scores=[float(v) for v in np.asarray(score)])
+    runfiles.write_json_atomic(npz.with_suffix(".json"), res)
+    return res
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("runs", nargs="+", type=Path, help="Static run directories")
+    ap.add_argument("--out", type=Path, required=True, help="directory for the summary and plots")
+    ap.add_argument("--export", action="store_true", help="also export and check the best walker")
+    a = ap.parse_args(argv)
+    for d in a.runs:
+        if not (d / runfiles.CONFIG_FILE).is_file():
+            ap.error(f"{d} is invalid: not a run directory (no {runfiles.CONFIG_FILE})")
+    a.out.mkdir(parents=True, exist_ok=True)
+    summary = {"criterion": CRITERION, "runs": [summarise(d) for d in a.runs]}
+    plot(a.runs, a.out / "curves.png")
+    if a.export:
+        from poetjax import compile_cache
+
+        compile_cache.enable()
+        best = max(a.runs, key=lambda d: summarise(d)["best_fresh_best"] or -np.inf)
+        summary["walker"] = export(best, a.out)
+    runfiles.write_json_atomic(a.out / "summary.json", summary)
+    for r in summary["runs"]:
+        print(f"[ga_walk] {r['run']}: seed {r['seed']}, P {r['pop_size']}, {r['generations']} "
+              f"generations, fresh best {r['final_fresh_best']} (max {r['best_fresh_best']}), "
+              f"first >= 200 at {r['first_generation_200']}, {r['env_steps']:.3g} env-steps, "
+              f"{r['wall_seconds'] / 3600:.2f} h", flush=True)
+    return summary
+
+
+if __name__ == "__main__":
+    main()
