@@ -31,17 +31,18 @@ def parser(method: str) -> argparse.ArgumentParser:
     a("--budget", type=int, default=None, help="optional cap on the total evaluations (default: "
       "none; the run stops at whichever of --generations / --budget comes first)")
     a("--generations", type=int, default=None, help="stop after this many generations in total "
-      f"(default: the preset's, paper {G['paper']}, quick {G['quick']}, smoke {G['smoke']}; may be "
+      f"(default: the preset's, paper {G['paper']}, cpu {G['cpu']}, quick {G['quick']}, smoke "
+      f"{G['smoke']}; may be "
       "raised on --resume)")
     a("--out", type=str, default=None, help="run directory (default runs/<name>)")
     a("--resume", type=str, default=None, metavar="RUN_DIR",
       help="continue the run in RUN_DIR from its latest checkpoint")
     a("--preset", choices=PRESETS, default=None, help="default paper")
     a("--checkpoint-every", type=int, default=None,
-      help="checkpoint every N generations (default: paper 10, quick 5, smoke 2)")
+      help="checkpoint every N generations (default: paper 10, cpu 5, quick 5, smoke 2)")
     a("--keep", type=int, default=None, help="checkpoints kept (default 3)")
     a("--max-steps", type=int, default=None,
-      help="episode horizon in steps (default: paper 1000, quick 400, smoke 100)")
+      help="episode horizon in steps (default: paper and cpu 1000, quick 400, smoke 100)")
     a("--optimizer", choices=optimizers.NAMES, default=None,
       help="agent optimiser: ga (the paper's GA on body + controller, default) or es (OpenAI-ES "
            "on the controller, fixed default body, as Wang et al.'s POET)")

@@ -7,6 +7,10 @@ config.json's ``run.limit`` says which govern: ``"generations"`` or ``"generatio
 
 * ``paper``: the paper's values (P = 192, 4 rollouts, 1000-step episodes, 1000 generations: a
   Static run's 384 000 evaluations, and POET's root pair trains as long with up to 20 pairs).
+* ``cpu``: the paper's GA, episodes and criteria (horizon 1000, 4 rollouts, POET's 200 / 50-300,
+  RRI's 150) with P = 64, at most 4 POET pairs (20 children, creation every 20, transfer every 5
+  generations), 150 generations: sized for a 3-method x 3-seed study in about 12-15 hours of a
+  2-core CPU (docs/ga_walk/README.md says what the GA does at this population).
 * ``quick``: for a CPU: P = 32, 400-step episodes, fewer POET pairs/children, thresholds scaled by
   the horizon (400/1000), 50 generations (a quick POET run is about an hour on a 2-core CPU;
   docs/benchmark.md "Run time" says how that was estimated).
@@ -27,12 +31,12 @@ import jax
 
 from poetjax import es, ga, methods, optimizers, runfiles
 
-PRESETS = ("paper", "quick", "smoke")
-GENERATIONS = {"paper": 1000, "quick": 50, "smoke": 16}  # the run length of every method
+PRESETS = ("paper", "cpu", "quick", "smoke")
+GENERATIONS = {"paper": 1000, "cpu": 150, "quick": 50, "smoke": 16}  # every method's run length
 LIMITS = ("generations", "generations or budget")  # config.json run.limit
-HORIZON = {"paper": 1000, "quick": 400, "smoke": 100}
-CHECKPOINT_EVERY = {"paper": 10, "quick": 5, "smoke": 2}
-ES_PAIRS = {"paper": 256, "quick": 32, "smoke": 8}  # K: 2K + 1 evaluations per ES generation
+HORIZON = {"paper": 1000, "cpu": 1000, "quick": 400, "smoke": 100}
+CHECKPOINT_EVERY = {"paper": 10, "cpu": 5, "quick": 5, "smoke": 2}
+ES_PAIRS = {"paper": 256, "cpu": 64, "quick": 32, "smoke": 8}  # K: 2K + 1 evaluations per ES generation
 KEEP = 3  # checkpoints kept by default
 # The longest episode horizon accepted (--max-steps): 10x the paper's 1000 steps, 200 s of simulated
 # time at 50 FPS, in which even a walker at 0.45 m/s reaches the flag (88.7 m); beyond it an episode
@@ -73,11 +77,13 @@ def build_config(method, preset: str, budget: int | None = None,
     if preset not in PRESETS:
         raise ValueError(f"--preset = {preset!r} is invalid: must be one of {PRESETS}")
     scale = HORIZON[preset] / 1000.0
-    gcfg = {"paper": ga.GAConfig(), "quick": ga.GAConfig(pop_size=32),
+    gcfg = {"paper": ga.GAConfig(), "cpu": ga.GAConfig(pop_size=64),
+            "quick": ga.GAConfig(pop_size=32),
             "smoke": ga.GAConfig(pop_size=8)}[preset]
     extra = {} if budget is None else {"budget": int(budget)}
     if m.name == "poet":
         kw = {"paper": {},
+              "cpu": dict(max_pairs=4, create_every=20, archive_capacity=128),
               "quick": dict(max_pairs=8, num_children=8, create_every=20,
                             repro_threshold=200.0 * scale, mc_low=50.0 * scale,
                             mc_high=300.0 * scale, archive_capacity=256),
@@ -85,7 +91,7 @@ def build_config(method, preset: str, budget: int | None = None,
                             repro_threshold=-90.0, mc_low=-200.0, mc_high=400.0,
                             archive_capacity=64)}[preset]
     elif m.name == "rri":
-        kw = {"paper": {}, "quick": {"harden_threshold": 150.0 * scale},
+        kw = {"paper": {}, "cpu": {}, "quick": {"harden_threshold": 150.0 * scale},
               "smoke": {"harden_threshold": -50.0}}[preset]
     else:
         kw = {}
