@@ -652,7 +652,7 @@ def run(args: argparse.Namespace) -> dict:
         pen = bench_penetration(jax.random.fold_in(k_pen, len(res.get("mixes", {}))),
                                 args.pen_batch, pen_steps, mix)
         res.setdefault("mixes", {})[name] = pen
-        print(f"[bench] {name}: corners p95 {pen['p95_penetration_m']:.3f} m, worst "
+        print(f"[bench] {name} penetration: corners p95 {pen['p95_penetration_m']:.3f} m, worst "
               f"{pen['worst_penetration_m']:.3f} m; terrain corners p95 "
               f"{pen['p95_vertex_penetration_m']:.3f} m, worst "
               f"{pen['worst_vertex_penetration_m']:.3f} m over {pen['episodes']} episodes; "
@@ -760,7 +760,7 @@ def table(res: dict) -> str:
     lines.append("")
     for name, p in res["mixes"].items():
         lines.append(
-            f"{name} ({p['episodes']} random-controller episodes, horizon {p['horizon']}, mean "
+            f"{name} penetration ({p['episodes']} random-controller episodes, horizon {p['horizon']}, mean "
             f"length {p['mean_length']:.0f}): corners p95 {p['p95_penetration_m']:.3f} m, worst "
             f"{p['worst_penetration_m']:.3f} m; terrain corners p95 "
             f"{p['p95_vertex_penetration_m']:.3f} m, worst {p['worst_vertex_penetration_m']:.3f} m; "

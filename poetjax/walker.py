@@ -67,7 +67,8 @@ MOTOR_SPEED = np.array([SPEED_HIP, SPEED_KNEE, SPEED_HIP, SPEED_KNEE], np.float3
 # Each leg segment (links 1..4 = thigh_l, shin_l, thigh_r, shin_r) collides as its Box2D box w x h:
 # its contact candidates are the box's four corners (top -w/2, top +w/2, bottom -w/2, bottom +w/2)
 # against the terrain polyline and the two convex terrain corners deepest in (or nearest to) the box
-# (a stump's edge against a shin's side). The NUM_SLOTS deepest of the NUM_CAND candidates get constraint rows each substep.
+# (a stump's edge against a shin's side). The NUM_SLOTS deepest of the NUM_CAND candidates get
+# constraint rows each substep.
 SEG_LINK = np.array([1, 2, 3, 4])
 CAND_PER_SEG = 6  # 4 box corners, then 2 terrain corners
 NUM_CAND = 4 * CAND_PER_SEG
@@ -78,8 +79,8 @@ CORNER_T = np.array([0.0, 0.0, -1.0, -1.0], np.float32)  # times h, along its z 
 NUM_LAM = 2 * NUM_CAND + 8
 CORNER_CANDS = np.flatnonzero(np.arange(NUM_CAND) % CAND_PER_SEG < 4)  # (16,) box corners
 VERTEX_CANDS = np.flatnonzero(np.arange(NUM_CAND) % CAND_PER_SEG >= 4)  # (8,) terrain corners
-SHIN_CANDS = np.concatenate([np.arange(CAND_PER_SEG, 2 * CAND_PER_SEG),
-                             np.arange(3 * CAND_PER_SEG, 4 * CAND_PER_SEG)]).reshape(2, CAND_PER_SEG)
+SHIN_CANDS = np.stack([np.arange(CAND_PER_SEG, 2 * CAND_PER_SEG),  # (2, CAND_PER_SEG) per shin
+                       np.arange(3 * CAND_PER_SEG, 4 * CAND_PER_SEG)])
 
 
 def _polygon_mass(poly: np.ndarray, density: float):
