@@ -25,13 +25,8 @@ CONTACT_ROWS = slice(0, 2 * NUM_SLOTS)
 LIMIT_ROWS = slice(2 * NUM_SLOTS, 2 * NUM_SLOTS + 4)
 MOTOR_ROWS = slice(2 * NUM_SLOTS + 4, NUM_ROWS)
 _ROW = range(NUM_ROWS)
-# Gauss-Seidel visiting order: motors, then limits, then contacts (the last visited hold best).
-# The hinges' (limit, motor) pairs are visited HINGE_VISITS times per sweep: on a light leg the
-# hinge rows couple strongly through M^-1 and 8 single visits left a free-swinging hip 6 rad/s off
-# its servo target, which the next substeps amplified into the non-finite episodes (design.md).
-HINGE_VISITS = 2
-ROW_ORDER = (tuple(_ROW[MOTOR_ROWS]) * HINGE_VISITS + tuple(_ROW[LIMIT_ROWS])
-             + tuple(_ROW[CONTACT_ROWS]))
+# Gauss-Seidel visiting order: motors, then limits, then contacts (the last visited hold best)
+ROW_ORDER = tuple(_ROW[MOTOR_ROWS]) + tuple(_ROW[LIMIT_ROWS]) + tuple(_ROW[CONTACT_ROWS])
 # each hinge's limit row is colinear with its motor row: solved as exact pairs (solver._pair)
 PAIRS = tuple(zip(_ROW[LIMIT_ROWS], _ROW[MOTOR_ROWS]))
 UNIT_ROWS = tuple(zip(_ROW[MOTOR_ROWS], HINGE_DOFS))  # a motor row is the unit vector of its dof
