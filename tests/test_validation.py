@@ -125,8 +125,8 @@ def _set(path, value):
     ("config.ga.crowding", "determinstic", "GAConfig.crowding = 'determinstic' is invalid: must be "
                                            "one of ('deterministic', 'rtr')"),
     ("run.seed", -3, "run.seed = -3 is invalid: must be an int in [0, "),
-    ("run.preset", "huge", "run.preset = 'huge' is invalid: must be one of ('paper', 'quick', "
-                           "'smoke')"),
+    ("run.preset", "huge", "run.preset = 'huge' is invalid: must be one of ('paper', 'cpu', "
+                           "'quick', 'smoke')"),
     ("run.max_steps", KeyError, "missing field run.max_steps (an int in [1, 10000])"),
     ("options.checkpoint_every", 0, "options.checkpoint_every = 0 is invalid: must be an int >= 1"),
     ("options.generations", -2, "options.generations = -2 is invalid: must be null or an integer "
