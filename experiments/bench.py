@@ -376,10 +376,10 @@ def bench_ga(key: jax.Array, pop_size: int, rollouts: int, max_steps: int, label
     params = terrain.flat()
     compiled, trace_s, xla_s = _aot(gen, k1, pop, params)
     (pop1, _), first_s = _timed(compiled, k1, pop, params)
-    # the AOT program takes exactly its inputs' layout: the output population's may differ on
-    # several devices (XLA picks it), so it is laid out as the input was (the runner's stored
-    # programs fix theirs: replicated in and out)
-    pop1 = jax.device_put(pop1, jax.tree.map(lambda a: a.sharding, pop))
+    # the AOT program takes exactly the input layout it was compiled for; on several devices the
+    # output population's layout (XLA's choice) differs from it, so it is laid out as required
+    # (the runner's stored programs fix theirs: replicated in and out)
+    pop1 = jax.device_put(pop1, compiled.input_shardings[0][1])
     (_, st), run_s = _timed(compiled, k2, pop1, params)
     return {
         "label": label, "pop_size": pop_size, "rollouts": rollouts, "max_steps": max_steps,
