@@ -1,0 +1,27 @@
+"""experiments.ga_walk on a real run directory (Static, smoke preset, the stand-in evaluation):
+the summary's counts and first-200 generation come from metrics.jsonl, and the curves are drawn."""
+
+import json
+
+import poetjax
+from experiments import ga_walk
+from poetjax import runfiles
+
+
+def test_summary_and_curves_of_a_static_run(tmp_path):
+    run = tmp_path / "static-seed3"
+    poetjax.train("static", preset="smoke", seed=3, out=run, evaluation="stand-in",
+                  overrides={"generations": 3})
+    recs = [r for r in runfiles.read_metrics(run) if r["generation"] > 0]
+    s = ga_walk.summarise(run)
+    assert (s["seed"], s["pop_size"], s["horizon"], s["generations"]) == (3, 8, 100, 3)
+    assert s["final_fresh_best"] == recs[-1]["fresh_best"] and s["legs"] == recs[-1]["best_legs"]
+    assert s["env_steps"] == sum(r["env_steps"] for r in recs)
+    assert s["wall_seconds"] > 0.0
+    fresh = [r["fresh_best"] for r in recs]
+    want = next((r["generation"] for r, f in zip(recs, fresh) if f >= ga_walk.CRITERION), None)
+    assert s["first_generation_200"] == want and s["best_fresh_best"] == max(fresh)
+    out = ga_walk.main([str(run), "--out", str(tmp_path / "docs")])
+    assert (tmp_path / "docs" / "curves.png").stat().st_size > 10_000
+    saved = json.loads((tmp_path / "docs" / "summary.json").read_text())
+    assert saved["runs"] == [s] == out["runs"] and saved["criterion"] == 200.0
