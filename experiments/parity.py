@@ -243,8 +243,7 @@ def limp_walker(steps: int = max(LIMP_STEPS)) -> dict:
         q0, qd0 = box2d_generalized(e)
         s = _step_one(initial_states(_flat_y()[None], [0.0]), jnp.zeros(4))
         if start == "box2d_reset":
-            s = s.replace(phys=walker.Physics(q=jnp.asarray(q0)[None], qd=jnp.asarray(qd0)[None],
-                                              lam=jnp.zeros((1, walker.NUM_LAM))))
+            s = s.replace(phys=physics_of(q0, qd0))
         ground = float(b2.bw.TERRAIN_HEIGHT)
         gh, gk, ph, pk = [q0[1] - ground], [q0[[4, 6]]], [], []
         ph.append(float(s.phys.q[0, 1]) - ground)
@@ -350,8 +349,7 @@ def heuristic_tracking(start: int = 30, steps: int = 70, seed: int = 0) -> dict:
     hp = copy.deepcopy(hg)
     q0, qd0 = box2d_generalized(e)
     base = _step_one(initial_states(_flat_y()[None], [0.0]), jnp.zeros(4))
-    s = base.replace(phys=walker.Physics(q=jnp.asarray(q0)[None], qd=jnp.asarray(qd0)[None],
-                                         lam=jnp.zeros((1, walker.NUM_LAM))))
+    s = base.replace(phys=physics_of(q0, qd0))
     op, gaps = og.copy(), []
     for _ in range(int(steps)):
         og, _, term, *_ = e.step(hg.step_heuristic(og))
@@ -385,6 +383,13 @@ def box2d_generalized(e: b2.ParityWalker) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(q, np.float32), np.asarray(qd, np.float32)
 
 
+def physics_of(q: np.ndarray, qd: np.ndarray) -> walker.Physics:
+    """poetjax's physics state (batch of 1) at generalised q, qd (7,), e.g. a Box2D state from
+    ``box2d_generalized``; no stored constraint forces (a cold warm start)."""
+    return walker.Physics(q=jnp.asarray(q)[None], qd=jnp.asarray(qd)[None],
+                          lam=jnp.zeros((1, walker.NUM_LAM)))
+
+
 def one_step_gaps(steps: int = STANCE_STEPS) -> dict:
     """Per-dof RMS gap of poetjax's generalised velocities after one env step from Box2D's own
     state, along Box2D's held-stance run (flat, push 0): {steps, dofs, rms_qd_gap: {all,
@@ -399,8 +404,7 @@ def one_step_gaps(steps: int = STANCE_STEPS) -> dict:
         q0, qd0 = box2d_generalized(e)
         obs, *_ = e.step(a)
         _, qd1 = box2d_generalized(e)
-        ph = walker.Physics(q=jnp.asarray(q0)[None], qd=jnp.asarray(qd0)[None],
-                            lam=jnp.zeros((1, walker.NUM_LAM)))
+        ph = physics_of(q0, qd0)
         s = base.replace(phys=ph)
         warm = _step_one(s, jnp.asarray(a)).phys.lam
         nxt = _step_one(s.replace(phys=ph.replace(lam=warm)), jnp.asarray(a))

@@ -243,18 +243,17 @@ def _eval_fn(rollouts_: int, max_steps: int, devices: int = 1, slots: int | None
     def eval_fn(key, weights, legs, env_params):
         return evaluate(key, weights, legs, env_params, rollouts_, max_steps, devices, slots)
 
-    def with_nonfinite(key, weights, legs, env_params):
-        """(fitness (P,), nonfinite (P,) int32: episodes whose physics went non-finite)."""
-        st = episodes(key, weights, legs, env_params, rollouts_, max_steps, devices, slots)
-        return ordered_mean(st.ret), st.nonfinite.sum(-1, dtype=jnp.int32)
-
-    eval_fn.__name__ = f"eval_fn_r{rollouts_}_t{max_steps}" + (f"_d{devices}" if devices > 1 else "")
     def with_counts(key, weights, legs, env_params):
         """(fitness (P,), nonfinite (P,) int32, env steps (P,) int32 of each one's episodes)."""
         st = episodes(key, weights, legs, env_params, rollouts_, max_steps, devices, slots)
         return (ordered_mean(st.ret), st.nonfinite.sum(-1, dtype=jnp.int32),
                 st.length.sum(-1, dtype=jnp.int32))
 
+    def with_nonfinite(key, weights, legs, env_params):
+        """(fitness (P,), nonfinite (P,) int32: episodes whose physics went non-finite)."""
+        return with_counts(key, weights, legs, env_params)[:2]
+
+    eval_fn.__name__ = f"eval_fn_r{rollouts_}_t{max_steps}" + (f"_d{devices}" if devices > 1 else "")
     eval_fn.with_nonfinite = with_nonfinite
     eval_fn.with_counts = with_counts
     return eval_fn

@@ -189,8 +189,9 @@ def eval_with_nonfinite(key: jax.Array, weights: jax.Array, legs: jax.Array, env
                         eval_fn: EvalFn) -> Evaluation:
     """One ``eval_fn`` call: ``Evaluation(raw fitness (P,) float32, nonfinite () int32)``.
 
-    ``nonfinite`` = the episodes whose physics went non-finite (``eval_fn.with_nonfinite``, if the
-    eval_fn has it; 0 otherwise) plus the fitness values that are not finite (NaN / inf).
+    ``nonfinite`` = the episodes whose physics went non-finite (``eval_fn.with_counts`` or
+    ``eval_fn.with_nonfinite``, if the eval_fn has one; 0 otherwise) plus the fitness values that
+    are not finite (NaN / inf); ``env_steps`` from ``with_counts`` (0 without it).
     """
     counts, fn = getattr(eval_fn, "with_counts", None), getattr(eval_fn, "with_nonfinite", None)
     steps = jnp.int32(0)
