@@ -617,7 +617,7 @@ def run(args: argparse.Namespace) -> dict:
         "loadavg_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
         "compilation_cache_dir": jax.config.jax_compilation_cache_dir or None,
         "dt": walker.DT, "substeps": walker.SUBSTEPS, "sweeps": constraints.SOLVER_SWEEPS,
-        "lock_sweeps": constraints.LOCK_SWEEPS,
+        "lock_passes": constraints.LOCK_PASSES,
         "weight_scale": WEIGHT_SCALE, "terrains": [name for name, _ in terrain_mix()],
         "body_kinds": list(BODY_KINDS), "steps": steps, "batches": batches,
     }
@@ -744,7 +744,7 @@ def table(res: dict) -> str:
     d = res["device"]
     lines = [
         f"device {d['platform']} ({d['device_kind']}), {res['cores']} cores, jax {d['jax_version']}; "
-        f"dt {res['dt']} s x {res['substeps']} substeps, {res['lock_sweeps']} welded + {res['sweeps']} PGS sweeps"
+        f"dt {res['dt']} s x {res['substeps']} substeps, {res['lock_passes']} welded + 1 full PGS pass of {res['sweeps']} sweeps"
         + ("  [QUICK]" if res["quick"] else ""),
         "",
         "| batch | steps | env-steps/s | compile s | 1st call s | timed s | peak MiB | fell |",

@@ -4,8 +4,8 @@ start and full projected Gauss-Seidel (``solve``), and the position correction a
 ``walker.substep`` builds the rows (R = NUM_ROWS, each a (NQ,) row of J): 2 per contact slot
 (pyramid edges n +- mu t, or one speculative row), one limit and one motor row per hinge; this
 module turns them into forces, Box2D's split of velocity and position iterations (docs/design.md).
-The settings here are read at trace time: an override script sets ``constraints.LOCK_PASSES`` etc.
-before the first step is compiled.
+The constants here are the physics, not switches: nothing overrides them at run time, and a change
+is a source edit, which changes the traced program and so the compilation cache's key.
 """
 
 from __future__ import annotations
@@ -32,10 +32,8 @@ PAIRS = tuple(zip(_ROW[LIMIT_ROWS], _ROW[MOTOR_ROWS]))
 UNIT_ROWS = tuple(zip(_ROW[MOTOR_ROWS], HINGE_DOFS))  # a motor row is the unit vector of its dof
 
 # ---- solver settings: sweeps, and Box2D's slops and position-correction limits ----------------
-SOLVER_SWEEPS = 8  # projected Gauss-Seidel sweeps per substep, from the welded warm start
-LOCK_SWEEPS = 8  # sweeps of the welded warm start (solve); 0 = warm start from lam only
-LOCK_PASSES = 2  # welded solves: the second without the welds the first found pulling
-RELOCK_SWEEPS = 8  # sweeps of the second, warm-started from the first
+SOLVER_SWEEPS = 8  # projected Gauss-Seidel sweeps of every pass of ``solve`` (welded and full)
+LOCK_PASSES = 2  # welded solves before the full one: the second without the welds the first found pulling
 POSITION_SWEEPS = 8  # sweeps of the position correction's projected solve
 SWEEP_UNROLL = 2  # sweeps per loop trip of every PGS scan: bit-identical, fewer trips (design.md)
 CONTACT_SLOP = 0.0025  # m of skin overlap left uncorrected (Box2D's feet rest 1.75 cm up)
@@ -78,19 +76,17 @@ def position_correction(minv, row_n, dist, side, pos_l, qd, dt):
 
 
 def solve(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_l, welded, dt):
-    """Constraint forces (NUM_ROWS,): LOCK_PASSES welded solves, then the full PGS (SOLVER_SWEEPS)
-    warm-started from their guess. A welded solve (``weld_pass``) holds the hinges in ``welded``
+    """Constraint forces (NUM_ROWS,): LOCK_PASSES welded solves, then the full PGS warm-started
+    from their guess, SOLVER_SWEEPS sweeps each. A welded solve (``weld_pass``) holds the hinges in ``welded``
     (4,) at their limit velocity (side * target_l) and solves by PGS in the reduced coordinates
     (their dofs eliminated from minv (7, 7)); the welds' torques become the limit forces. A leg
     welded to the hull moves with the hull's mass, which plain Gauss-Seidel at a 360:1 hull/leg
     mass ratio propagates only over many sweeps. A weld whose torque comes out pulling (< 0) is
     let go in the next pass: left to the full PGS, such a weld's contact forces, sized for a leg
     fused to the hull, once flung a 0.015 kg knee to 47 rad/s within its SOLVER_SWEEPS.
-    The full solve is a welded pass with nothing welded, so when every pass has the same sweeps
-    the passes run as one scan: one compiled PGS instead of LOCK_PASSES + 1 (compile time)."""
-    sweeps = ([LOCK_SWEEPS] + [RELOCK_SWEEPS] * (LOCK_PASSES - 1) if LOCK_SWEEPS else []) + [
-        SOLVER_SWEEPS]
-    last = len(sweeps) - 1
+    The full solve is a welded pass with nothing welded, so the passes run as one scan: one
+    compiled PGS instead of LOCK_PASSES + 1 (compile time)."""
+    last = LOCK_PASSES
     none = jnp.zeros(4, bool)
     args = (mm, minv, qf, rows, reg, aref, lo, hi, active)
     ent = solver.entries(rows)  # shared by every pass: extracted once
@@ -98,19 +94,13 @@ def solve(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_
     def locks(k, locked, lim):  # pass k's welds: the first's, those still pushing, none at last
         return jnp.where(k == last, none, jnp.where(k == 0, welded, locked & (lim > 0.0)))
 
-    if len(set(sweeps)) == 1 and last > 0:
-        def body(carry, k):
-            guess, lim, locked = carry
-            locked = locks(k, locked, lim)
-            guess, lim = weld_pass(*args, ent, guess, qd, side, target_l, locked, sweeps[0], dt)
-            return (guess, lim, locked), None
-
-        (guess, _, _), _ = jax.lax.scan(body, (lam0, jnp.zeros(4), welded), jnp.arange(last + 1))
-        return guess
-    guess, lim, locked = lam0, jnp.zeros(4), welded
-    for k, n in enumerate(sweeps):
+    def body(carry, k):
+        guess, lim, locked = carry
         locked = locks(k, locked, lim)
-        guess, lim = weld_pass(*args, ent, guess, qd, side, target_l, locked, n, dt)
+        guess, lim = weld_pass(*args, ent, guess, qd, side, target_l, locked, SOLVER_SWEEPS, dt)
+        return (guess, lim, locked), None
+
+    (guess, _, _), _ = jax.lax.scan(body, (lam0, jnp.zeros(4), welded), jnp.arange(last + 1))
     return guess
 
 

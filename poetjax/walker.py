@@ -23,7 +23,7 @@ from brax import kinematics
 from brax import math as bmath
 from brax.generalized import base as gbase
 from brax.generalized import dynamics, integrator, mass
-from brax.generalized.constraint import _imp_aref, point_jacobian
+from brax.generalized.constraint import point_jacobian
 from brax.io import mjcf
 
 from poetjax import constraints, contacts, solver
@@ -50,16 +50,13 @@ KNEE_LIMIT = (-1.6, -0.1)
 SPEED_HIP, SPEED_KNEE = 4.0, 6.0
 MOTOR_TORQUE = 80.0
 FRICTION = float(np.sqrt(2.5 * 0.2))  # Box2D mixes frictions by geometric mean: terrain 2.5, legs 0.2
-SOLREF = (2 * DT, 1.0)  # time constant >= 2 dt is the stable minimum of soft constraints
-SOLIMP = (0.99, 0.99, 0.001, 0.5, 2.0)  # near-hard contacts: light legs carry a 5.4 kg hull
 SPECULATIVE_MARGIN = 0.25  # m
-CONTACT_BAUMGARTE = 0.2  # hard rows' velocity push-out without POSITION_SOLVE; 0: MuJoCo soft rows
 CONTACT_SKIN = 0.02  # m: Box2D's polygon radius + edge radius; contact acts within it
 SPECULATIVE_DEPTH = 0.001  # m inside the skin a speculative row lets its corner land (< CONTACT_SLOP)
 LIMIT_MARGIN = 0.1  # rad: a limit this close may not be crossed within a substep (speculative)
-LIMIT_BAUMGARTE = 0.2  # velocity push-back of a violated limit without POSITION_SOLVE
-POSITION_SOLVE = True  # Box2D's split: overlaps and violated limits corrected in positions after
-# the step (constraints.position_correction), not by velocity added to the rows (docs/design.md)
+# Box2D's split: the rows are velocity constraints (a touching corner may not close in further, a
+# violated limit may not be violated further); overlaps and violated limits are corrected in
+# positions after the step (constraints.position_correction), not by velocity added to the rows
 
 LIMIT_LO = np.array([HIP_LIMIT[0], KNEE_LIMIT[0], HIP_LIMIT[0], KNEE_LIMIT[0]], np.float32)
 LIMIT_HI = np.array([HIP_LIMIT[1], KNEE_LIMIT[1], HIP_LIMIT[1], KNEE_LIMIT[1]], np.float32)
@@ -366,35 +363,24 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     side = jnp.where(pmin < pmax, 1.0, -1.0)
     rows_l = constraints.limit_rows(side)
     act_l = pos_l < LIMIT_MARGIN
-    push_back = 0.0 if POSITION_SOLVE else LIMIT_BAUMGARTE
-    target_l = -jnp.where(pos_l >= 0.0, pos_l, push_back * pos_l) / DT
+    target_l = -jnp.where(pos_l >= 0.0, pos_l, 0.0 * pos_l) / DT  # a violated limit: held (signed 0)
     aref_l = (target_l - side * qd[HINGE_DOFS]) / DT  # (target_l - rows_l @ qd) / DT
 
-    # --- soft contact reference accelerations (MuJoCo solref/solimp) -----------------------
-    params = jnp.array(SOLREF + SOLIMP)
-    imp, aref_c = jax.vmap(_imp_aref, in_axes=(None, 0, 0))(params, pos_c, vel_c)
-    if CONTACT_BAUMGARTE:  # hard rows: a touching corner may not close in further (Box2D's
-        # velocity constraint); its overlap past CONTACT_SLOP is removed by the position solve
-        # or, without it, pushed out at CONTACT_BAUMGARTE of its depth per step as velocity
-        push_out = 0.0 if POSITION_SOLVE else CONTACT_BAUMGARTE
-        v_out = -push_out * jnp.minimum(pos_c + CONTACT_SLOP, 0.0) / DT
-        aref_c = (v_out - vel_c) / DT
-        imp = jnp.ones_like(imp)  # unregularised (measured better than keeping imp's 1 %)
-    aref_c = jnp.where(spec_r, aref_spec, aref_c)
-    reg_c = jnp.where(spec_r, 0.0, (1.0 - imp) / imp)  # times diag(A) below
+    # --- hard contact rows: a touching corner may not close in further (Box2D's velocity
+    # constraint), unregularised; its overlap past CONTACT_SLOP is removed by the position solve
+    # (v_zero: the signed zero these rows have always had, -0.0 or +0.0 by depth; the chaotic
+    # episodes carry even a zero's sign, so it is kept and the step stays bit-identical)
+    v_zero = -0.0 * jnp.minimum(pos_c + CONTACT_SLOP, 0.0)
+    aref_c = jnp.where(spec_r, aref_spec, (v_zero - vel_c) / DT)
     rows_s = jnp.concatenate([rows_c, rows_l])
     aref_s = jnp.concatenate([aref_c, aref_l])
-    reg_s = jnp.concatenate([reg_c, jnp.zeros(4)])
 
     # --- motors: velocity servo with a torque cap (Box2D's motor), solved with the rest -----
     rows_m = jnp.eye(NQ)[HINGE_DOFS]
     aref_m = (target - qd[HINGE_DOFS]) / DT
 
     rows = jnp.concatenate([rows_s, rows_m])  # (NUM_ROWS, 7)
-    reg = None  # hard rows (CONTACT_BAUMGARTE) carry no regularisation
-    if not CONTACT_BAUMGARTE:  # soft rows: reg_s times the diagonal of rows @ minv @ rows.T
-        diag_a = jnp.einsum("ik,kl,il->i", rows_s, minv, rows_s)
-        reg = jnp.concatenate([reg_s * diag_a, jnp.zeros(4)])
+    reg = None  # hard rows carry no regularisation
     active = jnp.concatenate([act_c, act_l, jnp.ones(4, bool)])
     inf = jnp.full(rows_s.shape[0], jnp.inf)
     lo = jnp.concatenate([jnp.zeros(rows_s.shape[0]), -cap])
@@ -408,10 +394,9 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     st = st.replace(qf_smooth=qf, qf_constraint=solver.matvec(rows.T, lam))
     st = integrator.integrate(sys, st)
     dq = DT * st.qd  # the step's own position change (linearised)
-    if POSITION_SOLVE:
-        fix = constraints.position_correction(minv, row_n, dist, side, pos_l, st.qd, DT)
-        st = st.replace(q=st.q + fix)
-        dq = dq + fix
+    fix = constraints.position_correction(minv, row_n, dist, side, pos_l, st.qd, DT)
+    st = st.replace(q=st.q + fix)
+    dq = dq + fix
     stored = jnp.zeros((NUM_CAND, 2)).at[sel].set(lam[CONTACT_ROWS].reshape(NUM_SLOTS, 2))
     after = dist + solver.matvec(row_n, dq)
     dist_out = dist_all.at[sel].set(jnp.minimum(dist, after))

@@ -44,8 +44,8 @@ def test_throughput_fields(result):
     res, stdout = result
     assert res["cores"] == os.cpu_count() and res["cores"] >= 1
     assert res["device"]["platform"] and res["device"]["device_kind"]
-    assert (res["dt"], res["substeps"], res["sweeps"], res["lock_sweeps"]) == (
-        walker.DT, walker.SUBSTEPS, constraints.SOLVER_SWEEPS, constraints.LOCK_SWEEPS)
+    assert (res["dt"], res["substeps"], res["sweeps"], res["lock_passes"]) == (
+        walker.DT, walker.SUBSTEPS, constraints.SOLVER_SWEEPS, constraints.LOCK_PASSES)
     assert res["batches"] == list(BATCHES) and res["steps"] == 10
     for b in BATCHES:
         r = res["throughput"][str(b)]
