@@ -7,10 +7,11 @@ config.json's ``run.limit`` says which govern: ``"generations"`` or ``"generatio
 
 * ``paper``: the paper's values (P = 192, 4 rollouts, 1000-step episodes, 1000 generations: a
   Static run's 384 000 evaluations, and POET's root pair trains as long with up to 20 pairs).
-* ``cpu``: the paper's GA, episodes and criteria (horizon 1000, 4 rollouts, POET's 200 / 50-300,
-  RRI's 150) with P = 64, at most 4 POET pairs (20 children, creation every 20, transfer every 5
-  generations), 150 generations: sized for a 3-method x 3-seed study in about 12-15 hours of a
-  2-core CPU (docs/ga_walk/README.md says what the GA does at this population).
+* ``cpu``: the paper's GA, episodes and criteria (P = 192, horizon 1000, 4 rollouts, POET's
+  200 / 50-300, RRI's 150) with at most 4 POET pairs (20 children, creation every 20, transfer
+  every 5 generations) and 200 generations. P = 192 rather than fewer: on a 2-core CPU a
+  generation's fixed cost per step makes P 64 cost 140 ms per evaluation against P 192's 90, and
+  P 64 stood still longer (docs/ga_walk/README.md).
 * ``quick``: for a CPU: P = 32, 400-step episodes, fewer POET pairs/children, thresholds scaled by
   the horizon (400/1000), 50 generations (a quick POET run is about an hour on a 2-core CPU;
   docs/benchmark.md "Run time" says how that was estimated).
@@ -32,7 +33,7 @@ import jax
 from poetjax import es, ga, methods, optimizers, runfiles
 
 PRESETS = ("paper", "cpu", "quick", "smoke")
-GENERATIONS = {"paper": 1000, "cpu": 150, "quick": 50, "smoke": 16}  # every method's run length
+GENERATIONS = {"paper": 1000, "cpu": 200, "quick": 50, "smoke": 16}  # every method's run length
 LIMITS = ("generations", "generations or budget")  # config.json run.limit
 HORIZON = {"paper": 1000, "cpu": 1000, "quick": 400, "smoke": 100}
 CHECKPOINT_EVERY = {"paper": 10, "cpu": 5, "quick": 5, "smoke": 2}
@@ -77,7 +78,7 @@ def build_config(method, preset: str, budget: int | None = None,
     if preset not in PRESETS:
         raise ValueError(f"--preset = {preset!r} is invalid: must be one of {PRESETS}")
     scale = HORIZON[preset] / 1000.0
-    gcfg = {"paper": ga.GAConfig(), "cpu": ga.GAConfig(pop_size=64),
+    gcfg = {"paper": ga.GAConfig(), "cpu": ga.GAConfig(),
             "quick": ga.GAConfig(pop_size=32),
             "smoke": ga.GAConfig(pop_size=8)}[preset]
     extra = {} if budget is None else {"budget": int(budget)}
