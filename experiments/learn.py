@@ -43,7 +43,7 @@ import numpy as np
 
 from experiments import box2d_walker as b2
 from experiments import es_numpy
-from poetjax import devices, env, es, evaluate, morphology, terrain
+from poetjax import compile_cache, devices, env, es, evaluate, morphology, terrain
 from poetjax.runfiles import write_json_atomic
 from poetjax.jsonable import jsonable
 from poetjax.ordered import ordered_mean
@@ -107,6 +107,9 @@ class PoetjaxSide:
 
         def eval_fn(key, weights, legs, env_params):
             if self._compiled is None:  # compile time is kept out of the generation's wall time
+                print(f"[learn] the episode program ({weights.shape[0]} controllers): tracing and "
+                      f"compiling it (30-90 s on a CPU, less from the compilation cache "
+                      f"{compile_cache.directory()})", flush=True)
                 t0 = time.perf_counter()
                 self._compiled = self.episodes.lower(key, weights, legs, env_params).compile()
                 seen["compile_s"] = time.perf_counter() - t0
@@ -357,6 +360,7 @@ def parse(argv=None):
 def main(argv=None) -> dict:
     a = parse(argv)
     a.devices = devices.use_all_cores(a.devices)  # before jax starts: one host device per core
+    compile_cache.enable()  # a rerun or --resume loads the episode program
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     settings = {k: getattr(a, k) for k in FIXED}

@@ -57,7 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import box2d_walker as b2
-from poetjax import contacts, env, morphology, policy, terrain, walker
+from poetjax import compile_cache, contacts, env, morphology, policy, terrain, walker
 
 STANCE_STEPS = 60
 REST_STEP = 25
@@ -567,15 +567,18 @@ def main(argv=None) -> dict:
         ap.error(f"--max-steps = {a.max_steps} is invalid: must be >= 1")
     res = {"physics": {"poetjax_commit": _commit(), "sources_sha256": physics_fingerprint(),
                        "gymnasium": __import__("gymnasium").__version__}}
+    where = compile_cache.enable()  # a rerun loads every section's programs
     t0 = time.perf_counter()
-    res["stance"] = settled_stance()
-    res["limp"] = limp_walker()
-    res["gait"] = scripted_gait()
-    res["heuristic"] = heuristic_walk()
-    res["tracking"] = heuristic_tracking()
-    res["one_step"] = one_step_gaps()
+    sections = [("stance", settled_stance), ("limp", limp_walker), ("gait", scripted_gait),
+                ("heuristic", heuristic_walk), ("tracking", heuristic_tracking),
+                ("one_step", one_step_gaps)]
     if not a.skip_random:
-        res["random"] = random_controllers(a.controllers, a.seed, a.processes, a.max_steps)
+        sections.append(("random", lambda: random_controllers(a.controllers, a.seed, a.processes,
+                                                              a.max_steps)))
+    for i, (name, run) in enumerate(sections):
+        print(f"[parity] {i + 1}/{len(sections)} {name}: both simulators (poetjax compiles its "
+              f"programs first: 20-60 s on a CPU, less from the cache {where})", flush=True)
+        res[name] = run()
     res["seconds"] = time.perf_counter() - t0
     print(table(res), flush=True)
     if a.json:

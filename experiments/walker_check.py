@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from poetjax import env, evaluate, morphology, policy, terrain
+from poetjax import compile_cache, env, evaluate, morphology, policy, terrain
 from poetjax.runfiles import write_json_atomic
 
 CRITERION = 200.0  # POET's "solved": mean return over 4 rollouts of 1000 steps, flat ground
@@ -127,6 +127,9 @@ def main(argv=None) -> dict:
                              f"the default body {morphology.DEFAULT_LEGS.tolist()} only")
     except ValueError as e:
         raise SystemExit(str(e))
+    where = compile_cache.enable()  # a second check loads the episode program
+    print(f"[walker] {a.rollouts} episodes of {a.steps} steps: compiling the episode program first "
+          f"(20-60 s on a CPU, less from the cache {where})", flush=True)
     res = check(weights, legs, a.seed, a.rollouts, a.steps)
     if a.box2d:
         res["box2d"] = box2d_check(weights, a.seed, a.rollouts, a.steps)
