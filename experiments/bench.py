@@ -387,6 +387,9 @@ def bench_ga(key: jax.Array, pop_size: int, rollouts: int, max_steps: int, label
         "max_env_steps_per_generation": 2 * pop_size * rollouts * max_steps,
         "compile_s": trace_s + xla_s, "trace_s": trace_s, "xla_compile_s": xla_s,
         "first_call_s": first_s, "seconds_per_generation": run_s,
+        # what the generation stepped: a run's later generations, whose populations stand and walk,
+        # step more (a generation's cost follows its summed episode lengths, up to the maximum)
+        "env_steps": int(st.env_steps), "env_steps_per_s": int(st.env_steps) / run_s,
         "best_fitness": float(st.best_fitness), "devices": n_devices,
         # per eval call and device: split_rows pads the P individuals to a multiple of the devices
         "queue_slots": evaluate.queue_slots(-(-pop_size // n_devices) * rollouts),

@@ -110,6 +110,9 @@ def test_ga(result):
     assert g["label"] == "quick (reduced)"
     assert (g["pop_size"], g["rollouts"], g["max_steps"]) == (8, 4, 20)
     assert g["evaluations_per_generation"] == 2 * 8
+    # the timed generation's summed episode lengths: 2P evaluations x 4 episodes of 1..20 steps
+    assert 2 * 8 * 4 <= g["env_steps"] <= g["max_env_steps_per_generation"] == 2 * 8 * 4 * 20
+    assert g["env_steps_per_s"] == g["env_steps"] / g["seconds_per_generation"]
     assert _finite_pos(res["ga_seconds_per_generation"])
     assert res["ga_seconds_per_generation"] == g["seconds_per_generation"]
     assert res["ga_settings"] == {"label": "quick (reduced)", "pop_size": 8, "rollouts": 4,
