@@ -4,10 +4,10 @@ broken by an API change fails CI.
 The kernel runs with ``POETJAX_NB_SMALL=1`` (the notebooks' smallest settings), the repository's
 JAX compilation cache (inherited from conftest's environment) and ``POETJAX_NB_OUT`` in a temporary
 directory, so nothing is written into the repository. Outputs are not stored back: the
-committed notebooks hold the outputs of a run with their default settings (01_walker) or, for
-03_study, ``POETJAX_NB_SMALL=1`` (the stand-in evaluation), so a reader sees the pictures without
-running anything; a notebook committed with its outputs cleared (02_poet, rewritten to call
-``poetjax.train``) is exempt from that until it is executed again. Under
+committed notebooks hold the outputs of a run with their default settings (01_walker) or with
+``POETJAX_NB_SMALL=1`` (02_poet: a smoke POET run; 03_study: the stand-in evaluation), so a reader
+sees the pictures without running anything; a notebook committed with its outputs cleared (after
+a change to the code it calls) is exempt from that until it is executed again. Under
 ``POETJAX_NB_SMALL`` from a cold compilation cache on 2 idle CPU cores, 01_walker takes ~10-25 s
 and 02_poet ~90 s, nearly all of it tracing and compiling the physics (2-3x that when the cores are
 heavily shared); with a warm cache about 10 s and 30 s.
