@@ -421,24 +421,42 @@ def generation(key: jax.Array, pop: Population, env_params: Any, cfg: GAConfig,
     if p != cfg.pop_size:
         raise ValueError(f"population has {p} individuals but cfg.pop_size = {cfg.pop_size}")
     k_eval, k_tour, k_shuf, k_cross, k_mut, k_child, k_crowd = jax.random.split(key, 7)
+    breed_keys = (k_tour, k_shuf, k_cross, k_mut)
+
+    def evaluate_then_breed(target, k):
+        """Evaluate ``target``; its children are the next target (used after the first pass)."""
+        evaluated, ev = _evaluate_counted(k, target, env_params, eval_fn)
+        counts = (jnp.asarray(ev.nonfinite, jnp.int32), jnp.asarray(ev.env_steps, jnp.int32))
+        return _breed(breed_keys, evaluated, cfg)[2], (evaluated, counts)
 
     best_in = jnp.argmax(_clean(pop.fitness))  # the best going in (by its stored fitness)
-    pop, ev_pop = _evaluate_counted(k_eval, pop, env_params, eval_fn)
-    winners = jax.random.permutation(k_shuf, tournament(k_tour, pop.fitness, p, cfg.tournament_size))
-    idx_a, idx_b = winners[: p // 2], winners[p // 2:]
+    # steps 1 and 4 as one loop of two passes (the population, then its children): the program
+    # holds the episode loop once, not twice, which halves the generation's compile time; each
+    # pass computes what the two calls did (tests/test_ga.py checks it against them)
+    _, (both, (nonfinite, env_steps)) = jax.lax.scan(evaluate_then_breed, pop,
+                                                      jnp.stack([k_eval, k_child]))
+    pop, children = _take(both, 0), _take(both, 1)
+    idx_a, idx_b, _ = _breed(breed_keys, pop, cfg)
     parents_a, parents_b = _take(pop, idx_a), _take(pop, idx_b)
-
-    c1, c2 = crossover(k_cross, parents_a, parents_b)
-    children = _interleave(c1, c2)
-    w, l = mutate(k_mut, children.weights, children.legs, cfg)
-    children, ev_child = _evaluate_counted(
-        k_child, Population(weights=w, legs=l, fitness=children.fitness), env_params, eval_fn)
     c1, c2 = _take(children, slice(0, None, 2)), _take(children, slice(1, None, 2))
 
     new_pop = crowd(parents_a, parents_b, c1, c2, cfg, k_crowd, pop=pop, idx_a=idx_a, idx_b=idx_b)
-    return new_pop, stats(new_pop, 2 * p, ev_pop.nonfinite + ev_child.nonfinite,
-                          fresh_best=pop.fitness[best_in],
-                          env_steps=ev_pop.env_steps + ev_child.env_steps)
+    return new_pop, stats(new_pop, 2 * p, nonfinite.sum(), fresh_best=pop.fitness[best_in],
+                          env_steps=env_steps.sum())
+
+
+def _breed(keys, pop: Population, cfg: GAConfig):
+    """Steps 2-3 of ``generation`` on an evaluated population, keys (tournament, shuffle,
+    crossover, mutation): (parent indices idx_a, idx_b (P/2,), the P mutated children, in pair
+    order: child 1 and 2 of pair 0, then of pair 1, ...)."""
+    k_tour, k_shuf, k_cross, k_mut = keys
+    p = pop.fitness.shape[0]
+    winners = jax.random.permutation(k_shuf, tournament(k_tour, pop.fitness, p, cfg.tournament_size))
+    idx_a, idx_b = winners[: p // 2], winners[p // 2:]
+    c1, c2 = crossover(k_cross, _take(pop, idx_a), _take(pop, idx_b))
+    children = _interleave(c1, c2)
+    w, l = mutate(k_mut, children.weights, children.legs, cfg)
+    return idx_a, idx_b, Population(weights=w, legs=l, fitness=children.fitness)
 
 
 def make_generation(cfg: GAConfig, eval_fn: EvalFn) -> Callable[[jax.Array, Population, Any],

@@ -372,6 +372,42 @@ def test_generation_vmapped_over_pairs_equals_separate(gen_small):
         np.testing.assert_array_equal(vpop.weights[i], pop_i.weights)  # genes bit-identical
 
 
+def _two_call_generation(key, pop, env_params, cfg, eval_fn):
+    """The generation as two eval_fn calls (the population, then its children): what
+    ``ga.generation``'s two-pass loop must compute."""
+    k_eval, k_tour, k_shuf, k_cross, k_mut, k_child, k_crowd = jax.random.split(key, 7)
+    best_in = jnp.argmax(pop.fitness)
+    pop, ev_pop = ga._evaluate_counted(k_eval, pop, env_params, eval_fn)
+    idx_a, idx_b, children = ga._breed((k_tour, k_shuf, k_cross, k_mut), pop, cfg)
+    children, ev_child = ga._evaluate_counted(k_child, children, env_params, eval_fn)
+    take = lambda p, i: jax.tree.map(lambda x: x[i], p)
+    new = ga.crowd(take(pop, idx_a), take(pop, idx_b), take(children, slice(0, None, 2)),
+                   take(children, slice(1, None, 2)), cfg, k_crowd, pop=pop, idx_a=idx_a,
+                   idx_b=idx_b)
+    return new, ga.stats(new, 2 * pop.fitness.shape[0], ev_pop.nonfinite + ev_child.nonfinite,
+                         fresh_best=pop.fitness[best_in],
+                         env_steps=ev_pop.env_steps + ev_child.env_steps)
+
+
+def test_generation_loop_is_the_two_evaluations_and_traces_the_eval_once(gen_small):
+    """Steps 1 and 4 run as one loop of two passes: the same result as two eval_fn calls, and
+    the eval_fn traced once (the physics' episode loop is compiled once per generation)."""
+    key, pop = jax.random.key(31), ga.init(jax.random.key(32), SMALL)
+    pop = pop.replace(fitness=jax.random.normal(jax.random.key(33), (SMALL.pop_size,)))
+    ref = jax.jit(_two_call_generation, static_argnums=(3, 4))(key, pop, TARGET, SMALL, fake_eval)
+    new = gen_small(key, pop, TARGET)
+    chex.assert_trees_all_close(new, ref, rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(new[0].legs, ref[0].legs)  # the same survivors
+    traced = []
+
+    def counted(k, w, l, t):
+        traced.append(w.shape)
+        return fake_eval(k, w, l, t)
+
+    ga.make_generation(SMALL, counted).lower(key, pop, TARGET)
+    assert traced == [(SMALL.pop_size, policy.NUM_WEIGHTS)]
+
+
 def test_generation_rtr_runs_and_improves():
     cfg = ga.GAConfig(pop_size=16, crowding="rtr", rtr_window=8)
     gen = ga.make_generation(cfg, fake_eval)
