@@ -427,16 +427,16 @@ def generation(key: jax.Array, pop: Population, env_params: Any, cfg: GAConfig,
         """Evaluate ``target``; its children are the next target (used after the first pass)."""
         evaluated, ev = _evaluate_counted(k, target, env_params, eval_fn)
         counts = (jnp.asarray(ev.nonfinite, jnp.int32), jnp.asarray(ev.env_steps, jnp.int32))
-        return _breed(breed_keys, evaluated, cfg)[2], (evaluated, counts)
+        return _breed(breed_keys, evaluated, cfg), (evaluated, counts)
 
     best_in = jnp.argmax(_clean(pop.fitness))  # the best going in (by its stored fitness)
     # steps 1 and 4 as one loop of two passes (the population, then its children): the program
-    # holds the episode loop once, not twice, which halves the generation's compile time; each
+    # holds the episode loop once, not twice (compile 25-30 % shorter, docs/design.md); each
     # pass computes what the two calls did (tests/test_ga.py checks it against them)
     _, (both, (nonfinite, env_steps)) = jax.lax.scan(evaluate_then_breed, pop,
                                                       jnp.stack([k_eval, k_child]))
     pop, children = _take(both, 0), _take(both, 1)
-    idx_a, idx_b, _ = _breed(breed_keys, pop, cfg)
+    idx_a, idx_b = _parents(k_tour, k_shuf, pop, cfg)  # the pairs the children were bred from
     parents_a, parents_b = _take(pop, idx_a), _take(pop, idx_b)
     c1, c2 = _take(children, slice(0, None, 2)), _take(children, slice(1, None, 2))
 
@@ -445,18 +445,22 @@ def generation(key: jax.Array, pop: Population, env_params: Any, cfg: GAConfig,
                           env_steps=env_steps.sum())
 
 
-def _breed(keys, pop: Population, cfg: GAConfig):
-    """Steps 2-3 of ``generation`` on an evaluated population, keys (tournament, shuffle,
-    crossover, mutation): (parent indices idx_a, idx_b (P/2,), the P mutated children, in pair
-    order: child 1 and 2 of pair 0, then of pair 1, ...)."""
-    k_tour, k_shuf, k_cross, k_mut = keys
+def _parents(k_tour, k_shuf, pop: Population, cfg: GAConfig):
+    """Step 2 of ``generation``: the parent indices idx_a, idx_b (P/2,) of the P/2 pairs."""
     p = pop.fitness.shape[0]
     winners = jax.random.permutation(k_shuf, tournament(k_tour, pop.fitness, p, cfg.tournament_size))
-    idx_a, idx_b = winners[: p // 2], winners[p // 2:]
+    return winners[: p // 2], winners[p // 2:]
+
+
+def _breed(keys, pop: Population, cfg: GAConfig) -> Population:
+    """Steps 2-3 of ``generation`` on an evaluated population, keys (tournament, shuffle,
+    crossover, mutation): the P mutated children, in pair order (child 1 and 2 of pair 0, ...)."""
+    k_tour, k_shuf, k_cross, k_mut = keys
+    idx_a, idx_b = _parents(k_tour, k_shuf, pop, cfg)
     c1, c2 = crossover(k_cross, _take(pop, idx_a), _take(pop, idx_b))
     children = _interleave(c1, c2)
     w, l = mutate(k_mut, children.weights, children.legs, cfg)
-    return idx_a, idx_b, Population(weights=w, legs=l, fitness=children.fitness)
+    return Population(weights=w, legs=l, fitness=children.fitness)
 
 
 def make_generation(cfg: GAConfig, eval_fn: EvalFn) -> Callable[[jax.Array, Population, Any],

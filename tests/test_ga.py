@@ -378,7 +378,8 @@ def _two_call_generation(key, pop, env_params, cfg, eval_fn):
     k_eval, k_tour, k_shuf, k_cross, k_mut, k_child, k_crowd = jax.random.split(key, 7)
     best_in = jnp.argmax(pop.fitness)
     pop, ev_pop = ga._evaluate_counted(k_eval, pop, env_params, eval_fn)
-    idx_a, idx_b, children = ga._breed((k_tour, k_shuf, k_cross, k_mut), pop, cfg)
+    idx_a, idx_b = ga._parents(k_tour, k_shuf, pop, cfg)
+    children = ga._breed((k_tour, k_shuf, k_cross, k_mut), pop, cfg)
     children, ev_child = ga._evaluate_counted(k_child, children, env_params, eval_fn)
     take = lambda p, i: jax.tree.map(lambda x: x[i], p)
     new = ga.crowd(take(pop, idx_a), take(pop, idx_b), take(children, slice(0, None, 2)),
