@@ -13,6 +13,7 @@ import jax.numpy as jnp
 
 _EPS = 1e-9
 FAR = 1e3  # the distance of a candidate that is switched off
+RUN = 4  # the longest run of repeated points of a terrain polyline (terrain.POINTS_PER_STEP)
 
 
 def _window(tx: jax.Array, x_lo: jax.Array, size: int, back: int = 1) -> jax.Array:
@@ -43,7 +44,9 @@ def sphere_contact(tx: jax.Array, ty: jax.Array, centre: jax.Array, radius: jax.
     from the ground towards the sphere; point (2,) is the deepest point of the sphere (the contact
     position used for the Jacobian).
     """
-    idx = _window(tx, centre[0] - radius, window, back=2)
+    # back past a whole run of repeated points: a pit's wall is one slot's run (top, then its
+    # bottom repeated), and a centre just past it once saw only the bottom's copies, not the wall
+    idx = _window(tx, centre[0] - radius, window, back=RUN + 1)
     # x and y kept apart (no trailing axis of 2): the same arithmetic vectorises ~1.5x faster
     # the ground goes on flat before the polyline's first point: without this segment a foot
     # reaching past x = tx[0] below its height measured a deep contact with that end point
@@ -70,7 +73,6 @@ def sphere_contact(tx: jax.Array, ty: jax.Array, centre: jax.Array, radius: jax.
     return dist, n, centre - radius * n
 
 
-RUN = 4  # the longest run of repeated points of a terrain polyline (terrain.POINTS_PER_STEP)
 CONVEX_TURN = 0.05  # rad: a terrain vertex whose edges turn downwards by more is a corner
 
 

@@ -52,6 +52,8 @@ MOTOR_TORQUE = 80.0
 FRICTION = float(np.sqrt(2.5 * 0.2))  # Box2D mixes frictions by geometric mean: terrain 2.5, legs 0.2
 SPECULATIVE_MARGIN = 0.25  # m
 CONTACT_SKIN = 0.02  # m: Box2D's polygon radius + edge radius; contact acts within it
+SWEEP_TOL = 0.005  # m: a predicted contact this much deeper than the linear one replaces it
+SWEEP_ANGLE = 0.1  # rad: ... when its normal differs by more (another feature of the terrain)
 SPECULATIVE_DEPTH = 0.001  # m inside the skin a speculative row lets its corner land (< CONTACT_SLOP)
 LIMIT_MARGIN = 0.1  # rad: a limit this close may not be crossed within a substep (speculative)
 # Box2D's split: the rows are velocity constraints (a touching corner may not close in further, a
@@ -262,6 +264,41 @@ def candidates(tx, ty, legs, x: brax_base.Transform):
     return cat(dc, dv), cat(nc, nv), cat(pc, pv)
 
 
+def _frame_coords(p, o, ex, ez):
+    """Coordinates (u, t) of world points p (C, 2) in per-candidate frames (C, 2 each)."""
+    rel = p - o
+    return (rel * ex).sum(-1), (rel * ez).sum(-1)
+
+
+def swept_candidates(sys, tx, ty, legs, x: brax_base.Transform, q, qd):
+    """``candidates`` with Box2D's continuous collision: a leg point that the step's motion would
+    carry into a terrain feature other than its nearest one (a shin swung into a stair's riser,
+    a foot across a stump's side) gets that feature instead, as a speculative contact.
+
+    The pose at the end of the step is predicted from the current velocities (q + DT qd). Where a
+    candidate there lies deeper than its current contact's linear prediction by SWEEP_TOL and
+    faces another way (normals apart by more than SWEEP_ANGLE), it is replaced by the predicted
+    contact: its normal, its body point mapped back to the current pose, and the gap now along
+    that normal (>= the skin: a speculative row, never a touching one). Touching candidates are
+    kept. On flat ground every normal is the ground's, so nothing is replaced."""
+    dist, normal, point = candidates(tx, ty, legs, x)
+    xp, _ = kinematics.forward(sys, q + DT * qd, qd)
+    dist_p, normal_p, point_p = candidates(tx, ty, legs, xp)
+    seg = np.repeat(np.arange(4), CAND_PER_SEG)
+    o, ex, ez = (a[seg] for a in segment_frames(x))
+    op, exp_, ezp = (a[seg] for a in segment_frames(xp))
+    u, t = _frame_coords(point, o, ex, ez)  # the current points, carried to the predicted pose
+    moved = op + u[:, None] * exp_ + t[:, None] * ezp
+    lin = dist + (normal * (moved - point)).sum(-1)
+    up, tp = _frame_coords(point_p, op, exp_, ezp)  # the predicted points, back in the current pose
+    back = o + up[:, None] * ex + tp[:, None] * ez
+    gap_p = jnp.maximum(dist_p - (normal_p * (point_p - back)).sum(-1), CONTACT_SKIN)
+    swept = ((dist >= CONTACT_SKIN) & (dist_p < lin - SWEEP_TOL)
+             & ((normal_p * normal).sum(-1) < np.cos(SWEEP_ANGLE)))
+    pick = lambda a, b: jnp.where(swept.reshape((-1,) + (1,) * (a.ndim - 1)), b, a)
+    return pick(dist, gap_p), pick(normal, normal_p), pick(point, back)
+
+
 @flax.struct.dataclass
 class Physics:
     """Physics state of one walker: q, qd (7,) and the previous constraint forces (NUM_LAM,):
@@ -328,7 +365,7 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     # touching one; one within SPECULATIVE_MARGIN above the ground gets one frictionless
     # speculative row that forbids closing the gap by more than dist in this step (stops fast
     # impacts at the surface). Warm start: each candidate's own forces of the last substep.
-    dist_all, normal_all, point_all = candidates(tx, ty, legs, x)
+    dist_all, normal_all, point_all = swept_candidates(sys, tx, ty, legs, x, q, qd)
     dist_all = dist_all - CONTACT_SKIN  # gap to the contact surface (Box2D's skins)
     sel = jnp.sort(jax.lax.top_k(-dist_all, NUM_SLOTS)[1])
     dist, normal, point = dist_all[sel], normal_all[sel], point_all[sel]

@@ -1,6 +1,8 @@
 """Terrain corners against the sides of the leg boxes (walker.candidates' terrain-corner contacts):
 a shin coming down by its side onto a stump's top corners, a stair's nose or a pit's rim rests on
-them, and a walker pushed into a stump is stopped by it, on the full physics step."""
+them, a walker pushed into a stump is stopped by it, and a leg thrown fast at a wall is stopped at
+its face (the swept contacts: Box2D's continuous collision), on the full physics
+step."""
 
 from __future__ import annotations
 
@@ -86,3 +88,25 @@ def test_a_walker_pushed_into_a_stump_is_stopped_by_it():
     assert max(past) < 0.0, past
     assert float(s.phys.q[0]) > sx - 0.2  # the hull did move on towards and over it
     assert float(s.max_pen) < 0.03 and float(s.max_vpen) < 0.03
+
+
+def test_a_leg_thrown_fast_at_a_wall_is_stopped_at_its_face():
+    """The default walker 4 cm above a tread, a 1.5 m wall 5 cm ahead of its front foot, thrown
+    at it at 8 m/s (8 cm per 10 ms substep). The front foot's nearest feature is the tread, so
+    only the swept contacts see the wall coming at it: no leg box corner gets more than 1 cm into
+    the terrain (2.2 cm without them) and none below the wall's top passes its face."""
+    q = jnp.array([X, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    c = _corners(q).reshape(-1, 2)
+    q = q.at[1].set(G - c[:, 1].min() + walker.CONTACT_SKIN + 0.02)
+    rx, top = float(c[:, 0].max()) + walker.CONTACT_SKIN + 0.05, G + 1.5
+    s = _state([(0, G), (rx, G), (rx, top), (100, top)], q)
+    s = s.replace(phys=s.phys.replace(qd=s.phys.qd.at[0].set(8.0)))
+    past = []
+    for _ in range(6):
+        s = STEP(s, jnp.zeros(4))
+        c = _corners(s.phys.q).reshape(-1, 2)
+        low = c[c[:, 1] < top - 0.03]
+        past.append((low[:, 0] - rx).max() if len(low) else -1.0)
+    assert not bool(s.done)
+    assert max(past) < 0.0, past
+    assert float(s.max_pen) < 0.01, float(s.max_pen)

@@ -122,6 +122,23 @@ def test_sphere_contact_flat_and_wall():
     assert d < -0.5  # deep inside the solid: signed distance is negative
 
 
+def test_sphere_contact_sees_a_pit_wall_behind_a_run_of_repeated_points():
+    """terrain.generate pads every grid slot to POINTS_PER_STEP points by repeating one: a pit's
+    near wall is a slot (rim top, then its bottom three times). A point 1 cm past that wall, high
+    in the pit, is 1 cm from the wall, not 0.5 m from the floor (the window once began inside the
+    run and saw only the bottom's copies)."""
+    pts = [(4.5, 1.0)] * 4 + [(5.0, 1.0)] + [(5.0, 0.0)] * 3 + [(5.5, 0.0)] * 4 + [(6.0, 0.0)] * 4
+    tx, ty = (jnp.asarray(np.array(v, np.float32)) for v in zip(*pts))
+    tx = jnp.concatenate([tx, jnp.full(16, 6.0)])
+    ty = jnp.concatenate([ty, jnp.zeros(16)])
+    d, n, _ = contacts.sphere_contact(tx, ty, jnp.array([5.01, 0.5]), jnp.float32(0.0))
+    np.testing.assert_allclose(d, 0.01, atol=1e-5)
+    np.testing.assert_allclose(n, [1.0, 0.0], atol=1e-5)
+    d, n, _ = contacts.sphere_contact(tx, ty, jnp.array([4.99, 0.9]), jnp.float32(0.0))
+    np.testing.assert_allclose(d, -0.01, atol=1e-5)  # inside the rim: out through the wall
+    np.testing.assert_allclose(n, [1.0, 0.0], atol=1e-5)
+
+
 def test_raycast_and_hull_overlap_analytic():
     tx, ty = _flat(200, 0.0)
     origin = jnp.array([2.0, 1.0])
