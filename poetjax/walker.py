@@ -264,39 +264,35 @@ def candidates(tx, ty, legs, x: brax_base.Transform):
     return cat(dc, dv), cat(nc, nv), cat(pc, pv)
 
 
-def _frame_coords(p, o, ex, ez):
-    """Coordinates (u, t) of world points p (C, 2) in per-candidate frames (C, 2 each)."""
-    rel = p - o
-    return (rel * ex).sum(-1), (rel * ez).sum(-1)
+def swept_candidates(tx, ty, legs, x: brax_base.Transform, xd: brax_base.Motion):
+    """``candidates`` with Box2D's continuous collision: a box corner that the step's motion
+    would carry into a terrain feature other than its nearest one (a shin swung into a stair's
+    riser, a foot across a pit's wall) gets that feature instead, as a speculative contact.
 
-
-def swept_candidates(sys, tx, ty, legs, x: brax_base.Transform, q, qd):
-    """``candidates`` with Box2D's continuous collision: a leg point that the step's motion would
-    carry into a terrain feature other than its nearest one (a shin swung into a stair's riser,
-    a foot across a stump's side) gets that feature instead, as a speculative contact.
-
-    The pose at the end of the step is predicted from the current velocities (q + DT qd). Where a
-    candidate there lies deeper than its current contact's linear prediction by SWEEP_TOL and
-    faces another way (normals apart by more than SWEEP_ANGLE), it is replaced by the predicted
-    contact: its normal, its body point mapped back to the current pose, and the gap now along
-    that normal (>= the skin: a speculative row, never a touching one). Touching candidates are
-    kept. On flat ground every normal is the ground's, so nothing is replaced."""
+    Each corner is moved on by DT times its current velocity (xd: the links' world motion). Where
+    it lands deeper than its current contact's linear prediction by SWEEP_TOL, against a
+    feature facing another way (normals more than SWEEP_ANGLE apart), it takes the predicted
+    contact's normal, and its gap now along that normal (at least the skin: a speculative row,
+    never a touching one); touching corners are kept. On flat ground every normal is the
+    ground's, so nothing is replaced. The terrain corners' own candidates (a stump's edge against
+    a box's side) keep their current geometry: a box side moves no faster than its corners."""
     dist, normal, point = candidates(tx, ty, legs, x)
-    xp, _ = kinematics.forward(sys, q + DT * qd, qd)
-    dist_p, normal_p, point_p = candidates(tx, ty, legs, xp)
-    seg = np.repeat(np.arange(4), CAND_PER_SEG)
-    o, ex, ez = (a[seg] for a in segment_frames(x))
-    op, exp_, ezp = (a[seg] for a in segment_frames(xp))
-    u, t = _frame_coords(point, o, ex, ez)  # the current points, carried to the predicted pose
-    moved = op + u[:, None] * exp_ + t[:, None] * ezp
-    lin = dist + (normal * (moved - point)).sum(-1)
-    up, tp = _frame_coords(point_p, op, exp_, ezp)  # the predicted points, back in the current pose
-    back = o + up[:, None] * ex + tp[:, None] * ez
-    gap_p = jnp.maximum(dist_p - (normal_p * (point_p - back)).sum(-1), CONTACT_SKIN)
-    swept = ((dist >= CONTACT_SKIN) & (dist_p < lin - SWEEP_TOL)
-             & ((normal_p * normal).sum(-1) < np.cos(SWEEP_ANGLE)))
-    pick = lambda a, b: jnp.where(swept.reshape((-1,) + (1,) * (a.ndim - 1)), b, a)
-    return pick(dist, gap_p), pick(normal, normal_p), pick(point, back)
+    now = box_corners(legs, x).reshape(-1, 2)
+    link = np.repeat(SEG_LINK, 4)
+    r = jax.vmap(_to3)(now) - x.pos[link]
+    vel = xd.vel[link] + jnp.cross(xd.ang[link], r)  # (16, 3) world velocities of the corners
+    moved = now + DT * vel[:, jnp.array([0, 2])]
+    dist_p, normal_p, _ = jax.vmap(contacts.sphere_contact, in_axes=(None, None, 0, None))(
+        tx, ty, moved, jnp.float32(0.0))
+    c = jnp.asarray(CORNER_CANDS)
+    d0, n0 = dist[c], normal[c]
+    lin = d0 + (n0 * (moved - now)).sum(-1)
+    gap_p = jnp.maximum(dist_p - (normal_p * (moved - now)).sum(-1), CONTACT_SKIN)
+    swept = ((d0 >= CONTACT_SKIN) & (dist_p < lin - SWEEP_TOL)
+             & ((normal_p * n0).sum(-1) < np.cos(SWEEP_ANGLE)))
+    dist = dist.at[c].set(jnp.where(swept, gap_p, d0))
+    normal = normal.at[c].set(jnp.where(swept[:, None], normal_p, n0))
+    return dist, normal, point
 
 
 @flax.struct.dataclass
@@ -365,7 +361,7 @@ def substep(sys, legs, tx, ty, phys: Physics, target: jax.Array, cap: jax.Array,
     # touching one; one within SPECULATIVE_MARGIN above the ground gets one frictionless
     # speculative row that forbids closing the gap by more than dist in this step (stops fast
     # impacts at the surface). Warm start: each candidate's own forces of the last substep.
-    dist_all, normal_all, point_all = swept_candidates(sys, tx, ty, legs, x, q, qd)
+    dist_all, normal_all, point_all = swept_candidates(tx, ty, legs, x, st.xd)
     dist_all = dist_all - CONTACT_SKIN  # gap to the contact surface (Box2D's skins)
     sel = jnp.sort(jax.lax.top_k(-dist_all, NUM_SLOTS)[1])
     dist, normal, point = dist_all[sel], normal_all[sel], point_all[sel]
