@@ -37,6 +37,20 @@ def _corners(q) -> np.ndarray:
     return np.asarray(walker.box_corners(LEGS, x))
 
 
+def _thrown_at_face(s, speed, face_x, top, steps):
+    """Throw walker ``s`` forward at ``speed`` (m/s) at a face x = face_x below height ``top`` and
+    step it with zero action: the final state and, per step, how far the leg box corners below
+    the top (3 cm margin) reach past the face (m; -1 when none is that low)."""
+    s = s.replace(phys=s.phys.replace(qd=s.phys.qd.at[0].set(speed)))
+    past = []
+    for _ in range(steps):
+        s = STEP(s, jnp.zeros(4))
+        c = _corners(s.phys.q).reshape(-1, 2)
+        low = c[c[:, 1] < top - 0.03]
+        past.append((low[:, 0] - face_x).max() if len(low) else -1.0)
+    return s, past
+
+
 TOP = G + 1.2  # the corner height of every case below
 CASES = {  # polylines whose convex corners at height TOP lie under the folded shins
     "stump": [(0, G), (X - 0.8, G), (X - 0.8, TOP), (X - 0.333, TOP), (X - 0.333, G), (100, G)],
@@ -78,13 +92,7 @@ def test_a_walker_pushed_into_a_stump_is_stopped_by_it():
     a leg (the walker tips over the stump instead)."""
     sx, top = X + 0.5, G + 0.7
     s = _state([(0, G), (sx, G), (sx, top), (sx + 0.467, top), (sx + 0.467, G), (100, G)])
-    s = s.replace(phys=s.phys.replace(qd=s.phys.qd.at[0].set(2.0)))
-    past = []
-    for _ in range(40):
-        s = STEP(s, jnp.zeros(4))
-        c = _corners(s.phys.q).reshape(-1, 2)
-        low = c[c[:, 1] < top - 0.03]
-        past.append((low[:, 0] - sx).max() if len(low) else -1.0)
+    s, past = _thrown_at_face(s, 2.0, sx, top, 40)
     assert max(past) < 0.0, past
     assert float(s.phys.q[0]) > sx - 0.2  # the hull did move on towards and over it
     assert float(s.max_pen) < 0.03 and float(s.max_vpen) < 0.03
@@ -100,13 +108,7 @@ def test_a_leg_thrown_fast_at_a_wall_is_stopped_at_its_face():
     q = q.at[1].set(G - c[:, 1].min() + walker.CONTACT_SKIN + 0.02)
     rx, top = float(c[:, 0].max()) + walker.CONTACT_SKIN + 0.05, G + 1.5
     s = _state([(0, G), (rx, G), (rx, top), (100, top)], q)
-    s = s.replace(phys=s.phys.replace(qd=s.phys.qd.at[0].set(8.0)))
-    past = []
-    for _ in range(6):
-        s = STEP(s, jnp.zeros(4))
-        c = _corners(s.phys.q).reshape(-1, 2)
-        low = c[c[:, 1] < top - 0.03]
-        past.append((low[:, 0] - rx).max() if len(low) else -1.0)
+    s, past = _thrown_at_face(s, 8.0, rx, top, 6)
     assert not bool(s.done)
     assert max(past) < 0.0, past
     assert float(s.max_pen) < 0.01, float(s.max_pen)
