@@ -277,14 +277,14 @@ def swept_candidates(tx, ty, legs, x: brax_base.Transform, xd: brax_base.Motion)
     ground's, so nothing is replaced. The terrain corners' own candidates (a stump's edge against
     a box's side) keep their current geometry: a box side moves no faster than its corners."""
     dist, normal, point = candidates(tx, ty, legs, x)
-    now = box_corners(legs, x).reshape(-1, 2)
+    c = jnp.asarray(CORNER_CANDS)
+    now = point[c]  # a box corner's contact point is the corner itself (radius 0)
     link = np.repeat(SEG_LINK, 4)
     r = jax.vmap(_to3)(now) - x.pos[link]
     vel = xd.vel[link] + jnp.cross(xd.ang[link], r)  # (16, 3) world velocities of the corners
     moved = now + DT * vel[:, jnp.array([0, 2])]
     dist_p, normal_p, _ = jax.vmap(contacts.sphere_contact, in_axes=(None, None, 0, None))(
         tx, ty, moved, jnp.float32(0.0))
-    c = jnp.asarray(CORNER_CANDS)
     d0, n0 = dist[c], normal[c]
     lin = d0 + (n0 * (moved - now)).sum(-1)
     gap_p = jnp.maximum(dist_p - (normal_p * (moved - now)).sum(-1), CONTACT_SKIN)
