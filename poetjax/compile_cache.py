@@ -11,6 +11,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from poetjax import compile_log
+
 ENV = "JAX_COMPILATION_CACHE_DIR"
 MIN_COMPILE_SECS = 1.0  # programs that compile faster are not worth a disk entry
 
@@ -33,4 +35,5 @@ def enable(path: str | os.PathLike | None = None) -> Path:
     jax.config.update("jax_compilation_cache_dir", str(where))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_SECS)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    compile_log.start_from_env()  # $POETJAX_COMPILE_LOG: a ledger of what this process compiles
     return where

@@ -1,0 +1,92 @@
+"""A ledger of the XLA programs a process builds: one JSON line per compile (or cache load).
+
+Set ``POETJAX_COMPILE_LOG=<file>`` and every program that enables the compilation cache
+(``compile_cache.enable``: the CLIs, the report, the bench, the test suite's conftest) appends, for
+each XLA program it compiles or loads, ``{"pid", "program", "seconds", "cache_hit", "trace_s",
+"lower_s"}`` to that file (``trace_s``, ``lower_s``: the tracing and lowering this thread did since
+its previous build, nested functions included). ``python -m experiments.compiles <file>``
+tabulates it: how many distinct programs a run builds, and which of them cost the time.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+
+ENV = "POETJAX_COMPILE_LOG"
+_TRACE = "/jax/core/compile/jaxpr_trace_duration"
+_LOWER = "/jax/core/compile/jaxpr_to_mlir_module_duration"
+_COMPILE = "/jax/core/compile/backend_compile_duration"
+_HIT = "/jax/compilation_cache/cache_hits"
+
+_lock = threading.Lock()
+_started: str | None = None
+_pending: dict = {}  # per thread: the trace / lowering seconds and cache hit of the program being built
+
+
+def start(path: str | os.PathLike) -> None:
+    """Append this process's compiles to ``path`` from now on (once per process; a second call
+    with another path is refused)."""
+    global _started
+    path = os.fspath(path)
+    with _lock:
+        if _started is not None:
+            if _started != path:
+                raise ValueError(f"{ENV}: this process already logs to {_started!r}, not {path!r}")
+            return
+        _started = path
+    from jax import monitoring
+
+    def pending() -> dict:
+        return _pending.setdefault(threading.get_ident(), {"trace_s": 0.0, "lower_s": 0.0,
+                                                           "cache_hit": False})
+
+    def on_event(event: str, **_):
+        if event == _HIT:
+            pending()["cache_hit"] = True
+
+    def on_duration(event: str, secs: float, fun_name: str = "?", **_):
+        if event == _TRACE:
+            pending()["trace_s"] += secs
+        elif event == _LOWER:
+            pending()["lower_s"] += secs
+        elif event == _COMPILE:
+            p = _pending.pop(threading.get_ident(), None) or {"trace_s": 0.0, "lower_s": 0.0,
+                                                              "cache_hit": False}
+            rec = {"pid": os.getpid(), "program": fun_name, "seconds": round(secs, 4),
+                   "cache_hit": p["cache_hit"], "trace_s": round(p["trace_s"], 4),
+                   "lower_s": round(p["lower_s"], 4)}
+            with _lock, open(path, "a") as f:  # one short write per line: safe across processes
+                f.write(json.dumps(rec) + "\n")
+
+    monitoring.register_event_listener(on_event)
+    monitoring.register_event_duration_secs_listener(on_duration)
+
+
+def start_from_env() -> str | None:
+    """``start($POETJAX_COMPILE_LOG)`` where it is set; returns the path or None."""
+    path = os.environ.get(ENV)
+    if path:
+        start(path)
+    return path or None
+
+
+def read(path: str | os.PathLike) -> list[dict]:
+    """The ledger's records, in the order written."""
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def summarise(records: list[dict]) -> list[dict]:
+    """Per program name: builds (compiles + cache loads), compiles, cache hits, seconds compiling,
+    seconds tracing + lowering; dearest first."""
+    by: dict[str, dict] = {}
+    for r in records:
+        s = by.setdefault(r["program"], {"program": r["program"], "builds": 0, "compiles": 0,
+                                         "cache_hits": 0, "compile_s": 0.0, "trace_lower_s": 0.0})
+        s["builds"] += 1
+        s["cache_hits" if r["cache_hit"] else "compiles"] += 1
+        s["compile_s"] += 0.0 if r["cache_hit"] else r["seconds"]
+        s["trace_lower_s"] += r["trace_s"] + r["lower_s"]
+    return sorted(by.values(), key=lambda s: -(s["compile_s"] + s["trace_lower_s"]))

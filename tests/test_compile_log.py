@@ -1,0 +1,54 @@
+"""poetjax.compile_log / experiments.compiles: the ledger records every XLA build of a process,
+compiles and persistent-cache loads told apart, and the table counts them."""
+
+import json
+import os
+import subprocess
+import sys
+
+from experiments import compiles
+from poetjax import compile_log
+
+PROGRAM = """
+import jax, jax.numpy as jnp
+from poetjax import compile_cache
+compile_cache.enable()
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)  # cache even tiny programs
+@jax.jit
+def heavy(x):
+    return jnp.sin(x) * 2.0
+heavy(jnp.ones(3)); heavy(jnp.ones(3)); heavy(jnp.ones(5))
+"""
+
+
+def _run(tmp_path, ledger):
+    env = dict(os.environ, POETJAX_COMPILE_LOG=str(ledger),
+               JAX_COMPILATION_CACHE_DIR=str(tmp_path / "cache"))
+    subprocess.run([sys.executable, "-c", PROGRAM], env=env, check=True, timeout=300)
+
+
+def test_ledger_counts_compiles_then_cache_loads(tmp_path):
+    ledger = tmp_path / "c.jsonl"
+    _run(tmp_path, ledger)  # cold: two shapes -> two compiles (the repeat call builds nothing)
+    first = compile_log.read(ledger)
+    heavy = [r for r in first if r["program"] == "jit(heavy)"]
+    assert len(heavy) == 2 and not any(r["cache_hit"] for r in heavy)
+    assert all(r["seconds"] > 0 and r["trace_s"] >= 0 and r["lower_s"] > 0 for r in heavy)
+    _run(tmp_path, ledger)  # a second process: both come from the persistent cache
+    again = [r for r in compile_log.read(ledger)[len(first):] if r["program"] == "jit(heavy)"]
+    assert len(again) == 2 and all(r["cache_hit"] for r in again)
+    assert len({r["pid"] for r in compile_log.read(ledger)}) == 2
+    row = next(s for s in compile_log.summarise(compile_log.read(ledger)) if s["program"] == "jit(heavy)")
+    assert (row["builds"], row["compiles"], row["cache_hits"]) == (4, 2, 2)
+    assert row["compile_s"] == sum(r["seconds"] for r in heavy)  # cache loads cost no compile
+    totals = compiles.main([str(ledger), "--json", str(tmp_path / "t.json")])
+    assert totals["processes"] == 2 and totals["cache_hits"] >= 2 and totals["compiles"] >= 2
+    assert json.loads((tmp_path / "t.json").read_text())["totals"] == totals
+
+
+def test_one_ledger_per_process(tmp_path):
+    code = ("from poetjax import compile_log\n"
+            f"compile_log.start({str(tmp_path / 'a')!r}); compile_log.start({str(tmp_path / 'a')!r})\n"
+            f"compile_log.start({str(tmp_path / 'b')!r})\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "POETJAX_COMPILE_LOG" in r.stderr and "/a'" in r.stderr
