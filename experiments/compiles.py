@@ -35,10 +35,14 @@ def main(argv=None) -> dict:
     ap.add_argument("ledger", help="a POETJAX_COMPILE_LOG file")
     ap.add_argument("--top", type=int, default=20, help="programs listed (dearest first)")
     ap.add_argument("--json", default=None, help="also write the totals and per-program rows here")
+    ap.add_argument("--by-test", action="store_true",
+                    help="group by the test that built each program (a ledger of the test suite)")
     a = ap.parse_args(argv)
     if a.top < 1:
         ap.error(f"--top must be >= 1, got {a.top}")
     records = compile_log.read(a.ledger)
+    if a.by_test:  # the test's name as the program's: the dearest tests first
+        records = [dict(r, program=r.get("test", "(outside a test)")) for r in records]
     totals, md = table(records, a.top)
     print(", ".join(f"{k} {v}" for k, v in totals.items()))
     print(md)

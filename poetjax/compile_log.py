@@ -3,9 +3,10 @@
 Set ``POETJAX_COMPILE_LOG=<file>`` and every program that enables the compilation cache
 (``compile_cache.enable``: the CLIs, the report, the bench, the test suite's conftest) appends, for
 each XLA program it compiles or loads, ``{"pid", "program", "seconds", "cache_hit", "trace_s",
-"lower_s"}`` to that file (``trace_s``, ``lower_s``: the tracing and lowering this thread did since
-its previous build, nested functions included). ``python -m experiments.compiles <file>``
-tabulates it: how many distinct programs a run builds, and which of them cost the time.
+"lower_s"}`` to that file, with ``"test"`` under pytest (``trace_s``, ``lower_s``: the tracing and
+lowering this thread did since its previous build, nested functions included).
+``python -m experiments.compiles <file>`` tabulates it: how many distinct programs a run builds,
+and which of them cost the time.
 """
 
 from __future__ import annotations
@@ -57,6 +58,8 @@ def start(path: str | os.PathLike) -> None:
             rec = {"pid": os.getpid(), "program": fun_name, "seconds": round(secs, 4),
                    "cache_hit": p["cache_hit"], "trace_s": round(p["trace_s"], 4),
                    "lower_s": round(p["lower_s"], 4)}
+            if os.environ.get("PYTEST_CURRENT_TEST"):  # which test built it (subprocesses inherit it)
+                rec["test"] = os.environ["PYTEST_CURRENT_TEST"].rsplit(" (", 1)[0]
             with _lock, open(path, "a") as f:  # one short write per line: safe across processes
                 f.write(json.dumps(rec) + "\n")
 

@@ -34,6 +34,7 @@ def test_ledger_counts_compiles_then_cache_loads(tmp_path):
     heavy = [r for r in first if r["program"] == "jit(heavy)"]
     assert len(heavy) == 2 and not any(r["cache_hit"] for r in heavy)
     assert all(r["seconds"] > 0 and r["trace_s"] >= 0 and r["lower_s"] > 0 for r in heavy)
+    assert all(r["test"].endswith("::test_ledger_counts_compiles_then_cache_loads") for r in first)
     _run(tmp_path, ledger)  # a second process: both come from the persistent cache
     again = [r for r in compile_log.read(ledger)[len(first):] if r["program"] == "jit(heavy)"]
     assert len(again) == 2 and all(r["cache_hit"] for r in again)
@@ -44,6 +45,8 @@ def test_ledger_counts_compiles_then_cache_loads(tmp_path):
     totals = compiles.main([str(ledger), "--json", str(tmp_path / "t.json")])
     assert totals["processes"] == 2 and totals["cache_hits"] >= 2 and totals["compiles"] >= 2
     assert json.loads((tmp_path / "t.json").read_text())["totals"] == totals
+    by_test = compiles.main([str(ledger), "--by-test"])  # one test built all of them
+    assert by_test["programs"] == 1 and by_test["builds"] == totals["builds"]
 
 
 def test_one_ledger_per_process(tmp_path):
