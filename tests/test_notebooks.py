@@ -3,7 +3,9 @@ broken by an API change fails CI.
 
 The kernel runs with ``POETJAX_NB_SMALL=1`` (the notebooks' smallest settings), the repository's
 JAX compilation cache (inherited from conftest's environment) and ``POETJAX_NB_OUT`` in a temporary
-directory, so nothing is written into the repository. Outputs are not stored back: the
+directory, so nothing is written into the repository; 02_poet's POET run takes the stand-in
+evaluation (``POETJAX_NB_EVALUATION=stand-in``: the same calls without compiling the physics, which
+the other tests compile), its clip the physics. Outputs are not stored back: the
 committed notebooks hold the outputs of a run with their default settings (01_walker) or with
 ``POETJAX_NB_SMALL=1`` (02_poet: a smoke POET run; 03_study: the stand-in evaluation), so a reader
 sees the pictures without running anything; a notebook committed with its outputs cleared (after
@@ -57,6 +59,7 @@ def test_notebook_executes(path, tmp_path, monkeypatch):
     root = str(NB_DIR.parent)  # the kernel imports this checkout, not another installed copy
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
     monkeypatch.setenv("POETJAX_NB_SMALL", "1")
+    monkeypatch.setenv("POETJAX_NB_EVALUATION", "stand-in")  # 02_poet: its POET run, without physics
     monkeypatch.setenv("POETJAX_NB_OUT", str(tmp_path))
     monkeypatch.delenv("POETJAX_NB_GENERATIONS", raising=False)  # the small default
     nb = nbformat.read(path, as_version=4)

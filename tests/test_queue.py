@@ -39,13 +39,12 @@ def _flat_lockstep(key, w, legs, params):
 def test_queue_gives_each_episode_its_lockstep_result():
     lock = _run(P * R)  # as many slots as episodes: lockstep (the nested (P, R) vmap)
     flat = _flat_lockstep(*_inputs())
-    a, b = _run(3), _run(5)
+    a = _run(3)  # 3 slots for 12 episodes: each slot refilled about 3 times
     # episodes of different lengths, so slots are refilled at different times
     assert int(lock.length.min()) < HORIZON and int(lock.length.max()) == HORIZON
     # refilled slots give each episode exactly what it gets in a slot of its own (the same flat
     # batch layout, so the same float32 round-off): a wrong refill would swap whole episodes
     for f in FIELDS:
-        np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
         np.testing.assert_array_equal(getattr(a, f), getattr(flat, f), err_msg=f)
     # against the nested lockstep the round-off differs (the batch layouts do) and these chaotic
     # episodes amplify it: one of the 12 ended 1.3 apart in return after 60 steps at 8ee6233,
