@@ -40,6 +40,7 @@ def result(tmp_path_factory):
     return res, buf.getvalue()
 
 
+@pytest.mark.slow
 def test_throughput_fields(result):
     res, stdout = result
     assert res["cores"] == os.cpu_count() and res["cores"] >= 1
@@ -63,6 +64,7 @@ def test_throughput_fields(result):
     assert "env-steps/s" in stdout and "penetration" in stdout
 
 
+@pytest.mark.slow
 def test_gym_and_ratio(result):
     res, _ = result
     g = res["gym"]
@@ -82,6 +84,7 @@ def test_gym_and_ratio(result):
     assert res["ratio_vs_gymnasium_machine_one_device"] == one
 
 
+@pytest.mark.slow
 def test_penetration(result):
     res, _ = result
     p = res["penetration"]
@@ -104,6 +107,7 @@ def test_penetration(result):
     assert res["nonfinite_episodes"] == sum(m["nonfinite_episodes"] for m in res["mixes"].values())
 
 
+@pytest.mark.slow
 def test_ga(result):
     res, _ = result
     g = res["ga"]
@@ -140,6 +144,7 @@ def test_cli_rejects_bad_batches():
     assert bench.build_parser().parse_args(["--batches", "1,64,1"]).batches == [1, 64]
 
 
+@pytest.mark.slow
 def test_device_section_compares_one_and_forced_host_devices(result):
     """Section 5 on the CPU: the batch split over 2 forced host devices (a subprocess) against
     the one-device figure of section 1 at the same batch."""

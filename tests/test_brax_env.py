@@ -11,6 +11,7 @@ from poetjax import env, morphology, terrain
 from poetjax.brax_env import WalkerEnv, train_ppo
 
 
+@pytest.mark.slow
 def test_adapter_matches_poetjax_env():
     e = WalkerEnv(morphology.DEFAULT_LEGS, terrain.make(roughness=1.0), max_steps=50)
     assert e.observation_size == 24 and e.action_size == 4

@@ -165,6 +165,7 @@ def test_same_key_same_episode_different_key_different_terrain():
     assert not np.array_equal(np.asarray(a.ty), np.asarray(c.ty))
 
 
+@pytest.mark.slow
 def test_evaluate_matches_stepping_and_stops_early():
     """evaluate's returns equal summed step rewards; episodes end at falls or at the horizon."""
     p, r, horizon = 2, 2, 25

@@ -42,6 +42,7 @@ def test_poet_generations_govern_paper_and_quick(tmp_path, preset):
     assert presets.GENERATIONS["paper"] == 1000  # the default length of a paper run
 
 
+@pytest.mark.slow
 def test_quick_poet_and_static_end_at_the_same_generation(tmp_path):
     """No --generations: every method of a preset runs the preset's generations, POET too (its
     transfers and minimal-criterion checks no longer shorten it)."""

@@ -93,6 +93,7 @@ def stance():
     return parity.settled_stance()
 
 
+@pytest.mark.slow
 def test_settled_stance_runs_and_box2d_stands_on_the_hold(stance):
     for name in ("zero", "rest", "held"):
         for side in ("gymnasium", "poetjax"):
@@ -110,11 +111,13 @@ def test_settled_stance_runs_and_box2d_stands_on_the_hold(stance):
     assert 1.0 < p["height"] < 2.6 and abs(p["angle"]) < 0.3, p
 
 
+@pytest.mark.slow
 def test_held_stance_height_within_1cm_of_box2d(stance):
     assert abs(stance["held"]["gap"]["height"]) < 0.01, stance["held"]
     assert abs(stance["held"]["gap"]["angle"]) < 0.05, stance["held"]
 
 
+@pytest.mark.slow
 def test_limp_walker_kneels_as_box2d_from_the_same_state():
     """Zero motor torque from Box2D's state after its reset step (knees at -0.88 rad): both
     walkers fold their knees to the lower limit (-1.6) within 20 steps and their hulls stay within

@@ -116,6 +116,7 @@ def test_init():
     assert st.env_id.tolist() == [0, -1, -1, -1]
 
 
+@pytest.mark.slow
 def test_run_counters_add_up_to_eval_calls_and_order():
     st = poet.init(jax.random.PRNGKey(1), CFG)
     seen_t, seen_c, prev_total = [], [], 0
@@ -313,6 +314,7 @@ def test_checkpoint_of_the_21_field_state_is_refused_by_name(tmp_path):
         chex.assert_trees_all_equal(ck.restore(old), old)
 
 
+@pytest.mark.slow
 def test_capacity_computes_only_active_slots_with_the_full_values():
     """Slots 0 and 2 of 4 active: training, transfer and creation on capacity 2 (the active slots
     compacted, each with its own slot's key) give the full computation's state and info; the

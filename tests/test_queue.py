@@ -36,6 +36,7 @@ def _flat_lockstep(key, w, legs, params):
     return evaluate._queued(evaluate._initial(keys, legs, params, HORIZON), w, P * R, HORIZON)
 
 
+@pytest.mark.slow
 def test_queue_gives_each_episode_its_lockstep_result():
     lock = _run(P * R)  # as many slots as episodes: lockstep (the nested (P, R) vmap)
     flat = _flat_lockstep(*_inputs())

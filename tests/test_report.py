@@ -85,6 +85,7 @@ def test_study_then_report_end_to_end(tmp_path):
             assert im.n_frames == c["frames"] >= 40 * len(c["segments"]) >= 40
 
 
+@pytest.mark.slow
 def test_report_matches_generations_refuses_unequal_runs_and_names_the_tracked_switch(tmp_path):
     """Runs of unequal length (POET 16 generations, Static 10): the report and the suites refuse
     them, naming the lengths; with ``allow_unequal`` every per-generation measure uses the common

@@ -205,6 +205,7 @@ def test_boxes_are_the_segments_w_by_h_and_the_start_pose_is_flat_footed(legs):
     assert d.min() >= lowest - 1e-5 and d.argmin() % walker.CAND_PER_SEG in (2, 3)  # a shin bottom
 
 
+@pytest.mark.slow
 def test_no_body_at_the_bounds_corners_sinks_into_flat_ground():
     """32 bodies at the corners of the morphology bounds, their first 5 zero-action steps on flat
     ground (the landing from the 1 cm start clearance): no box gets more than 5 mm into the

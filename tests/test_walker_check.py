@@ -10,6 +10,7 @@ from experiments import walker_check
 from poetjax import evaluate, morphology, policy, terrain
 
 
+@pytest.mark.slow
 def test_export_writes_the_walker_and_its_episodes(tmp_path):
     w = np.asarray(policy.init(jax.random.PRNGKey(4)) * 0.3, np.float32)
     src = tmp_path / "final_theta.npz"
