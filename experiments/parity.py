@@ -319,7 +319,8 @@ def heuristic_walk(seeds=(0, 1), max_steps: int = env.MAX_STEPS) -> dict:
         g = b2.episode(int(seed), "flat", controller=BipedalWalkerHeuristics().step_heuristic,
                        max_steps=max_steps)
         h = BipedalWalkerHeuristics()
-        s = _step_one(initial_states(_flat_y()[None], [g["push"]]), jnp.zeros(4))  # reset step
+        # the reset step (t = 0, so max_steps cannot end it), in the same program as the rest
+        s = _step_one(initial_states(_flat_y()[None], [g["push"]]), jnp.zeros(4), max_steps)
         while not bool(s.done[0]):  # env.step ends the episode at max_steps
             a = np.clip(h.step_heuristic(np.asarray(s.obs[0], np.float64)), -1.0, 1.0)
             s = _step_one(s, jnp.asarray(a, jnp.float32), max_steps)

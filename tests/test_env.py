@@ -102,7 +102,7 @@ def test_joint_limits_hold_under_full_torque(sign):
     s = _reset(6)
     worst = np.zeros(B)
     for t in range(40):
-        s = step_b(s, jnp.full((B, 4), sign * 1.0))
+        s = step_b(s, jnp.full((B, 4), sign * 1.0, jnp.float32))
         if t >= 5:  # the initial knee angle 0 lies outside [-1.6, -0.1]; give it a few steps
             qh = np.asarray(s.phys.q)[:, walker.HINGE_DOFS]
             live = ~np.asarray(s.done)[:, None]

@@ -147,8 +147,9 @@ def test_rollout_gif_real_physics(tmp_path):
     steps, every = 12, 2
     path = tmp_path / "rollout.gif"
     w = policy.init(jax.random.PRNGKey(1))
+    # max_steps 30 as test_watch.py's clips: one compiled act_step program for both files
     ro = render.rollout_gif(jax.random.PRNGKey(0), w, morphology.DEFAULT_LEGS, terrain.flat(), path,
-                            steps=steps, every=every)
+                            steps=steps, every=every, max_steps=30)
     assert ro.q.shape == (steps + 1, walker.NQ) and np.all(np.isfinite(ro.q))
     assert ro.tx.shape == ro.ty.shape == (terrain.NUM_POINTS,)
     assert not np.allclose(ro.q[-1], ro.q[0])  # the body moved
