@@ -26,6 +26,19 @@ from poetjax import compile_cache  # noqa: E402
 compile_cache.enable()
 
 
+MAX_WORKERS = 4  # each worker compiles on its own and can hold 2-4 GB: 4 fit a 24 GiB machine
+
+
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto`` (pyproject's addopts): one worker per core this process may run on (its CPU
+    affinity, not the host's count), at most ``MAX_WORKERS``."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, MAX_WORKERS))
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
     """Drop every compiled program after each test file. Each CPU executable holds a few memory
