@@ -32,11 +32,9 @@ MAX_WORKERS = 4  # each worker compiles on its own and can hold 2-4 GB: 4 fit a 
 def pytest_xdist_auto_num_workers(config):
     """``-n auto`` (pyproject's addopts): one worker per core this process may run on (its CPU
     affinity, not the host's count), at most ``MAX_WORKERS``."""
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cores = os.cpu_count() or 1
-    return max(1, min(cores, MAX_WORKERS))
+    from poetjax import devices
+
+    return max(1, min(devices.cores(), MAX_WORKERS))
 
 
 @pytest.fixture(autouse=True, scope="module")
