@@ -15,8 +15,9 @@ import json
 from poetjax import compile_log
 
 
-def table(records: list[dict], top: int = 20) -> tuple[dict, str]:
-    """(totals, markdown table of the ``top`` dearest programs) of a ledger's records."""
+def table(records: list[dict], top: int = 20) -> tuple[dict, list[dict], str]:
+    """(totals, ``compile_log.summarise`` rows, markdown table of the ``top`` dearest programs) of
+    a ledger's records."""
     per = compile_log.summarise(records)
     totals = {"processes": len({r["pid"] for r in records}), "builds": len(records),
               "programs": len(per), "compiles": sum(s["compiles"] for s in per),
@@ -27,7 +28,7 @@ def table(records: list[dict], top: int = 20) -> tuple[dict, str]:
              "|---|---|---|---|---|---|"]
     lines += [f"| {s['program']} | {s['builds']} | {s['compiles']} | {s['cache_hits']} | "
               f"{s['compile_s']:.1f} | {s['trace_lower_s']:.1f} |" for s in per[:top]]
-    return totals, "\n".join(lines)
+    return totals, per, "\n".join(lines)
 
 
 def main(argv=None) -> dict:
@@ -43,12 +44,12 @@ def main(argv=None) -> dict:
     records = compile_log.read(a.ledger)
     if a.by_test:  # the test's name as the program's: the dearest tests first
         records = [dict(r, program=r.get("test", "(outside a test)")) for r in records]
-    totals, md = table(records, a.top)
+    totals, per, md = table(records, a.top)
     print(", ".join(f"{k} {v}" for k, v in totals.items()))
     print(md)
     if a.json:
         with open(a.json, "w") as f:
-            json.dump({"totals": totals, "programs": compile_log.summarise(records)}, f, indent=1)
+            json.dump({"totals": totals, "programs": per}, f, indent=1)
     return totals
 
 

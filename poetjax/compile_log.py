@@ -39,9 +39,11 @@ def start(path: str | os.PathLike) -> None:
         _started = path
     from jax import monitoring
 
+    def fresh() -> dict:
+        return {"trace_s": 0.0, "lower_s": 0.0, "cache_hit": False}
+
     def pending() -> dict:
-        return _pending.setdefault(threading.get_ident(), {"trace_s": 0.0, "lower_s": 0.0,
-                                                           "cache_hit": False})
+        return _pending.setdefault(threading.get_ident(), fresh())
 
     def on_event(event: str, **_):
         if event == _HIT:
@@ -53,8 +55,7 @@ def start(path: str | os.PathLike) -> None:
         elif event == _LOWER:
             pending()["lower_s"] += secs
         elif event == _COMPILE:
-            p = _pending.pop(threading.get_ident(), None) or {"trace_s": 0.0, "lower_s": 0.0,
-                                                              "cache_hit": False}
+            p = _pending.pop(threading.get_ident(), None) or fresh()
             rec = {"pid": os.getpid(), "program": fun_name, "seconds": round(secs, 4),
                    "cache_hit": p["cache_hit"], "trace_s": round(p["trace_s"], 4),
                    "lower_s": round(p["lower_s"], 4)}
