@@ -36,10 +36,11 @@ def test_ledger_counts_compiles_then_cache_loads(tmp_path):
     assert all(r["seconds"] > 0 and r["trace_s"] >= 0 and r["lower_s"] > 0 for r in heavy)
     assert all(r["test"].endswith("::test_ledger_counts_compiles_then_cache_loads") for r in first)
     _run(tmp_path, ledger)  # a second process: both come from the persistent cache
-    again = [r for r in compile_log.read(ledger)[len(first):] if r["program"] == "jit(heavy)"]
+    both = compile_log.read(ledger)
+    again = [r for r in both[len(first):] if r["program"] == "jit(heavy)"]
     assert len(again) == 2 and all(r["cache_hit"] for r in again)
-    assert len({r["pid"] for r in compile_log.read(ledger)}) == 2
-    row = next(s for s in compile_log.summarise(compile_log.read(ledger)) if s["program"] == "jit(heavy)")
+    assert len({r["pid"] for r in both}) == 2
+    row = next(s for s in compile_log.summarise(both) if s["program"] == "jit(heavy)")
     assert (row["builds"], row["compiles"], row["cache_hits"]) == (4, 2, 2)
     assert row["compile_s"] == sum(r["seconds"] for r in heavy)  # cache loads cost no compile
     totals = compiles.main([str(ledger), "--json", str(tmp_path / "t.json")])
