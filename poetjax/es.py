@@ -59,6 +59,7 @@ from poetjax.checks import each, field_error, int_at_least, real_in
 from poetjax import morphology, policy
 from poetjax.ga import EvalFn, GenStats, eval_with_nonfinite
 from poetjax.ordered import ordered_mean
+from poetjax.variation import clean_fitness
 
 Schedule = Callable[[jax.Array], jax.Array]
 
@@ -151,18 +152,13 @@ class ESState:
 # --------------------------------------------------------------------------------------------------
 
 
-def _clean(fitness: jax.Array) -> jax.Array:
-    fitness = jnp.asarray(fitness, jnp.float32)
-    return jnp.where(jnp.isnan(fitness), -jnp.inf, fitness)
-
-
 def centered_ranks(x: jax.Array) -> jax.Array:
     """Centred ranks (n,) float32 of x (n,): rank / (n - 1) - 0.5, so in [-0.5, 0.5], summing to 0.
 
     The lowest value gets -0.5, the highest +0.5 (Salimans et al. 2017); ties are ranked in index
     order (a stable sort), NaN counts as -inf. n = 1 gives 0.
     """
-    x = _clean(x)
+    x = clean_fitness(x)
     n = x.shape[0]
     if n < 2:
         return jnp.zeros((n,), jnp.float32)
@@ -267,7 +263,7 @@ def generation(key: jax.Array, state: ESState, env_params: Any, cfg: ESConfig,
     rows = jnp.concatenate([theta[None, :] + offsets, theta[None, :]], axis=0)  # (2K + 1, W)
     legs = jnp.broadcast_to(state.legs[0], (2 * k + 1, morphology.NUM_LEG_PARAMS))
     fitness, nonfinite, _ = eval_with_nonfinite(k_eval, rows, legs, env_params, eval_fn)
-    f = _clean(fitness)
+    f = clean_fitness(fitness)
     f_pert, f_mean = f[:2 * k], f[2 * k]
 
     ascent = gradient(eps, f_pert, sigma)
@@ -289,7 +285,7 @@ def score(key: jax.Array, state: ESState, env_params: Any, eval_fn: EvalFn,
     ``top_k`` is accepted for the GA's signature and ignored.
     """
     del top_k
-    f = _clean(eval_fn(key, state.weights, state.legs, env_params))
+    f = clean_fitness(eval_fn(key, state.weights, state.legs, env_params))
     return f[0], jnp.int32(1)
 
 

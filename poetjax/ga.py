@@ -7,7 +7,7 @@ with a leading population axis, and pure, jittable functions that take explicit 
     re-evaluate the population (fitness is noisy; the stored fitness is replaced)
     -> P tournaments of size 5 (distinct members within a tournament, with replacement across them)
     -> shuffle the winners into P/2 parent pairs -> uniform crossover (child 2 = the complement)
-    -> mutation (replacement, then modification, then clipping)
+    -> mutation (replacement, then modification, then clipping; the operators: poetjax.variation)
     -> evaluate the P children with ONE ``eval_fn`` call
     -> survivor selection by deterministic crowding (or restricted tournament replacement)
 
@@ -36,8 +36,9 @@ import numpy as np
 from poetjax.checks import each, field_error, int_at_least, real_in
 from poetjax.checks import is_int as _is_int, is_real as _is_real
 
-from poetjax import morphology, policy
+from poetjax import morphology, policy, variation
 from poetjax.ordered import ordered_mean, ordered_sum
+from poetjax.variation import clean_fitness, sample_distinct
 
 EvalFn = Callable[[jax.Array, jax.Array, jax.Array, Any], jax.Array]
 """``eval_fn(key, weights (P, 2720), legs (P, 8), env_params) -> fitness (P,) float32``.
@@ -136,12 +137,6 @@ class GenStats:
     env_steps: jax.Array | int = 0  # () int32: env steps of the generation's episodes (0: unknown)
 
 
-def _clean(fitness: jax.Array) -> jax.Array:
-    """float32 fitness with NaN replaced by -inf."""
-    fitness = jnp.asarray(fitness, jnp.float32)
-    return jnp.where(jnp.isnan(fitness), -jnp.inf, fitness)
-
-
 def _concat(*pops: Population) -> Population:
     return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0), *pops)
 
@@ -156,7 +151,7 @@ def _take(pop: Population, idx: jax.Array) -> Population:
 
 
 # --------------------------------------------------------------------------------------------------
-# Operators
+# Initialisation and evaluation (the operators are in poetjax.variation)
 # --------------------------------------------------------------------------------------------------
 
 
@@ -172,7 +167,7 @@ def init(key: jax.Array, cfg: GAConfig) -> Population:
 
 def evaluate(key: jax.Array, pop: Population, env_params: Any, eval_fn: EvalFn) -> Population:
     """``pop`` with its fitness replaced by one fresh ``eval_fn`` call (P evaluations)."""
-    return pop.replace(fitness=_clean(eval_fn(key, pop.weights, pop.legs, env_params)))
+    return pop.replace(fitness=clean_fitness(eval_fn(key, pop.weights, pop.legs, env_params)))
 
 
 class Evaluation(NamedTuple):
@@ -215,83 +210,7 @@ def nonfinite_of(stats: GenStats) -> jax.Array:
 
 def _evaluate_counted(key, pop: Population, env_params, eval_fn) -> tuple[Population, Evaluation]:
     ev = eval_with_nonfinite(key, pop.weights, pop.legs, env_params, eval_fn)
-    return pop.replace(fitness=_clean(ev.fitness)), ev
-
-
-def _sample_distinct(key: jax.Array, pop_size: int, n: int, size: int) -> jax.Array:
-    """(n, size) int32: n uniformly random subsets of ``size`` distinct indices in [0, pop_size).
-
-    The members of a subset are the positions of the ``size`` largest of ``pop_size`` random 32-bit
-    integers (ties, which are rare, only bias the choice very slightly; members stay distinct).
-    """
-    if not 1 <= size <= pop_size:
-        raise ValueError(f"subset size = {size} must be in [1, {pop_size}]")
-    bits = jax.random.bits(key, (n, pop_size), jnp.uint32)
-    return jax.lax.top_k(bits, size)[1].astype(jnp.int32)
-
-
-def tournament(key: jax.Array, fitness: jax.Array, n: int, size: int) -> jax.Array:
-    """Indices (n,) int32 of the winners of ``n`` independent tournaments.
-
-    Each tournament draws ``size`` *distinct* members uniformly (without replacement within a
-    tournament; tournaments are independent, so one individual can win several); the winner is the
-    member with the highest fitness (NaN counts as -inf; a tie goes to a uniformly random one of the
-    tied members, since members come in random order).
-    """
-    fitness = _clean(fitness)
-    members = _sample_distinct(key, fitness.shape[0], n, size)
-    best = jnp.argmax(fitness[members], axis=1)
-    return jnp.take_along_axis(members, best[:, None], axis=1)[:, 0]
-
-
-def crossover(key: jax.Array, parents_a: Population,
-              parents_b: Population) -> tuple[Population, Population]:
-    """Uniform crossover per gene (each weight and each leg value), pairwise over the leading axis.
-
-    Child 1 takes each gene from parent a or b with probability 1/2; child 2 gets exactly the other
-    parent's gene. Children are not evaluated (fitness -inf).
-    """
-    k_w, k_l = jax.random.split(key)
-    m_w = jax.random.bernoulli(k_w, 0.5, parents_a.weights.shape)
-    m_l = jax.random.bernoulli(k_l, 0.5, parents_a.legs.shape)
-    unevaluated = jnp.full_like(parents_a.fitness, -jnp.inf, dtype=jnp.float32)
-    c1 = Population(weights=jnp.where(m_w, parents_a.weights, parents_b.weights),
-                    legs=jnp.where(m_l, parents_a.legs, parents_b.legs), fitness=unevaluated)
-    c2 = Population(weights=jnp.where(m_w, parents_b.weights, parents_a.weights),
-                    legs=jnp.where(m_l, parents_b.legs, parents_a.legs), fitness=unevaluated)
-    return c1, c2
-
-
-def mutate(key: jax.Array, weights: jax.Array, legs: jax.Array,
-           cfg: GAConfig) -> tuple[jax.Array, jax.Array]:
-    """Replacement then modification mutation, then clipping; any leading shape.
-
-    Replacement: each gene independently with p = ``replace_rate`` is redrawn as at initialisation
-    (weights U(-1, 1), legs uniform in bounds). Modification: then each gene independently with
-    p = ``modify_rate`` gets an offset U(-x, x) added (x = ``weight_offset`` for weights,
-    ``leg_offset_frac * (HIGH - LOW)`` per leg gene). Weights are clipped to [-30, 30], legs to bounds.
-    """
-    ks = jax.random.split(key, 8)
-    low, high = jnp.asarray(morphology.LOW), jnp.asarray(morphology.HIGH)
-    weights = jnp.asarray(weights, jnp.float32)
-    legs = jnp.asarray(legs, jnp.float32)
-
-    # replacement: redraw as at initialisation
-    b = policy.INIT_BOUND
-    redraw_w = jax.random.uniform(ks[1], weights.shape, jnp.float32, -b, b)
-    weights = jnp.where(jax.random.bernoulli(ks[0], cfg.replace_rate, weights.shape), redraw_w, weights)
-    redraw_l = jax.random.uniform(ks[3], legs.shape, jnp.float32, low, high)
-    legs = jnp.where(jax.random.bernoulli(ks[2], cfg.replace_rate, legs.shape), redraw_l, legs)
-
-    # modification: add U(-x, x)
-    off_w = jax.random.uniform(ks[5], weights.shape, jnp.float32, -1.0, 1.0) * cfg.weight_offset
-    weights = jnp.where(jax.random.bernoulli(ks[4], cfg.modify_rate, weights.shape), weights + off_w,
-                        weights)
-    off_l = jax.random.uniform(ks[7], legs.shape, jnp.float32, -1.0, 1.0) * jnp.asarray(cfg.leg_offset)
-    legs = jnp.where(jax.random.bernoulli(ks[6], cfg.modify_rate, legs.shape), legs + off_l, legs)
-
-    return (jnp.clip(weights, -policy.WEIGHT_BOUND, policy.WEIGHT_BOUND),
-            jnp.clip(legs, low, high))
+    return pop.replace(fitness=clean_fitness(ev.fitness)), ev
 
 
 def _l1(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -307,8 +226,8 @@ def _compete(pop: Population, targets: jax.Array, children: Population) -> Popul
     changes, no slot's fitness ever decreases, and a tie keeps the occupant.
     """
     m = targets.shape[0]
-    occupant = _clean(pop.fitness)
-    cf = _clean(children.fitness)
+    occupant = clean_fitness(pop.fitness)
+    cf = clean_fitness(children.fitness)
     best = jnp.full_like(occupant, -jnp.inf).at[targets].max(cf)
     order = jnp.arange(m, dtype=jnp.int32)
     first = jnp.full(occupant.shape, m, jnp.int32).at[targets].min(
@@ -367,7 +286,7 @@ def crowd(parents_a: Population, parents_b: Population, children1: Population,
     elif cfg.crowding == "rtr":
         if key is None:
             raise ValueError("crowd: crowding='rtr' needs a key")
-        window = _sample_distinct(key, pop.fitness.shape[0], children.fitness.shape[0], cfg.rtr_window)
+        window = sample_distinct(key, pop.fitness.shape[0], children.fitness.shape[0], cfg.rtr_window)
         dist = _l1(pop.legs[window], children.legs[:, None, :])  # (m, window)
         targets = jnp.take_along_axis(window, jnp.argmin(dist, axis=1)[:, None], axis=1)[:, 0]
     else:  # pragma: no cover - GAConfig validates
@@ -392,7 +311,7 @@ def diversity(legs: jax.Array) -> jax.Array:
 def stats(pop: Population, evaluations, nonfinite=0, fresh_best=jnp.nan, env_steps=0) -> GenStats:
     """Statistics of a population (best, mean, median fitness, diversity, best individual) and the
     generation's ``nonfinite`` count, ``fresh_best`` and ``env_steps`` (see GenStats)."""
-    f = _clean(pop.fitness)
+    f = clean_fitness(pop.fitness)
     i = jnp.argmax(f)
     return GenStats(best_fitness=f[i], mean_fitness=ordered_mean(f), median_fitness=jnp.median(f),
                     diversity=diversity(pop.legs), evaluations=jnp.asarray(evaluations, jnp.int32),
@@ -429,7 +348,7 @@ def generation(key: jax.Array, pop: Population, env_params: Any, cfg: GAConfig,
         counts = (jnp.asarray(ev.nonfinite, jnp.int32), jnp.asarray(ev.env_steps, jnp.int32))
         return _breed(breed_keys, evaluated, cfg), (evaluated, counts)
 
-    best_in = jnp.argmax(_clean(pop.fitness))  # the best going in (by its stored fitness)
+    best_in = jnp.argmax(clean_fitness(pop.fitness))  # the best going in (by its stored fitness)
     # steps 1 and 4 as one loop of two passes (the population, then its children): the program
     # holds the episode loop once, not twice (compile 25-30 % shorter, docs/design.md); each
     # pass computes what the two calls did (tests/test_ga.py checks it against them)
@@ -448,7 +367,7 @@ def generation(key: jax.Array, pop: Population, env_params: Any, cfg: GAConfig,
 def _parents(k_tour, k_shuf, pop: Population, cfg: GAConfig):
     """Step 2 of ``generation``: the parent indices idx_a, idx_b (P/2,) of the P/2 pairs."""
     p = pop.fitness.shape[0]
-    winners = jax.random.permutation(k_shuf, tournament(k_tour, pop.fitness, p, cfg.tournament_size))
+    winners = jax.random.permutation(k_shuf, variation.tournament(k_tour, pop.fitness, p, cfg.tournament_size))
     return winners[: p // 2], winners[p // 2:]
 
 
@@ -457,9 +376,9 @@ def _breed(keys, pop: Population, cfg: GAConfig) -> Population:
     crossover, mutation): the P mutated children, in pair order (child 1 and 2 of pair 0, ...)."""
     k_tour, k_shuf, k_cross, k_mut = keys
     idx_a, idx_b = _parents(k_tour, k_shuf, pop, cfg)
-    c1, c2 = crossover(k_cross, _take(pop, idx_a), _take(pop, idx_b))
+    c1, c2 = variation.crossover(k_cross, _take(pop, idx_a), _take(pop, idx_b))
     children = _interleave(c1, c2)
-    w, l = mutate(k_mut, children.weights, children.legs, cfg)
+    w, l = variation.mutate(k_mut, children.weights, children.legs, cfg)
     return Population(weights=w, legs=l, fitness=children.fitness)
 
 

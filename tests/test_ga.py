@@ -11,16 +11,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from poetjax import ga, morphology, policy
+from poetjax import ga, morphology, policy, variation
 from poetjax.morphology import HIGH, LOW
 
 SMALL = ga.GAConfig(pop_size=32)
 RANGE = (HIGH - LOW).astype(np.float32)
 
 # Jitted operators (eager dispatch of many small ops is slower than one compile on 2 cores).
-tournament = jax.jit(ga.tournament, static_argnums=(2, 3))
-crossover = jax.jit(ga.crossover)
-mutate = jax.jit(ga.mutate, static_argnums=3)
+tournament = jax.jit(variation.tournament, static_argnums=(2, 3))
+crossover = jax.jit(variation.crossover)
+mutate = jax.jit(variation.mutate, static_argnums=3)
 crowd = jax.jit(ga.crowd, static_argnums=4)
 
 
@@ -110,7 +110,7 @@ def test_tournament_distinct_members():
     # With size == pop the members are the whole population: the best always wins.
     fitness = jnp.array([0.3, -1.0, 2.0, 1.9, 0.0])
     assert np.all(tournament(jax.random.key(3), fitness, 1000, 5) == 2)
-    members = np.asarray(ga._sample_distinct(jax.random.key(4), 10, 2000, 4))
+    members = np.asarray(variation.sample_distinct(jax.random.key(4), 10, 2000, 4))
     assert all(len(set(row)) == 4 for row in members)
     assert members.min() >= 0 and members.max() <= 9
     # every index equally likely to be a member: 2000 * 4 / 10 = 800 each

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 
-from poetjax import env_mutation, ga, morphology, novelty, policy, terrain
+from poetjax import env_mutation, ga, morphology, novelty, policy, terrain, variation
 
 P = 8
 NW = policy.NUM_WEIGHTS
@@ -48,7 +48,7 @@ def _clean(f):
 # GA operators
 # --------------------------------------------------------------------------------------------------
 
-_tournament = jax.jit(ga.tournament, static_argnums=(2, 3))
+_tournament = jax.jit(variation.tournament, static_argnums=(2, 3))
 
 
 @FAST
@@ -64,7 +64,7 @@ def test_tournament_winners_in_range_deterministic_and_full_size_picks_a_best(se
         assert np.sum(f == -np.inf) >= size
 
 
-_crossover = jax.jit(ga.crossover)
+_crossover = jax.jit(variation.crossover)
 
 
 @FAST
@@ -85,7 +85,7 @@ def test_crossover_children_are_complementary_gene_by_gene(seed_a, seed_b):
 MUTATION_CFGS = (ga.GAConfig(pop_size=P), ga.GAConfig(pop_size=P, replace_rate=0.5, modify_rate=0.5,
                                                      weight_offset=40.0, leg_offset_frac=1.0),
                  ga.GAConfig(pop_size=P, replace_rate=0.0, modify_rate=0.0))
-_mutate = jax.jit(ga.mutate, static_argnums=(3,))
+_mutate = jax.jit(variation.mutate, static_argnums=(3,))
 
 
 @FAST
