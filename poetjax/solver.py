@@ -107,7 +107,7 @@ def pgs(a: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array, x0: jax.Array,
 
 def pgs_impulse(rows: jax.Array, mj: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array,
                 x0: jax.Array, active: jax.Array, sweeps: int, order=None, pairs=(),
-                pair_sign=None, reg=None, unit=(), unroll: int = 1) -> jax.Array:
+                pair_sign=None, reg=None, unit=(), unroll: int = 1, blocks=()) -> jax.Array:
     """``pgs`` on a = rows @ mj + diag(reg) without forming a: rows J (R, n) or its ``entries``,
     mj = M^-1 J^T (n, R), reg (R,) or None. Keeps v = mj @ x (n,) so a row costs 2n multiply-adds
     instead of R: w_i = J_i . v + reg_i x_i + b_i, then v += mj[:, i] * (x_i' - x_i). The same
@@ -116,7 +116,10 @@ def pgs_impulse(rows: jax.Array, mj: jax.Array, b: jax.Array, lo: jax.Array, hi:
     vectorises badly on a CPU).
     ``unit`` (static ((row, col), ...)): rows that are the unit vector e_col, read as v[col]. A
     pair (u, m) shares m's J . v and moves v once by the pair's total force (row u = s row m).
-    ``unroll``: sweeps per scan iteration (the same iterates; fewer loop trips, longer compile)."""
+    ``unroll``: sweeps per scan iteration (the same iterates; fewer loop trips, longer compile).
+    ``blocks`` (static ((k0, k1), ...)): two pairs (indices into ``pairs``, both motor rows unit
+    rows, unregularised) solved together, exactly (``_hinge_block``), at k0's motor row: one leg's
+    hip and knee."""
     J = rows if isinstance(rows, list) else entries(rows)
     r, n = len(J), len(J[0])
     order = range(r) if order is None else [int(i) for i in order]
@@ -136,6 +139,15 @@ def pgs_impulse(rows: jax.Array, mj: jax.Array, b: jax.Array, lo: jax.Array, hi:
            for i in range(r)]
     x = [jnp.where(active[i], jnp.clip(x0[i], lo[i], hi[i]), 0.0) for i in range(r)]
     v = [_dot([MJ[i][k] for i in range(r)], x) for k in range(n)]
+    block_at, in_block = {}, set()
+    for k0, k1 in blocks:
+        (u0, m0), (u1, m1) = pairs[k0], pairs[k1]
+        m0, m1 = int(m0), int(m1)
+        if m0 not in unit or m1 not in unit or rg[m0] is not None or rg[m1] is not None:
+            raise ValueError("pgs_impulse: a block's motor rows must be unit rows without reg")
+        a = [[diag[m0], jdot(m0, MJ[m1])], [jdot(m1, MJ[m0]), diag[m1]]]
+        block_at[m0] = ((k0, int(u0), m0), (k1, int(u1), m1), a)
+        in_block.add(m1)
 
     def sweep(carry, _):
         x, v = list(carry[0]), list(carry[1])
@@ -148,8 +160,31 @@ def pgs_impulse(rows: jax.Array, mj: jax.Array, b: jax.Array, lo: jax.Array, hi:
             for k in range(n):
                 v[k] = v[k] + MJ[i][k] * dx
 
+        def block(p0, p1, a):  # one leg's two pairs: pairwise updates, the exact solve where found
+            ks, us, ms = zip(p0, p1)
+            sg = [pair_sign[k] for k in ks]
+            jv = [jdot(m, v) for m in ms]
+            t_old = [x[m] + sg[j] * x[u] for j, (u, m) in enumerate(zip(us, ms))]
+            got_m, got_u, found = _hinge_block(
+                jv, a, t_old, [b[m] for m in ms], [b[u] for u in us], [lo[m] for m in ms],
+                [hi[m] for m in ms], sg, [active[m] for m in ms], [active[u] for u in us],
+                [x[m] for m in ms], [x[u] for u in us])
+            for j, (u, m) in enumerate(zip(us, ms)):  # Gauss-Seidel over the pairs: the fallback
+                jv_j = jdot(m, v)
+                xm, xu = _pair(w_of(m, jv_j), w_of(u, sg[j] * jv_j), diag[m], lo[m], hi[m], x[m],
+                               x[u], active[m], active[u], inv[m], sg[j])
+                move(m, (xm - x[m]) + sg[j] * (xu - x[u]))
+                x[m], x[u] = xm, xu
+            for j, (u, m) in enumerate(zip(us, ms)):  # the exact answer where one was found
+                xm, xu = jnp.where(found, got_m[j], x[m]), jnp.where(found, got_u[j], x[u])
+                move(m, (xm - x[m]) + sg[j] * (xu - x[u]))
+                x[m], x[u] = xm, xu
+
         for i in order:
-            if i in skip:
+            if i in skip or i in in_block:
+                continue
+            if i in block_at:
+                block(*block_at[i])
                 continue
             jv = jdot(i, v)
             if i in by_m:
@@ -191,3 +226,74 @@ def _pair(w_m, w_u, d, lo_m, hi_m, x_m, x_u, act_m, act_u, d_inv, s):
     xm = jnp.where(binds, jnp.where(t_m > t_u, hi_m, lo_m), xm)
     xu = jnp.where(binds, jnp.maximum(s * (t_u - xm), 0.0), 0.0)
     return jnp.where(act_m, xm, 0.0), xu
+
+
+# modes of one hinge in ``_hinge_block``: servo met, motor at hi, motor at lo, limit binding
+_MODES = ("servo", "hi", "lo", "limit")
+
+
+def _hinge_block(jv, a, t_old, b_m, b_u, lo, hi, s, act_m, act_u, x_m, x_u):
+    """Exact update of one leg's two (limit u, motor m) pairs, each row pair acting along one
+    hinge dof (row u = s * row m = s * e_dof), with the other rows' forces held: Gauss-Seidel on
+    the hip and knee of a light leg creeps (in M^-1 their rows are nearly colinear), a 2x2 solve
+    does not. Per hinge j the total force is T_j = x_m + s x_u and the law is Box2D's servo with
+    a limit: w_m = 0 with lo < x_m < hi, or x_m at a bound, and x_u >= 0 complementary to
+    w_u >= 0. ``jv`` [2]: J_m . v with the current forces; ``a`` [2][2]: a[j][l] = J_mj M^-1 J_ml^T;
+    all others [2] per hinge, as in ``_pair``. The problem is a strictly convex QP in T, so one of
+    the 16 combinations of the hinges' modes (``_MODES``) holds; each is a 2x2 linear system, and
+    the first that satisfies its inequalities (float32 tolerance) is taken. Returns the new
+    (x_m [2], x_u [2], found ()); where none is found (round-off at a mode's edge) the caller
+    keeps its pairwise update."""
+    lo = [jnp.where(act_m[j], lo[j], 0.0) for j in range(2)]  # an inactive motor holds 0
+    hi = [jnp.where(act_m[j], hi[j], 0.0) for j in range(2)]
+    c = [jv[j] - a[j][0] * t_old[0] - a[j][1] * t_old[1] for j in range(2)]  # jv without them
+    # the motor's residual while the limit binds (the velocity is then the limit's): a constant
+    w_lim = [b_m[j] - s[j] * b_u[j] for j in range(2)]
+    x_lim = [jnp.where(w_lim[j] < 0.0, hi[j], lo[j]) for j in range(2)]
+    scale = [1.0 + jnp.abs(c[j]) + jnp.abs(b_m[j]) + jnp.abs(b_u[j]) for j in range(2)]
+    f_tol = [1e-5 * (1.0 + hi[j] - lo[j]) for j in range(2)]
+
+    def row(j, mode):  # (coefficients on T_0, T_1), right-hand side
+        if mode == "hi":
+            return (1.0, 0.0) if j == 0 else (0.0, 1.0), hi[j]
+        if mode == "lo":
+            return (1.0, 0.0) if j == 0 else (0.0, 1.0), lo[j]
+        rhs = -b_m[j] - c[j] if mode == "servo" else -s[j] * b_u[j] - c[j]
+        return (a[j][0], a[j][1]), rhs
+
+    found = jnp.zeros_like(jv[0], bool)
+    out_m = [x_m[0], x_m[1]]
+    out_u = [x_u[0], x_u[1]]
+    for m0 in _MODES:
+        for m1 in _MODES:
+            (r00, r01), q0 = row(0, m0)
+            (r10, r11), q1 = row(1, m1)
+            det = r00 * r11 - r01 * r10
+            det = jnp.where(jnp.abs(det) > 1e-20, det, 1e-20)
+            t = [(q0 * r11 - r01 * q1) / det, (r00 * q1 - r10 * q0) / det]
+            ok = ~found
+            xm, xu = [], []
+            for j, mode in enumerate((m0, m1)):
+                y = c[j] + a[j][0] * t[0] + a[j][1] * t[1]
+                w_m, w_u = y + b_m[j], s[j] * y + b_u[j]
+                tol = 1e-5 * scale[j]
+                free_u = ~act_u[j] | (w_u >= -tol)
+                if mode == "servo":
+                    ok = ok & act_m[j] & (t[j] >= lo[j] - f_tol[j]) & (t[j] <= hi[j] + f_tol[j]) & free_u
+                    xm.append(jnp.clip(t[j], lo[j], hi[j]))
+                    xu.append(jnp.zeros_like(t[j]))
+                elif mode in ("hi", "lo"):
+                    ok = ok & ((w_m <= tol) if mode == "hi" else (w_m >= -tol)) & free_u
+                    xm.append(t[j])
+                    xu.append(jnp.zeros_like(t[j]))
+                else:
+                    xl = jnp.where(jnp.abs(w_lim[j]) <= tol, jnp.clip(t[j], lo[j], hi[j]), x_lim[j])
+                    push = s[j] * (t[j] - xl)
+                    ok = ok & act_u[j] & (push >= -f_tol[j])
+                    xm.append(xl)
+                    xu.append(jnp.maximum(push, 0.0))
+            for j in range(2):
+                out_m[j] = jnp.where(ok, xm[j], out_m[j])
+                out_u[j] = jnp.where(ok, xu[j], out_u[j])
+            found = found | ok
+    return out_m, out_u, found
