@@ -106,14 +106,17 @@ class Program:
             self._call = jax.jit(self.fn)
             return
         n = exp.nr_devices
+        # inputs are committed like the outputs, so the first call (a fresh, uncommitted state)
+        # and the later ones (the last call's committed outputs) lower to the same program: left
+        # uncommitted, the first call's lowering differed and every start compiled it twice
         if n > 1:  # split over devices (shard_map inside): run on the first n, state replicated
             from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-            rep = NamedSharding(Mesh(jax.devices()[:n], ("d",)), PartitionSpec())
-            self._call = jax.jit(exp.call, in_shardings=rep, out_shardings=rep)
-            self._replicated = rep
+            where = NamedSharding(Mesh(jax.devices()[:n], ("d",)), PartitionSpec())
         else:
-            self._call = jax.jit(exp.call)
+            where = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        self._call = jax.jit(exp.call, in_shardings=where, out_shardings=where)
+        self._replicated = where
         self._out_tree = out_tree
 
     def _export(self, leaves, tree):
