@@ -114,7 +114,7 @@ class Program:
 
             where = NamedSharding(Mesh(jax.devices()[:n], ("d",)), PartitionSpec())
         else:
-            where = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+            where = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
         self._call = jax.jit(exp.call, in_shardings=where, out_shardings=where)
         self._replicated = where
         self._out_tree = out_tree
