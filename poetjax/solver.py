@@ -160,23 +160,23 @@ def pgs_impulse(rows: jax.Array, mj: jax.Array, b: jax.Array, lo: jax.Array, hi:
             for k in range(n):
                 v[k] = v[k] + MJ[i][k] * dx
 
-        def block(p0, p1, a):  # one leg's two pairs: pairwise updates, the exact solve where found
+        def block(p0, p1, a):  # one leg's two pairs: the exact solve, else Gauss-Seidel over them
             ks, us, ms = zip(p0, p1)
             sg = [pair_sign[k] for k in ks]
             jv = [jdot(m, v) for m in ms]
             t_old = [x[m] + sg[j] * x[u] for j, (u, m) in enumerate(zip(us, ms))]
             got_m, got_u, found = _hinge_block(
                 jv, a, t_old, [b[m] for m in ms], [b[u] for u in us], [lo[m] for m in ms],
-                [hi[m] for m in ms], sg, [active[m] for m in ms], [active[u] for u in us],
-                [x[m] for m in ms], [x[u] for u in us])
-            for j, (u, m) in enumerate(zip(us, ms)):  # Gauss-Seidel over the pairs: the fallback
-                jv_j = jdot(m, v)
+                [hi[m] for m in ms], sg, [active[m] for m in ms], [active[u] for u in us])
+            # the pairwise fallback: hinge 1 sees hinge 0's change through a[1][0] (unit rows)
+            dt0 = None
+            for j, (u, m) in enumerate(zip(us, ms)):
+                jv_j = jv[j] if j == 0 else jv[1] + a[1][0] * dt0
                 xm, xu = _pair(w_of(m, jv_j), w_of(u, sg[j] * jv_j), diag[m], lo[m], hi[m], x[m],
                                x[u], active[m], active[u], inv[m], sg[j])
-                move(m, (xm - x[m]) + sg[j] * (xu - x[u]))
-                x[m], x[u] = xm, xu
-            for j, (u, m) in enumerate(zip(us, ms)):  # the exact answer where one was found
-                xm, xu = jnp.where(found, got_m[j], x[m]), jnp.where(found, got_u[j], x[u])
+                if j == 0:
+                    dt0 = (xm - x[m]) + sg[j] * (xu - x[u])
+                xm, xu = jnp.where(found, got_m[j], xm), jnp.where(found, got_u[j], xu)
                 move(m, (xm - x[m]) + sg[j] * (xu - x[u]))
                 x[m], x[u] = xm, xu
 
@@ -232,7 +232,7 @@ def _pair(w_m, w_u, d, lo_m, hi_m, x_m, x_u, act_m, act_u, d_inv, s):
 _MODES = ("servo", "hi", "lo", "limit")
 
 
-def _hinge_block(jv, a, t_old, b_m, b_u, lo, hi, s, act_m, act_u, x_m, x_u):
+def _hinge_block(jv, a, t_old, b_m, b_u, lo, hi, s, act_m, act_u):
     """Exact update of one leg's two (limit u, motor m) pairs, each row pair acting along one
     hinge dof (row u = s * row m = s * e_dof), with the other rows' forces held: Gauss-Seidel on
     the hip and knee of a light leg creeps (in M^-1 their rows are nearly colinear), a 2x2 solve
@@ -242,8 +242,8 @@ def _hinge_block(jv, a, t_old, b_m, b_u, lo, hi, s, act_m, act_u, x_m, x_u):
     all others [2] per hinge, as in ``_pair``. The problem is a strictly convex QP in T, so one of
     the 16 combinations of the hinges' modes (``_MODES``) holds; each is a 2x2 linear system, and
     the first that satisfies its inequalities (float32 tolerance) is taken. Returns the new
-    (x_m [2], x_u [2], found ()); where none is found (round-off at a mode's edge) the caller
-    keeps its pairwise update."""
+    (x_m [2], x_u [2], found ()); where none is found (round-off at a mode's edge), x is 0 and
+    the caller takes its pairwise update instead."""
     lo = [jnp.where(act_m[j], lo[j], 0.0) for j in range(2)]  # an inactive motor holds 0
     hi = [jnp.where(act_m[j], hi[j], 0.0) for j in range(2)]
     c = [jv[j] - a[j][0] * t_old[0] - a[j][1] * t_old[1] for j in range(2)]  # jv without them
@@ -262,8 +262,8 @@ def _hinge_block(jv, a, t_old, b_m, b_u, lo, hi, s, act_m, act_u, x_m, x_u):
         return (a[j][0], a[j][1]), rhs
 
     found = jnp.zeros_like(jv[0], bool)
-    out_m = [x_m[0], x_m[1]]
-    out_u = [x_u[0], x_u[1]]
+    out_m = [jnp.zeros_like(jv[0]), jnp.zeros_like(jv[0])]
+    out_u = [jnp.zeros_like(jv[0]), jnp.zeros_like(jv[0])]
     for m0 in _MODES:
         for m1 in _MODES:
             (r00, r01), q0 = row(0, m0)

@@ -51,7 +51,7 @@ def _block(p):
         pair = lambda v: [v[0], v[1]]
         got_m, got_u, found = solver._hinge_block(
             pair(c), [pair(a[0]), pair(a[1])], [z, z], pair(b_m), pair(b_u), pair(-cap),
-            pair(cap), pair(s), pair(act_m), pair(act_u), [z, z], [z, z])
+            pair(cap), pair(s), pair(act_m), pair(act_u))
         return jnp.stack(got_m), jnp.stack(got_u), found
 
     out = jax.jit(jax.vmap(one))(*(f(k) for k in ("a", "c", "b_m", "b_u", "cap", "s", "act_m",
