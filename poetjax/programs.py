@@ -70,7 +70,7 @@ class Program:
         self.status: str | None = None
         self._call = None
         self._out_tree = None
-        self._replicated = None
+        self._sharding = None
 
     def path(self, leaves, tree) -> Path:
         base = self.directory or compile_cache.directory().parent / SUBDIR  # beside jax's cache
@@ -82,8 +82,8 @@ class Program:
             self._prepare(leaves, tree)
         if self._out_tree is None:  # plain jit
             return self._call(*args)
-        if self._replicated is not None:  # committed like the outputs: one compile, not two
-            leaves = jax.device_put(leaves, self._replicated)
+        if self._sharding is not None:  # committed like the outputs: one compile, not two
+            leaves = jax.device_put(leaves, self._sharding)
         return jax.tree.unflatten(self._out_tree, self._call(*leaves))
 
     def _prepare(self, leaves, tree) -> None:
@@ -116,7 +116,7 @@ class Program:
         else:
             where = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
         self._call = jax.jit(exp.call, in_shardings=where, out_shardings=where)
-        self._replicated = where
+        self._sharding = where
         self._out_tree = out_tree
 
     def _export(self, leaves, tree):

@@ -20,7 +20,6 @@ def clean_fitness(fitness: jax.Array) -> jax.Array:
     return jnp.where(jnp.isnan(fitness), -jnp.inf, fitness)
 
 
-
 def sample_distinct(key: jax.Array, pop_size: int, n: int, size: int) -> jax.Array:
     """(n, size) int32: n uniformly random subsets of ``size`` distinct indices in [0, pop_size).
 
