@@ -146,7 +146,7 @@ def pgs_impulse(rows: jax.Array, mj: jax.Array, b: jax.Array, lo: jax.Array, hi:
         if m0 not in unit or m1 not in unit or rg[m0] is not None or rg[m1] is not None:
             raise ValueError("pgs_impulse: a block's motor rows must be unit rows without reg")
         a = [[diag[m0], jdot(m0, MJ[m1])], [jdot(m1, MJ[m0]), diag[m1]]]
-        block_at[m0] = ((k0, int(u0), m0), (k1, int(u1), m1), a)
+        block_at[m0] = ((k0, int(u0), m0), (k1, int(u1), m1), a, _block_inverses(a))
         in_block.add(m1)
 
     def sweep(carry, _):
@@ -160,14 +160,14 @@ def pgs_impulse(rows: jax.Array, mj: jax.Array, b: jax.Array, lo: jax.Array, hi:
             for k in range(n):
                 v[k] = v[k] + MJ[i][k] * dx
 
-        def block(p0, p1, a):  # one leg's two pairs: the exact solve, else Gauss-Seidel over them
+        def block(p0, p1, a, inv_a):  # one leg's two pairs: the exact solve, else Gauss-Seidel over them
             ks, us, ms = zip(p0, p1)
             sg = [pair_sign[k] for k in ks]
             jv = [jdot(m, v) for m in ms]
             t_old = [x[m] + sg[j] * x[u] for j, (u, m) in enumerate(zip(us, ms))]
             got_m, got_u, found = _hinge_block(
                 jv, a, t_old, [b[m] for m in ms], [b[u] for u in us], [lo[m] for m in ms],
-                [hi[m] for m in ms], sg, [active[m] for m in ms], [active[u] for u in us])
+                [hi[m] for m in ms], sg, [active[m] for m in ms], [active[u] for u in us], inv_a)
             # the pairwise fallback: hinge 1 sees hinge 0's change through a[1][0] (unit rows)
             dt0 = None
             for j, (u, m) in enumerate(zip(us, ms)):
@@ -232,7 +232,14 @@ def _pair(w_m, w_u, d, lo_m, hi_m, x_m, x_u, act_m, act_u, d_inv, s):
 _MODES = ("servo", "hi", "lo", "limit")
 
 
-def _hinge_block(jv, a, t_old, b_m, b_u, lo, hi, s, act_m, act_u):
+def _block_inverses(a):
+    """(1 / a00, 1 / a11, 1 / det a) of a 2x2 hinge block, guarded: constant over the sweeps, so
+    ``pgs_impulse`` takes them once and every mode's solve in ``_hinge_block`` is multiply-adds."""
+    guard = lambda d: 1.0 / jnp.where(jnp.abs(d) > 1e-20, d, 1e-20)
+    return guard(a[0][0]), guard(a[1][1]), guard(a[0][0] * a[1][1] - a[0][1] * a[1][0])
+
+
+def _hinge_block(jv, a, t_old, b_m, b_u, lo, hi, s, act_m, act_u, inv=None):
     """Exact update of one leg's two (limit u, motor m) pairs, each row pair acting along one
     hinge dof (row u = s * row m = s * e_dof), with the other rows' forces held: Gauss-Seidel on
     the hip and knee of a light leg creeps (in M^-1 their rows are nearly colinear), a 2x2 solve
@@ -243,7 +250,9 @@ def _hinge_block(jv, a, t_old, b_m, b_u, lo, hi, s, act_m, act_u):
     the 16 combinations of the hinges' modes (``_MODES``) holds; each is a 2x2 linear system, and
     the first that satisfies its inequalities (float32 tolerance) is taken. Returns the new
     (x_m [2], x_u [2], found ()); where none is found (round-off at a mode's edge), x is 0 and
-    the caller takes its pairwise update instead."""
+    the caller takes its pairwise update instead. ``inv``: ``_block_inverses(a)``, or None to
+    take them here."""
+    inv_a0, inv_a1, inv_det = _block_inverses(a) if inv is None else inv
     lo = [jnp.where(act_m[j], lo[j], 0.0) for j in range(2)]  # an inactive motor holds 0
     hi = [jnp.where(act_m[j], hi[j], 0.0) for j in range(2)]
     c = [jv[j] - a[j][0] * t_old[0] - a[j][1] * t_old[1] for j in range(2)]  # jv without them
@@ -253,24 +262,28 @@ def _hinge_block(jv, a, t_old, b_m, b_u, lo, hi, s, act_m, act_u):
     scale = [1.0 + jnp.abs(c[j]) + jnp.abs(b_m[j]) + jnp.abs(b_u[j]) for j in range(2)]
     f_tol = [1e-5 * (1.0 + hi[j] - lo[j]) for j in range(2)]
 
-    def row(j, mode):  # (coefficients on T_0, T_1), right-hand side
-        if mode == "hi":
-            return (1.0, 0.0) if j == 0 else (0.0, 1.0), hi[j]
-        if mode == "lo":
-            return (1.0, 0.0) if j == 0 else (0.0, 1.0), lo[j]
-        rhs = -b_m[j] - c[j] if mode == "servo" else -s[j] * b_u[j] - c[j]
-        return (a[j][0], a[j][1]), rhs
+    def rhs(j, mode):  # a bound mode fixes T_j; servo and limit fix a[j] . T
+        if mode in ("hi", "lo"):
+            return hi[j] if mode == "hi" else lo[j]
+        return -b_m[j] - c[j] if mode == "servo" else -s[j] * b_u[j] - c[j]
+
+    def solve(m0, m1):  # T of the 2x2 system of modes (m0, m1)
+        q0, q1 = rhs(0, m0), rhs(1, m1)
+        fix0, fix1 = m0 in ("hi", "lo"), m1 in ("hi", "lo")
+        if fix0 and fix1:
+            return [q0, q1]
+        if fix0:
+            return [q0, (q1 - a[1][0] * q0) * inv_a1]
+        if fix1:
+            return [(q0 - a[0][1] * q1) * inv_a0, q1]
+        return [(q0 * a[1][1] - a[0][1] * q1) * inv_det, (a[0][0] * q1 - a[1][0] * q0) * inv_det]
 
     found = jnp.zeros_like(jv[0], bool)
     out_m = [jnp.zeros_like(jv[0]), jnp.zeros_like(jv[0])]
     out_u = [jnp.zeros_like(jv[0]), jnp.zeros_like(jv[0])]
     for m0 in _MODES:
         for m1 in _MODES:
-            (r00, r01), q0 = row(0, m0)
-            (r10, r11), q1 = row(1, m1)
-            det = r00 * r11 - r01 * r10
-            det = jnp.where(jnp.abs(det) > 1e-20, det, 1e-20)
-            t = [(q0 * r11 - r01 * q1) / det, (r00 * q1 - r10 * q0) / det]
+            t = solve(m0, m1)
             ok = ~found
             xm, xu = [], []
             for j, mode in enumerate((m0, m1)):
