@@ -56,6 +56,18 @@ CROWDING_METHODS = ("deterministic", "rtr")
 # --------------------------------------------------------------------------------------------------
 
 
+# POET scores a population by its best individual's mean over 4 fresh rollouts (docs/spec.md §5);
+# a GA of fewer rollouts per evaluation scores its best going in on at least this many (``generation``)
+FRESH_ROLLOUTS = 4
+
+
+def fresh_copies(cfg: "GAConfig") -> int:
+    """Extra copies of the best going in that ``generation`` evaluates beside the population, so
+    that its fresh score is a mean over >= FRESH_ROLLOUTS rollouts: 0 at 4 rollouts (the paper's),
+    3 at 1 rollout."""
+    return -(-FRESH_ROLLOUTS // cfg.rollouts) - 1
+
+
 @dataclasses.dataclass(frozen=True)
 class GAConfig:
     """GA hyper-parameters (paper defaults). Frozen and hashable: pass it as a static jit argument.
@@ -132,7 +144,8 @@ class GenStats:
     # evaluations (see ``eval_with_nonfinite``); None where an optimiser does not count them
     nonfinite: jax.Array | None = None
     # () float32: the best individual going into the generation (by its stored fitness), freshly
-    # re-evaluated in step 1 (as POET scores a population: a new 4-rollout mean); NaN if unknown
+    # re-evaluated in step 1 (as POET scores a population: a new mean over >= 4 rollouts, with
+    # ``fresh_copies`` extra copies where cfg.rollouts < 4); NaN if unknown
     fresh_best: jax.Array | float = float("nan")
     env_steps: jax.Array | int = 0  # () int32: env steps of the generation's episodes (0: unknown)
 
@@ -325,7 +338,10 @@ def generation(key: jax.Array, pop: Population, env_params: Any, cfg: GAConfig,
                eval_fn: EvalFn) -> tuple[Population, GenStats]:
     """One GA generation; returns (next population, its GenStats). Spends 2 * P evaluations.
 
-    1. Re-evaluate ``pop`` in ``env_params`` (the stored fitness is replaced: fitness is noisy).
+    1. Re-evaluate ``pop`` in ``env_params`` (the stored fitness is replaced: fitness is noisy);
+       with fewer than FRESH_ROLLOUTS rollouts, ``fresh_copies(cfg)`` copies of the best going in
+       are evaluated in the same call, for ``fresh_best`` only (the children's pass evaluates as
+       many copies of its first child, unused, so both passes have one shape).
     2. P tournaments of ``tournament_size`` (``tournament``), winners shuffled into P/2 pairs.
     3. Uniform crossover, then mutation of both children.
     4. Evaluate all P children with one ``eval_fn`` call.
@@ -342,25 +358,34 @@ def generation(key: jax.Array, pop: Population, env_params: Any, cfg: GAConfig,
     k_eval, k_tour, k_shuf, k_cross, k_mut, k_child, k_crowd = jax.random.split(key, 7)
     breed_keys = (k_tour, k_shuf, k_cross, k_mut)
 
+    best_in = jnp.argmax(clean_fitness(pop.fitness))  # the best going in (by its stored fitness)
+    copies = fresh_copies(cfg)
+
     def evaluate_then_breed(target, k):
-        """Evaluate ``target``; its children are the next target (used after the first pass)."""
+        """Evaluate ``target`` (and ``copies`` of its slot ``best_in``); its children are the next
+        target (used after the first pass)."""
+        if copies:
+            target = _concat(target, _take(target, jnp.full((copies,), best_in)))
         evaluated, ev = _evaluate_counted(k, target, env_params, eval_fn)
         counts = (jnp.asarray(ev.nonfinite, jnp.int32), jnp.asarray(ev.env_steps, jnp.int32))
-        return _breed(breed_keys, evaluated, cfg), (evaluated, counts)
+        evaluated, extra = _take(evaluated, slice(0, p)), evaluated.fitness[p:]
+        return _breed(breed_keys, evaluated, cfg), (evaluated, counts, extra)
 
-    best_in = jnp.argmax(clean_fitness(pop.fitness))  # the best going in (by its stored fitness)
     # steps 1 and 4 as one loop of two passes (the population, then its children): the program
     # holds the episode loop once, not twice (compile 25-30 % shorter, docs/design.md); each
     # pass computes what the two calls did (tests/test_ga.py checks it against them)
-    _, (both, (nonfinite, env_steps)) = jax.lax.scan(evaluate_then_breed, pop,
-                                                      jnp.stack([k_eval, k_child]))
+    _, (both, (nonfinite, env_steps), extra) = jax.lax.scan(evaluate_then_breed, pop,
+                                                             jnp.stack([k_eval, k_child]))
     pop, children = _take(both, 0), _take(both, 1)
+    fresh = pop.fitness[best_in]
+    if copies:  # every copy's fitness is a mean over cfg.rollouts episodes, as the best's own
+        fresh = ordered_mean(jnp.concatenate([fresh[None], extra[0]]))
     idx_a, idx_b = _parents(k_tour, k_shuf, pop, cfg)  # the pairs the children were bred from
     parents_a, parents_b = _take(pop, idx_a), _take(pop, idx_b)
     c1, c2 = _take(children, slice(0, None, 2)), _take(children, slice(1, None, 2))
 
     new_pop = crowd(parents_a, parents_b, c1, c2, cfg, k_crowd, pop=pop, idx_a=idx_a, idx_b=idx_b)
-    return new_pop, stats(new_pop, 2 * p, nonfinite.sum(), fresh_best=pop.fitness[best_in],
+    return new_pop, stats(new_pop, 2 * p, nonfinite.sum(), fresh_best=fresh,
                           env_steps=env_steps.sum())
 
 

@@ -426,3 +426,31 @@ def test_generation_rejects_wrong_pop_size():
     pop = ga.init(jax.random.key(27), ga.GAConfig(pop_size=8))
     with pytest.raises(ValueError, match="pop_size"):
         ga.generation(jax.random.key(0), pop, TARGET, SMALL, fake_eval)
+
+
+def test_fresh_copies_make_the_fresh_best_a_mean_over_at_least_four_rollouts():
+    assert [ga.fresh_copies(dataclasses.replace(SMALL, rollouts=r)) for r in (1, 2, 3, 4, 5)] \
+        == [3, 1, 1, 0, 0]
+
+
+def test_one_rollout_generation_scores_its_best_on_three_more_copies():
+    """At rollouts = 1 the best going in is re-evaluated with 3 copies beside the population in
+    the same call: fresh_best is the mean of those 4 values, the population's own fitness is
+    its single evaluation, and the next population is what it would be without the copies."""
+    cfg = dataclasses.replace(SMALL, rollouts=1)
+    p, key = cfg.pop_size, jax.random.key(41)
+    pop = ga.init(jax.random.key(42), cfg)
+    pop = pop.replace(fitness=jax.random.normal(jax.random.key(43), (p,)))
+    best_in = int(jnp.argmax(pop.fitness))
+    new, st = jax.jit(ga.generation, static_argnames=("cfg", "eval_fn"))(
+        key, pop, TARGET, cfg=cfg, eval_fn=fake_eval)
+    k_eval = jax.random.split(key, 7)[0]
+    idx = np.r_[np.arange(p), [best_in] * 3]
+    f = np.asarray(fake_eval(k_eval, pop.weights[idx], pop.legs[idx], TARGET))
+    want = f[[best_in, p, p + 1, p + 2]].mean()
+    np.testing.assert_allclose(float(st.fresh_best), want, rtol=1e-5, atol=1e-6)
+    assert np.std(f[[best_in, p, p + 1, p + 2]]) > 1e-3  # four distinct draws, not one repeated
+    assert int(st.evaluations) == 2 * p  # the copies measure; they are not the GA's evaluations
+    # every slot holds its occupant's evaluation from that call, or a strictly fitter child
+    nf = np.asarray(new.fitness)
+    assert nf.shape == (p,) and np.all(nf >= f[:p] - 1e-5) and np.any(np.abs(nf - f[:p]) < 1e-5)
