@@ -12,7 +12,8 @@ writes under ``--out``:
   ``first_generation_200`` (the first generation whose fresh best reached ``CRITERION``, or
   null), ``final_fresh_best``, ``best_fresh_best``, ``env_steps`` and ``wall_seconds`` summed
   over its records, and ``legs`` (8,) of the last generation's best body;
-* ``curves.png``: best, mean and fresh best fitness per generation of every run;
+* ``curves.png``: best, mean and fresh best fitness per generation of every run, and the fresh
+  best against the hours of each run's generation steps;
 * with ``--export``: ``walker.npz`` (``weights`` (2720,), ``legs`` (8,)): of the run with the
   highest fresh best, the population of its latest checkpoint's ``TOP`` fittest individuals
   re-scored with 4 fresh 1000-step rollouts, the best of them; then checked on 4 more fresh
@@ -20,7 +21,8 @@ writes under ``--out``:
   ``experiments.walker_check`` writes it) and drawn (``walker.gif``).
 
 A record's ``fresh_best`` is the best individual going into that generation re-evaluated with
-4 new rollouts (the GA's first step; ``GenStats.fresh_best``): what POET would score.
+at least 4 new rollouts (the GA's first step, with ``ga.fresh_copies`` extra copies where the run
+evaluates fewer; ``GenStats.fresh_best``): what POET would score.
 """
 
 from __future__ import annotations
@@ -60,13 +62,15 @@ def summarise(run_dir: Path) -> dict:
 
 
 def plot(runs: list[Path], path: Path) -> None:
-    """curves.png: best, mean and fresh best per generation, one colour per run."""
+    """curves.png, one colour per run: best, mean and fresh best per generation (left), and the
+    fresh best against the hours of the run's own generation steps (right: runs of different
+    settings at equal cost)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9, 5))
+    fig, (ax, ax_t) = plt.subplots(1, 2, figsize=(13, 5), gridspec_kw={"width_ratios": [3, 2]})
     for i, d in enumerate(runs):
         recs = [r for r in runfiles.read_metrics(d) if r.get("generation", 0) > 0]
         g = [r["generation"] for r in recs]
@@ -75,11 +79,18 @@ def plot(runs: list[Path], path: Path) -> None:
         ax.plot(g, get("best_fitness"), c, lw=1.0, label=f"{d.name}: best (this generation)")
         ax.plot(g, get("fresh_best"), c, lw=2.0, alpha=0.6, label=f"{d.name}: fresh best")
         ax.plot(g, get("mean_fitness"), c, lw=1.0, ls=":", label=f"{d.name}: mean")
-    ax.axhline(CRITERION, color="k", lw=0.8, ls="--", label="POET's criterion (200)")
+        hours = np.cumsum([r.get("step_seconds", 0.0) for r in recs]) / 3600.0
+        ax_t.plot(hours, get("fresh_best"), c, lw=1.5, alpha=0.8, label=d.name)
+    for a in (ax, ax_t):
+        a.axhline(CRITERION, color="k", lw=0.8, ls="--", label="POET's criterion (200)")
     ax.set_xlabel("generation")
-    ax.set_ylabel("fitness (mean return of 4 rollouts)")
+    ax.set_ylabel("fitness (best, mean: the run's rollouts; fresh best: >= 4)")
     ax.set_title("Static GA on flat ground: bodies and controllers evolving")
     ax.legend(fontsize=7, loc="lower right")
+    ax_t.set_xlabel("hours of generation steps (summed step_seconds)")
+    ax_t.set_ylabel("fresh best")
+    ax_t.set_title("at equal cost")
+    ax_t.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
