@@ -21,8 +21,8 @@ writes under ``--out``:
   ``experiments.walker_check`` writes it) and drawn (``walker.gif``).
 
 A record's ``fresh_best`` is the best individual going into that generation re-evaluated with
-at least 4 new rollouts (the GA's first step, with ``ga.fresh_copies`` extra copies where the run
-evaluates fewer; ``GenStats.fresh_best``): what POET would score.
+at least 4 new rollouts (the GA's first step, with ``GAConfig.fresh_copies`` extra copies where
+the run evaluates fewer; ``GenStats.fresh_best``): what POET would score.
 """
 
 from __future__ import annotations
@@ -77,10 +77,11 @@ def plot(runs: list[Path], path: Path) -> None:
         c = f"C{i}"
         get = lambda k: [np.nan if r.get(k) is None else r[k] for r in recs]
         ax.plot(g, get("best_fitness"), c, lw=1.0, label=f"{d.name}: best (this generation)")
-        ax.plot(g, get("fresh_best"), c, lw=2.0, alpha=0.6, label=f"{d.name}: fresh best")
+        fresh = get("fresh_best")
+        ax.plot(g, fresh, c, lw=2.0, alpha=0.6, label=f"{d.name}: fresh best")
         ax.plot(g, get("mean_fitness"), c, lw=1.0, ls=":", label=f"{d.name}: mean")
         hours = np.cumsum([r.get("step_seconds", 0.0) for r in recs]) / 3600.0
-        ax_t.plot(hours, get("fresh_best"), c, lw=1.5, alpha=0.8, label=d.name)
+        ax_t.plot(hours, fresh, c, lw=1.5, alpha=0.8, label=d.name)
     for a in (ax, ax_t):
         a.axhline(CRITERION, color="k", lw=0.8, ls="--", label="POET's criterion (200)")
     ax.set_xlabel("generation")

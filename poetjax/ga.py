@@ -57,15 +57,9 @@ CROWDING_METHODS = ("deterministic", "rtr")
 
 
 # POET scores a population by its best individual's mean over 4 fresh rollouts (docs/spec.md §5);
-# a GA of fewer rollouts per evaluation scores its best going in on at least this many (``generation``)
+# a GA of fewer rollouts per evaluation scores its best going in on at least this many
+# (``generation``, ``GAConfig.fresh_copies``)
 FRESH_ROLLOUTS = 4
-
-
-def fresh_copies(cfg: "GAConfig") -> int:
-    """Extra copies of the best going in that ``generation`` evaluates beside the population, so
-    that its fresh score is a mean over >= FRESH_ROLLOUTS rollouts: 0 at 4 rollouts (the paper's),
-    3 at 1 rollout."""
-    return -(-FRESH_ROLLOUTS // cfg.rollouts) - 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,6 +105,13 @@ class GAConfig:
         return self.pop_size // 2
 
     @property
+    def fresh_copies(self) -> int:
+        """Extra copies of the best going in that ``generation`` evaluates beside the population,
+        so that its fresh score is a mean over >= FRESH_ROLLOUTS rollouts: 0 at 4 rollouts (the
+        paper's), 3 at 1 rollout."""
+        return -(-FRESH_ROLLOUTS // self.rollouts) - 1
+
+    @property
     def leg_offset(self) -> np.ndarray:
         """Per-gene leg modification offset (8,) in pixels."""
         return (self.leg_offset_frac * (morphology.HIGH - morphology.LOW)).astype(np.float32)
@@ -145,7 +146,7 @@ class GenStats:
     nonfinite: jax.Array | None = None
     # () float32: the best individual going into the generation (by its stored fitness), freshly
     # re-evaluated in step 1 (as POET scores a population: a new mean over >= 4 rollouts, with
-    # ``fresh_copies`` extra copies where cfg.rollouts < 4); NaN if unknown
+    # ``cfg.fresh_copies`` extra copies where cfg.rollouts < 4); NaN if unknown
     fresh_best: jax.Array | float = float("nan")
     env_steps: jax.Array | int = 0  # () int32: env steps of the generation's episodes (0: unknown)
 
@@ -339,9 +340,9 @@ def generation(key: jax.Array, pop: Population, env_params: Any, cfg: GAConfig,
     """One GA generation; returns (next population, its GenStats). Spends 2 * P evaluations.
 
     1. Re-evaluate ``pop`` in ``env_params`` (the stored fitness is replaced: fitness is noisy);
-       with fewer than FRESH_ROLLOUTS rollouts, ``fresh_copies(cfg)`` copies of the best going in
+       with fewer than FRESH_ROLLOUTS rollouts, ``cfg.fresh_copies`` copies of the best going in
        are evaluated in the same call, for ``fresh_best`` only (the children's pass evaluates as
-       many copies of its first child, unused, so both passes have one shape).
+       many copies of the child in that slot, unused, so both passes have one shape).
     2. P tournaments of ``tournament_size`` (``tournament``), winners shuffled into P/2 pairs.
     3. Uniform crossover, then mutation of both children.
     4. Evaluate all P children with one ``eval_fn`` call.
@@ -359,7 +360,7 @@ def generation(key: jax.Array, pop: Population, env_params: Any, cfg: GAConfig,
     breed_keys = (k_tour, k_shuf, k_cross, k_mut)
 
     best_in = jnp.argmax(clean_fitness(pop.fitness))  # the best going in (by its stored fitness)
-    copies = fresh_copies(cfg)
+    copies = cfg.fresh_copies
 
     def evaluate_then_breed(target, k):
         """Evaluate ``target`` (and ``copies`` of its slot ``best_in``); its children are the next

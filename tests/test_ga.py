@@ -429,14 +429,15 @@ def test_generation_rejects_wrong_pop_size():
 
 
 def test_fresh_copies_make_the_fresh_best_a_mean_over_at_least_four_rollouts():
-    assert [ga.fresh_copies(dataclasses.replace(SMALL, rollouts=r)) for r in (1, 2, 3, 4, 5)] \
+    assert [dataclasses.replace(SMALL, rollouts=r).fresh_copies for r in (1, 2, 3, 4, 5)] \
         == [3, 1, 1, 0, 0]
 
 
 def test_one_rollout_generation_scores_its_best_on_three_more_copies():
     """At rollouts = 1 the best going in is re-evaluated with 3 copies beside the population in
-    the same call: fresh_best is the mean of those 4 values, the population's own fitness is
-    its single evaluation, and the next population is what it would be without the copies."""
+    the same call: fresh_best is the mean of those 4 values, the copies are not counted as the
+    GA's evaluations, and every slot of the next population holds its occupant's single
+    evaluation from that call or a fitter child."""
     cfg = dataclasses.replace(SMALL, rollouts=1)
     p, key = cfg.pop_size, jax.random.key(41)
     pop = ga.init(jax.random.key(42), cfg)
