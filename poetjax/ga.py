@@ -77,6 +77,7 @@ class GAConfig:
     modify_rate: float = 0.075
     weight_offset: float = 0.2  # modification offset U(-x, x) for weights
     leg_offset_frac: float = 0.16  # modification offset for legs: this fraction of (HIGH - LOW)
+    init_bound: float = policy.INIT_BOUND  # weights initialised (and redrawn) U(-b, b); paper 1
     crowding: str = "deterministic"  # or "rtr" (restricted tournament replacement)
     rtr_window: int = 20
 
@@ -91,6 +92,8 @@ class GAConfig:
         each(self, bad, ("replace_rate", "modify_rate"), real_in(0.0, 1.0), "a float in [0, 1]")
         if not _is_real(self.weight_offset) or float(self.weight_offset) < 0.0:
             bad("weight_offset", "a finite float >= 0")
+        if not _is_real(self.init_bound) or not 0.0 < float(self.init_bound) <= policy.WEIGHT_BOUND:
+            bad("init_bound", f"a float in (0, {policy.WEIGHT_BOUND:g}]")
         if not _is_real(self.leg_offset_frac) or not 0.0 <= float(self.leg_offset_frac) <= 1.0:
             bad("leg_offset_frac", "a float in [0, 1]")
         if self.crowding not in CROWDING_METHODS:
@@ -170,10 +173,11 @@ def _take(pop: Population, idx: jax.Array) -> Population:
 
 
 def init(key: jax.Array, cfg: GAConfig) -> Population:
-    """A fresh population: weights U(-1, 1), legs uniform in bounds, fitness -inf (not evaluated)."""
+    """A fresh population: weights U(-b, b) (b = ``cfg.init_bound``), legs uniform in bounds,
+    fitness -inf (not evaluated)."""
     k_w, k_l = jax.random.split(key)
     return Population(
-        weights=policy.init(k_w, cfg.pop_size),
+        weights=policy.init(k_w, cfg.pop_size, cfg.init_bound),
         legs=morphology.sample(k_l, cfg.pop_size),
         fitness=jnp.full((cfg.pop_size,), -jnp.inf, jnp.float32),
     )

@@ -15,10 +15,10 @@ WEIGHT_BOUND = 30.0  # weights are clipped to [-30, 30] after mutation
 INIT_BOUND = 1.0  # weights are initialised U(-1, 1)
 
 
-def init(key: jax.Array, n: int | None = None) -> jax.Array:
-    """Initial weights U(-1, 1): shape (2720,) or (n, 2720)."""
+def init(key: jax.Array, n: int | None = None, bound: float = INIT_BOUND) -> jax.Array:
+    """Initial weights U(-bound, bound) (the paper's U(-1, 1) by default): shape (2720,) or (n, 2720)."""
     shape = (NUM_WEIGHTS,) if n is None else (n, NUM_WEIGHTS)
-    return jax.random.uniform(key, shape, jnp.float32, -INIT_BOUND, INIT_BOUND)
+    return jax.random.uniform(key, shape, jnp.float32, -bound, bound)
 
 
 def apply(weights, obs: jax.Array) -> jax.Array:

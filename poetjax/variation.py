@@ -68,10 +68,10 @@ def mutate(key: jax.Array, weights: jax.Array, legs: jax.Array, cfg) -> tuple[ja
     """Replacement then modification mutation, then clipping; any leading shape.
 
     Replacement: each gene independently with p = ``replace_rate`` is redrawn as at initialisation
-    (weights U(-1, 1), legs uniform in bounds). Modification: then each gene independently with
+    (weights U(-b, b) with b = ``init_bound``, legs uniform in bounds). Modification: then each gene independently with
     p = ``modify_rate`` gets an offset U(-x, x) added (x = ``weight_offset`` for weights,
     ``leg_offset_frac * (HIGH - LOW)`` per leg gene). Weights are clipped to [-30, 30], legs to bounds.
-    ``cfg``: a ``ga.GAConfig`` (its rates and offsets).
+    ``cfg``: a ``ga.GAConfig`` (its rates, offsets and init bound).
     """
     ks = jax.random.split(key, 8)
     low, high = jnp.asarray(morphology.LOW), jnp.asarray(morphology.HIGH)
@@ -79,7 +79,7 @@ def mutate(key: jax.Array, weights: jax.Array, legs: jax.Array, cfg) -> tuple[ja
     legs = jnp.asarray(legs, jnp.float32)
 
     # replacement: redraw as at initialisation
-    b = policy.INIT_BOUND
+    b = cfg.init_bound
     redraw_w = jax.random.uniform(ks[1], weights.shape, jnp.float32, -b, b)
     weights = jnp.where(jax.random.bernoulli(ks[0], cfg.replace_rate, weights.shape), redraw_w, weights)
     redraw_l = jax.random.uniform(ks[3], legs.shape, jnp.float32, low, high)

@@ -52,7 +52,7 @@ def test_config_defaults_and_hashable():
     cfg = ga.GAConfig()
     assert (cfg.pop_size, cfg.rollouts, cfg.tournament_size) == (192, 4, 5)
     assert (cfg.replace_rate, cfg.modify_rate, cfg.weight_offset) == (0.0075, 0.075, 0.2)
-    assert cfg.leg_offset_frac == 0.16 and cfg.crowding == "deterministic" and cfg.rtr_window == 20
+    assert cfg.init_bound == 1.0 and cfg.leg_offset_frac == 0.16 and cfg.crowding == "deterministic" and cfg.rtr_window == 20
     assert hash(cfg) == hash(ga.GAConfig()) and cfg.num_pairs == 96
     np.testing.assert_allclose(cfg.leg_offset, 0.16 * RANGE, rtol=1e-6)
     with pytest.raises(dataclasses.FrozenInstanceError):
@@ -64,7 +64,7 @@ def test_config_defaults_and_hashable():
     ("pop_size", 7), ("pop_size", 0), ("pop_size", 4.0), ("pop_size", True), ("rollouts", 0),
     ("tournament_size", 0), ("tournament_size", 193), ("replace_rate", -0.1), ("replace_rate", 1.5),
     ("modify_rate", float("nan")), ("weight_offset", -1.0), ("leg_offset_frac", 2.0),
-    ("crowding", "random"), ("rtr_window", 0),
+    ("crowding", "random"), ("rtr_window", 0), ("init_bound", 0.0), ("init_bound", 31.0),
 ])
 def test_config_validation_names_field(field, value):
     with pytest.raises(ValueError, match=rf"GAConfig\.{field} = "):
@@ -87,6 +87,22 @@ def test_init():
     assert np.all(np.isneginf(pop.fitness))
     assert np.abs(pop.weights).max() <= 1.0
     assert np.all(pop.legs >= LOW) and np.all(pop.legs <= HIGH)
+
+
+def test_init_bound_scales_the_initial_and_redrawn_weights_only():
+    """``init_bound`` b: initial weights U(-b, b) and replacement redraws U(-b, b); legs and the
+    modification offsets are unchanged."""
+    cfg = ga.GAConfig(pop_size=32, init_bound=0.3)
+    key = jax.random.key(0)
+    w = np.asarray(ga.init(key, cfg).weights)
+    assert np.abs(w).max() <= 0.3 and abs(w.var() - 0.09 / 3) < 0.002
+    np.testing.assert_array_equal(ga.init(key, cfg).legs, ga.init(key, SMALL).legs)
+    np.testing.assert_allclose(w, 0.3 * np.asarray(ga.init(key, SMALL).weights), rtol=1e-6)
+    cfg = ga.GAConfig(modify_rate=0.0, init_bound=0.3)
+    w, _ = mutate(jax.random.key(9), jnp.full((192, policy.NUM_WEIGHTS), 5.0), jnp.asarray(HIGH), cfg)
+    r = np.asarray(w)[np.asarray(w) != 5.0]
+    assert within(r.size, w.size, cfg.replace_rate)
+    assert np.abs(r).max() <= 0.3 and abs(r.var() - 0.09 / 3) < 0.005
 
 
 # ------------------------------------------------------------------------------------- tournament
