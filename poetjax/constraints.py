@@ -30,6 +30,12 @@ ROW_ORDER = tuple(_ROW[MOTOR_ROWS]) + tuple(_ROW[LIMIT_ROWS]) + tuple(_ROW[CONTA
 # each hinge's limit row is colinear with its motor row: solved as exact pairs (solver._pair)
 PAIRS = tuple(zip(_ROW[LIMIT_ROWS], _ROW[MOTOR_ROWS]))
 UNIT_ROWS = tuple(zip(_ROW[MOTOR_ROWS], HINGE_DOFS))  # a motor row is the unit vector of its dof
+# each leg's (hip, knee) pairs, as indices into PAIRS, solved together and exactly
+# (solver._hinge_block) while none of that leg's contact rows is active: in the air a light
+# leg's two rows are nearly colinear in M^-1 and pairwise Gauss-Seidel does not converge in 8
+# sweeps; a leg on the ground keeps the pairwise update, which its contacts, visited after the
+# hinges, can answer within the sweeps (design.md, "Non-finite physics")
+HINGE_BLOCKS = ((0, 1), (2, 3))
 
 # ---- solver settings: sweeps, and Box2D's slops and position-correction limits ----------------
 SOLVER_SWEEPS = 8  # projected Gauss-Seidel sweeps of every pass of ``solve`` (welded and full)
@@ -104,6 +110,18 @@ def solve(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_
     return guess
 
 
+def legs_airborne(rows, active):
+    """Per ``HINGE_BLOCKS`` block (a leg): True where none of the active contact rows acts on
+    its hip or knee (a contact row on one leg has zeros in the other leg's hinge columns)."""
+    rc, ac = rows[CONTACT_ROWS], active[CONTACT_ROWS]
+    out = []
+    for k0, k1 in HINGE_BLOCKS:
+        dofs = HINGE_DOFS[[k0, k1]]
+        on_leg = (rc[:, dofs[0]] != 0.0) | (rc[:, dofs[1]] != 0.0)
+        out.append(~jnp.any(ac & on_leg))
+    return out
+
+
 def weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, ent, lam0, qd, side, target_l,
               locked, sweeps, dt):
     """One welded solve of ``solve``: (guess (NUM_ROWS,), weld torques (4,) signed so
@@ -123,7 +141,8 @@ def weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, ent, lam0, qd, side
     # a welded hinge's limit and motor rows have no effect in the reduced coordinates
     act1 = active & ~jnp.concatenate([jnp.zeros(2 * NUM_SLOTS, bool), locked, locked])
     lam1 = solver.pgs_impulse(ent, mj1, b1, lo, hi, lam0, act1, sweeps, ROW_ORDER, PAIRS, side,
-                              reg, UNIT_ROWS, unroll=SWEEP_UNROLL)
+                              reg, UNIT_ROWS, unroll=SWEEP_UNROLL, blocks=HINGE_BLOCKS,
+                              block_gate=legs_airborne(rows, act1))
     q_c = solver.matvec(rows.T, lam1)
     qdd = solver.matvec(minv_r, f + q_c) + a_l
     tau = solver.matvec(mm[HINGE_DOFS], qdd) - qf[HINGE_DOFS] - q_c[HINGE_DOFS]  # weld torques

@@ -107,7 +107,8 @@ def pgs(a: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array, x0: jax.Array,
 
 def pgs_impulse(rows: jax.Array, mj: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array,
                 x0: jax.Array, active: jax.Array, sweeps: int, order=None, pairs=(),
-                pair_sign=None, reg=None, unit=(), unroll: int = 1, blocks=()) -> jax.Array:
+                pair_sign=None, reg=None, unit=(), unroll: int = 1, blocks=(),
+                block_gate=None) -> jax.Array:
     """``pgs`` on a = rows @ mj + diag(reg) without forming a: rows J (R, n) or its ``entries``,
     mj = M^-1 J^T (n, R), reg (R,) or None. Keeps v = mj @ x (n,) so a row costs 2n multiply-adds
     instead of R: w_i = J_i . v + reg_i x_i + b_i, then v += mj[:, i] * (x_i' - x_i). The same
@@ -119,7 +120,8 @@ def pgs_impulse(rows: jax.Array, mj: jax.Array, b: jax.Array, lo: jax.Array, hi:
     ``unroll``: sweeps per scan iteration (the same iterates; fewer loop trips, longer compile).
     ``blocks`` (static ((k0, k1), ...)): two pairs (indices into ``pairs``, both motor rows unit
     rows, unregularised) solved together, exactly (``_hinge_block``), at k0's motor row: one leg's
-    hip and knee."""
+    hip and knee. ``block_gate`` (bool (len(blocks),), or None for always): where a block's entry
+    is False, its pairs take their pairwise updates instead."""
     J = rows if isinstance(rows, list) else entries(rows)
     r, n = len(J), len(J[0])
     order = range(r) if order is None else [int(i) for i in order]
@@ -140,13 +142,14 @@ def pgs_impulse(rows: jax.Array, mj: jax.Array, b: jax.Array, lo: jax.Array, hi:
     x = [jnp.where(active[i], jnp.clip(x0[i], lo[i], hi[i]), 0.0) for i in range(r)]
     v = [_dot([MJ[i][k] for i in range(r)], x) for k in range(n)]
     block_at, in_block = {}, set()
-    for k0, k1 in blocks:
+    for g, (k0, k1) in enumerate(blocks):
         (u0, m0), (u1, m1) = pairs[k0], pairs[k1]
         m0, m1 = int(m0), int(m1)
         if m0 not in unit or m1 not in unit or rg[m0] is not None or rg[m1] is not None:
             raise ValueError("pgs_impulse: a block's motor rows must be unit rows without reg")
         a = [[diag[m0], jdot(m0, MJ[m1])], [jdot(m1, MJ[m0]), diag[m1]]]
-        block_at[m0] = ((k0, int(u0), m0), (k1, int(u1), m1), a, _block_inverses(a))
+        gate = None if block_gate is None else block_gate[g]
+        block_at[m0] = ((k0, int(u0), m0), (k1, int(u1), m1), a, _block_inverses(a), gate)
         in_block.add(m1)
 
     def sweep(carry, _):
@@ -160,7 +163,7 @@ def pgs_impulse(rows: jax.Array, mj: jax.Array, b: jax.Array, lo: jax.Array, hi:
             for k in range(n):
                 v[k] = v[k] + MJ[i][k] * dx
 
-        def block(p0, p1, a, inv_a):  # one leg's two pairs: the exact solve, else Gauss-Seidel over them
+        def block(p0, p1, a, inv_a, gate):  # one leg's two pairs: the exact solve, else Gauss-Seidel over them
             ks, us, ms = zip(p0, p1)
             sg = [pair_sign[k] for k in ks]
             jv = [jdot(m, v) for m in ms]
@@ -168,6 +171,8 @@ def pgs_impulse(rows: jax.Array, mj: jax.Array, b: jax.Array, lo: jax.Array, hi:
             got_m, got_u, found = _hinge_block(
                 jv, a, t_old, [b[m] for m in ms], [b[u] for u in us], [lo[m] for m in ms],
                 [hi[m] for m in ms], sg, [active[m] for m in ms], [active[u] for u in us], inv_a)
+            if gate is not None:
+                found = found & gate
             # the pairwise fallback: hinge 1 sees hinge 0's change through a[1][0] (unit rows)
             dt0 = None
             for j, (u, m) in enumerate(zip(us, ms)):

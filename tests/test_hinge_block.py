@@ -73,7 +73,7 @@ def test_hinge_block_solves_every_two_hinge_problem_exactly():
 def test_blocks_make_eight_sweeps_exact_on_a_light_leg():
     """An airborne light leg (hip and knee rows 0.99-colinear in M^-1), both hinges' limits and
     motors active: 8 sweeps with the leg as one block meet every hinge's law; 8 pairwise sweeps
-    do not (the failure the blocks are for)."""
+    do not (the failure the blocks are for). A false ``block_gate`` gives the pairwise answer."""
     rng = np.random.default_rng(3)
     n = 4  # the hinge dofs of a 4-dof toy: left hip, knee, right hip, knee
     minv = np.eye(n) * 0.2
@@ -93,9 +93,9 @@ def test_blocks_make_eight_sweeps_exact_on_a_light_leg():
     pairs = tuple((i, n + i) for i in range(n))
     unit = tuple((n + i, i) for i in range(n))
     order = tuple(range(n, 2 * n)) + tuple(range(n))
-    solve = lambda blocks: np.asarray(solver.pgs_impulse(
+    solve = lambda blocks, gate=None: np.asarray(solver.pgs_impulse(
         rows, mj, b, lo, hi, jnp.zeros(2 * n), jnp.ones(2 * n, bool), 8, order, pairs, side,
-        None, unit, blocks=blocks), np.float64)
+        None, unit, blocks=blocks, block_gate=gate), np.float64)
     a = np.asarray(rows @ mj, np.float64)
 
     def worst(x):
@@ -108,3 +108,20 @@ def test_blocks_make_eight_sweeps_exact_on_a_light_leg():
 
     assert worst(solve(((0, 1), (2, 3)))) < 5e-3  # measured 5.7e-4 (the legs couple through the hull)
     assert worst(solve(())) > 5e-2  # measured 0.58
+    # the gate (the physics': no contact row active) picks the block or the pairwise update
+    np.testing.assert_array_equal(solve(((0, 1), (2, 3)), [jnp.asarray(True)] * 2), solve(((0, 1), (2, 3))))
+    np.testing.assert_array_equal(solve(((0, 1), (2, 3)), [jnp.asarray(False)] * 2), solve(()))
+
+
+def test_a_leg_is_airborne_when_none_of_its_active_contact_rows_acts_on_its_hinges():
+    """``constraints.legs_airborne``: a contact row on the left shin has entries in the left
+    hinges' columns (3, 4) only; the right leg stays airborne, and inactive rows count for none."""
+    from poetjax import constraints as c
+
+    rows = jnp.zeros((c.NUM_ROWS, c.NQ))
+    rows = rows.at[0].set(jnp.asarray([1.0, 0.5, 0.2, 0.3, -0.1, 0.0, 0.0]))  # left shin contact
+    rows = rows.at[2].set(jnp.asarray([1.0, 0.5, 0.2, 0.0, 0.0, 0.4, 0.2]))  # right leg contact
+    active = jnp.zeros(c.NUM_ROWS, bool).at[0].set(True)
+    assert [bool(x) for x in c.legs_airborne(rows, active)] == [False, True]
+    assert [bool(x) for x in c.legs_airborne(rows, active.at[2].set(True))] == [False, False]
+    assert [bool(x) for x in c.legs_airborne(rows, jnp.zeros(c.NUM_ROWS, bool))] == [True, True]
