@@ -8,7 +8,7 @@ Usage::
 Reads Static run directories (any preset; each may still be running or be resumed later) and
 writes under ``--out``:
 
-* ``summary.json``: per run ``seed``, its settings (population, horizon, rollouts), ``generations``,
+* ``summary.json``: per run ``seed``, its settings (population, horizon, rollouts, initial weight bound), ``generations``,
   ``first_generation_200`` (the first generation whose fresh best reached ``CRITERION``, or
   null), ``final_fresh_best``, ``best_fresh_best``, ``env_steps`` and ``wall_seconds`` summed
   over its records, and ``legs`` (8,) of the last generation's best body;
@@ -51,6 +51,7 @@ def summarise(run_dir: Path) -> dict:
     valid = [f for f in fresh if f is not None]
     return {"run": run_dir.name, "seed": cfg["run"]["seed"], "preset": cfg["run"].get("preset"),
             "pop_size": ga["pop_size"], "rollouts": ga.get("rollouts", 4),
+            "init_bound": ga.get("init_bound", 1.0),
             "horizon": cfg["run"].get("max_steps"), "generations": len(recs),
             "first_generation_200": first,
             "final_fresh_best": recs[-1].get("fresh_best") if recs else None,
