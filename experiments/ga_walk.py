@@ -40,8 +40,16 @@ TOP = 8  # individuals of the latest checkpoint re-scored to choose the exported
 CHOICE_SEED, CHECK_SEED = 1_000_003, 2_000_003  # keys no run uses (runs fold method ids in)
 
 
-def summarise(run_dir: Path) -> dict:
-    """The summary entry of one run directory (see the module docstring)."""
+def labels(runs: list[Path]) -> list[str]:
+    """One name per run directory: its own name, or ``<study>/<name>`` where two runs share a
+    name (``docs/study_cpu/runs/static-seed0`` beside ``docs/ga_walk/runs/static-seed0``)."""
+    names = [d.name for d in runs]
+    return [f"{d.resolve().parent.parent.name}/{d.name}" if names.count(d.name) > 1 else d.name
+            for d in runs]
+
+
+def summarise(run_dir: Path, label: str | None = None) -> dict:
+    """The summary entry of one run directory (see the module docstring), named ``label``."""
     cfg = runfiles.read_config(run_dir)
     recs = [r for r in runfiles.read_metrics(run_dir) if r.get("generation", 0) > 0]
     fresh = [r.get("fresh_best") for r in recs]
@@ -49,7 +57,7 @@ def summarise(run_dir: Path) -> dict:
                  None)
     ga = cfg["config"]["ga"]
     valid = [f for f in fresh if f is not None]
-    return {"run": run_dir.name, "seed": cfg["run"]["seed"], "preset": cfg["run"].get("preset"),
+    return {"run": label or run_dir.name, "path": str(run_dir), "seed": cfg["run"]["seed"], "preset": cfg["run"].get("preset"),
             "pop_size": ga["pop_size"], "rollouts": ga.get("rollouts", 4),
             "init_bound": ga.get("init_bound", 1.0),
             "horizon": cfg["run"].get("max_steps"), "generations": len(recs),
@@ -72,17 +80,17 @@ def plot(runs: list[Path], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, (ax, ax_t) = plt.subplots(1, 2, figsize=(13, 5), gridspec_kw={"width_ratios": [3, 2]})
-    for i, d in enumerate(runs):
+    for i, (d, name) in enumerate(zip(runs, labels(runs))):
         recs = [r for r in runfiles.read_metrics(d) if r.get("generation", 0) > 0]
         g = [r["generation"] for r in recs]
         c = f"C{i}"
         get = lambda k: [np.nan if r.get(k) is None else r[k] for r in recs]
-        ax.plot(g, get("best_fitness"), c, lw=1.0, label=f"{d.name}: best (this generation)")
+        ax.plot(g, get("best_fitness"), c, lw=1.0, label=f"{name}: best (this generation)")
         fresh = get("fresh_best")
-        ax.plot(g, fresh, c, lw=2.0, alpha=0.6, label=f"{d.name}: fresh best")
-        ax.plot(g, get("mean_fitness"), c, lw=1.0, ls=":", label=f"{d.name}: mean")
+        ax.plot(g, fresh, c, lw=2.0, alpha=0.6, label=f"{name}: fresh best")
+        ax.plot(g, get("mean_fitness"), c, lw=1.0, ls=":", label=f"{name}: mean")
         hours = np.cumsum([r.get("step_seconds", 0.0) for r in recs]) / 3600.0
-        ax_t.plot(hours, fresh, c, lw=1.5, alpha=0.8, label=d.name)
+        ax_t.plot(hours, fresh, c, lw=1.5, alpha=0.8, label=name)
     for a in (ax, ax_t):
         a.axhline(CRITERION, color="k", lw=0.8, ls="--", label="POET's criterion (200)")
     ax.set_xlabel("generation")
@@ -150,7 +158,8 @@ def main(argv=None) -> dict:
         if not (d / runfiles.CONFIG_FILE).is_file():
             ap.error(f"{d} is invalid: not a run directory (no {runfiles.CONFIG_FILE})")
     a.out.mkdir(parents=True, exist_ok=True)
-    summary = {"criterion": CRITERION, "runs": [summarise(d) for d in a.runs]}
+    summary = {"criterion": CRITERION,
+               "runs": [summarise(d, n) for d, n in zip(a.runs, labels(a.runs))]}
     plot(a.runs, a.out / "curves.png")
     if a.export:
         from poetjax import compile_cache

@@ -96,6 +96,7 @@ def solve(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_
     none = jnp.zeros(4, bool)
     args = (mm, minv, qf, rows, reg, aref, lo, hi, active)
     ent = solver.entries(rows)  # shared by every pass: extracted once
+    gate = legs_airborne(rows, active)  # contact rows only: the same in every pass
 
     def locks(k, locked, lim):  # pass k's welds: the first's, those still pushing, none at last
         return jnp.where(k == last, none, jnp.where(k == 0, welded, locked & (lim > 0.0)))
@@ -103,7 +104,8 @@ def solve(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_
     def body(carry, k):
         guess, lim, locked = carry
         locked = locks(k, locked, lim)
-        guess, lim = weld_pass(*args, ent, guess, qd, side, target_l, locked, SOLVER_SWEEPS, dt)
+        guess, lim = weld_pass(*args, ent, gate, guess, qd, side, target_l, locked,
+                               SOLVER_SWEEPS, dt)
         return (guess, lim, locked), None
 
     (guess, _, _), _ = jax.lax.scan(body, (lam0, jnp.zeros(4), welded), jnp.arange(last + 1))
@@ -122,11 +124,11 @@ def legs_airborne(rows, active):
     return out
 
 
-def weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, ent, lam0, qd, side, target_l,
-              locked, sweeps, dt):
+def weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, ent, gate, lam0, qd, side,
+              target_l, locked, sweeps, dt):
     """One welded solve of ``solve``: (guess (NUM_ROWS,), weld torques (4,) signed so
-    that > 0 pushes away from the limit). ``ent``: ``solver.entries(rows)``, shared by the
-    passes."""
+    that > 0 pushes away from the limit). ``ent``: ``solver.entries(rows)`` and ``gate``:
+    ``legs_airborne(rows, active)``, both shared by the passes (a weld changes no contact row)."""
     v_weld = side * target_l
     acc = jnp.where(locked, (v_weld - qd[HINGE_DOFS]) / dt, 0.0)  # prescribed hinge accelerations
     a_l = jnp.zeros(NQ).at[HINGE_DOFS].set(acc)
@@ -142,7 +144,7 @@ def weld_pass(mm, minv, qf, rows, reg, aref, lo, hi, active, ent, lam0, qd, side
     act1 = active & ~jnp.concatenate([jnp.zeros(2 * NUM_SLOTS, bool), locked, locked])
     lam1 = solver.pgs_impulse(ent, mj1, b1, lo, hi, lam0, act1, sweeps, ROW_ORDER, PAIRS, side,
                               reg, UNIT_ROWS, unroll=SWEEP_UNROLL, blocks=HINGE_BLOCKS,
-                              block_gate=legs_airborne(rows, act1))
+                              block_gate=gate)
     q_c = solver.matvec(rows.T, lam1)
     qdd = solver.matvec(minv_r, f + q_c) + a_l
     tau = solver.matvec(mm[HINGE_DOFS], qdd) - qf[HINGE_DOFS] - q_c[HINGE_DOFS]  # weld torques

@@ -26,3 +26,11 @@ def test_summary_and_curves_of_a_static_run(tmp_path):
     assert (tmp_path / "docs" / "curves.png").stat().st_size > 10_000
     saved = json.loads((tmp_path / "docs" / "summary.json").read_text())
     assert saved["runs"] == [s] == out["runs"] and saved["criterion"] == 200.0
+
+
+def test_labels_tell_apart_runs_of_the_same_name(tmp_path):
+    a, b, c = (tmp_path / "ga_walk/runs/static-seed0", tmp_path / "study_cpu/runs/static-seed0",
+               tmp_path / "ga_walk/runs/static-seed1")
+    assert ga_walk.labels([a, b, c]) == ["ga_walk/static-seed0", "study_cpu/static-seed0",
+                                         "static-seed1"]
+    assert ga_walk.labels([a, c]) == ["static-seed0", "static-seed1"]
