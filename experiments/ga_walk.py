@@ -96,7 +96,8 @@ def plot(runs: list[Path], path: Path) -> None:
     ax.set_xlabel("generation")
     ax.set_ylabel("fitness (best, mean: the run's rollouts; fresh best: >= 4)")
     ax.set_title("Static GA on flat ground: bodies and controllers evolving")
-    ax.legend(fontsize=7, loc="lower right")
+    ax.set_ylim(top=max(ax.get_ylim()[1], 1.55 * CRITERION))  # room for the legend above the curves
+    ax.legend(fontsize=6, loc="upper left", ncol=3, framealpha=0.85)
     ax_t.set_xlabel("hours of generation steps (summed step_seconds)")
     ax_t.set_ylabel("fresh best")
     ax_t.set_title("at equal cost")
