@@ -57,7 +57,8 @@ def summarise(run_dir: Path, label: str | None = None) -> dict:
                  None)
     ga = cfg["config"]["ga"]
     valid = [f for f in fresh if f is not None]
-    return {"run": label or run_dir.name, "path": str(run_dir), "seed": cfg["run"]["seed"], "preset": cfg["run"].get("preset"),
+    return {"run": label or run_dir.name, "path": str(run_dir), "seed": cfg["run"]["seed"],
+            "preset": cfg["run"].get("preset"),
             "pop_size": ga["pop_size"], "rollouts": ga.get("rollouts", 4),
             "init_bound": ga.get("init_bound", 1.0),
             "horizon": cfg["run"].get("max_steps"), "generations": len(recs),
@@ -70,8 +71,9 @@ def summarise(run_dir: Path, label: str | None = None) -> dict:
             "legs": recs[-1]["best_legs"] if recs else None}
 
 
-def plot(runs: list[Path], path: Path) -> None:
-    """curves.png, one colour per run: best, mean and fresh best per generation (left), and the
+def plot(runs: list[Path], names: list[str], path: Path) -> None:
+    """curves.png, one colour per run (named ``names``, as ``labels`` gives): best, mean and fresh
+    best per generation (left), and the
     fresh best against the hours of the run's own generation steps (right: runs of different
     settings at equal cost)."""
     import matplotlib
@@ -80,7 +82,7 @@ def plot(runs: list[Path], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, (ax, ax_t) = plt.subplots(1, 2, figsize=(13, 5), gridspec_kw={"width_ratios": [3, 2]})
-    for i, (d, name) in enumerate(zip(runs, labels(runs))):
+    for i, (d, name) in enumerate(zip(runs, names)):
         recs = [r for r in runfiles.read_metrics(d) if r.get("generation", 0) > 0]
         g = [r["generation"] for r in recs]
         c = f"C{i}"
@@ -159,15 +161,15 @@ def main(argv=None) -> dict:
         if not (d / runfiles.CONFIG_FILE).is_file():
             ap.error(f"{d} is invalid: not a run directory (no {runfiles.CONFIG_FILE})")
     a.out.mkdir(parents=True, exist_ok=True)
-    summary = {"criterion": CRITERION,
-               "runs": [summarise(d, n) for d, n in zip(a.runs, labels(a.runs))]}
-    plot(a.runs, a.out / "curves.png")
+    names = labels(a.runs)
+    summary = {"criterion": CRITERION, "runs": [summarise(d, n) for d, n in zip(a.runs, names)]}
+    plot(a.runs, names, a.out / "curves.png")
     if a.export:
         from poetjax import compile_cache
 
         compile_cache.enable()
-        best = max(a.runs, key=lambda d: summarise(d)["best_fresh_best"] or -np.inf)
-        summary["walker"] = export(best, a.out)
+        best = max(zip(a.runs, summary["runs"]), key=lambda p: p[1]["best_fresh_best"] or -np.inf)
+        summary["walker"] = export(best[0], a.out)
     runfiles.write_json_atomic(a.out / "summary.json", summary)
     for r in summary["runs"]:
         print(f"[ga_walk] {r['run']}: seed {r['seed']}, P {r['pop_size']}, {r['generations']} "
