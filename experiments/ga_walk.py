@@ -73,9 +73,8 @@ def summarise(run_dir: Path, label: str | None = None) -> dict:
 
 def plot(runs: list[Path], names: list[str], path: Path) -> None:
     """curves.png, one colour per run (named ``names``, as ``labels`` gives): best, mean and fresh
-    best per generation (left), and the
-    fresh best against the hours of the run's own generation steps (right: runs of different
-    settings at equal cost)."""
+    best per generation (left), and the fresh best against the hours of the run's own generation
+    steps (right: runs of different settings at equal cost)."""
     import matplotlib
 
     matplotlib.use("Agg")
