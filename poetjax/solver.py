@@ -228,7 +228,14 @@ def _pair(w_m, w_u, d, lo_m, hi_m, x_m, x_u, act_m, act_u, d_inv, s):
     xm = jnp.clip(t_m, lo_m, hi_m)
     binds = act_u & (c_u + s * d * xm < 0.0)
     t_u = -s * c_u * d_inv  # total force that makes w_u = 0
-    xm = jnp.where(binds, jnp.where(t_m > t_u, hi_m, lo_m), xm)
+    x_b = jnp.where(t_m > t_u, hi_m, lo_m)
+    # where the servo and the limit ask for the same speed (a knee closing on its limit at its
+    # motor's speed), round-off can make ``binds`` and ``t_m > t_u`` disagree: the bound then
+    # needs x_u < 0, and clamping x_u to 0 left T at the opposite cap (the bench's lightest
+    # walker: knee -80 N m, hip then -238 rad/s; docs/design.md "Non-finite physics"). There the
+    # servo alone meets the limit.
+    x_b = jnp.where(s * (t_u - x_b) >= 0.0, x_b, jnp.clip(t_u, lo_m, hi_m))
+    xm = jnp.where(binds, x_b, xm)
     xu = jnp.where(binds, jnp.maximum(s * (t_u - xm), 0.0), 0.0)
     return jnp.where(act_m, xm, 0.0), xu
 

@@ -125,3 +125,41 @@ def test_a_leg_is_airborne_when_none_of_its_active_contact_rows_acts_on_its_hing
     assert [bool(x) for x in c.legs_airborne(rows, active)] == [False, True]
     assert [bool(x) for x in c.legs_airborne(rows, active.at[2].set(True))] == [False, False]
     assert [bool(x) for x in c.legs_airborne(rows, jnp.zeros(c.NUM_ROWS, bool))] == [True, True]
+
+
+def _pair_instances(n, seed=0):
+    """n (limit, motor) pairs whose servo asks, up to float32 round-off, for exactly the limit's
+    speed: t_target is both the servo's optimum and the limit's binding force (a knee closing on
+    its limit at its motor's speed, as the bench's lightest walker did), from arbitrary warm starts."""
+    rng = np.random.default_rng(seed)
+    d = rng.uniform(1e3, 1e4, n)  # a light leg's hinge diagonal (9 654 on that walker's knee)
+    s = rng.choice([-1.0, 1.0], n)
+    cap = rng.uniform(1.0, 80.0, n)
+    t = rng.uniform(-1.0, 1.0, n) * cap  # inside the caps
+    eps = rng.normal(0.0, 1e-6, (2, n)) * d * (1.0 + np.abs(t))
+    c_m, c_u = -d * t + eps[0], -s * d * t + eps[1]
+    x_m = rng.uniform(-1.0, 1.0, n) * cap
+    x_u = rng.uniform(0.0, 100.0, n)
+    t_old = x_m + s * x_u
+    return dict(d=d, s=s, cap=cap, t=t, c_m=c_m, c_u=c_u, x_m=x_m, x_u=x_u,
+                w_m=c_m + d * t_old, w_u=c_u + s * d * t_old)
+
+
+def test_pair_meets_both_laws_where_servo_and_limit_ask_for_the_same_speed():
+    """``solver._pair`` where the servo's optimum equals the limit's binding force: round-off can
+    call the limit binding and still compare the two the other way; the pair must not then put
+    the motor at its opposite cap (the bench's lightest walker had its knee at -80 N m against
+    a +6 rad/s target, its hip at -238 rad/s a substep later). The total force stays at the
+    common answer, the motor inside its caps, the limit's force non-negative."""
+    p = _pair_instances(20000)
+    f = lambda k: jnp.asarray(p[k], jnp.float32)
+    one = lambda w_m, w_u, d, cap, x_m, x_u, s: solver._pair(
+        w_m, w_u, d, -cap, cap, x_m, x_u, jnp.asarray(True), jnp.asarray(True), 1.0 / d, s)
+    x_m, x_u = jax.jit(jax.vmap(one))(*(f(k) for k in ("w_m", "w_u", "d", "cap", "x_m", "x_u", "s")))
+    x_m, x_u = np.asarray(x_m, np.float64), np.asarray(x_u, np.float64)
+    total = x_m + p["s"] * x_u
+    assert (x_u >= 0.0).all() and (np.abs(x_m) <= p["cap"] + 1e-4).all()
+    err = np.abs(total - p["t"]) / (1.0 + np.abs(p["t"]))
+    assert err.max() < 1e-3, (err.max(), int(err.argmax()))
+    # the sample reaches the edge: some pairs call the limit binding (x_u > 0 or motor at a cap)
+    assert ((x_u > 0.0) | (np.abs(x_m) >= p["cap"] - 1e-3)).mean() > 0.01
