@@ -163,3 +163,40 @@ def test_pair_meets_both_laws_where_servo_and_limit_ask_for_the_same_speed():
     assert err.max() < 1e-3, (err.max(), int(err.argmax()))
     # the sample reaches the edge: some pairs call the limit binding (x_u > 0 or motor at a cap)
     assert ((x_u > 0.0) | (np.abs(x_m) >= p["cap"] - 1e-3)).mean() > 0.01
+
+
+def _saved_solve(name):
+    """``constraints.solve`` on a substep's saved inputs (tests/data/solve_NAME.npz, the
+    bench's lightest walker at the substep its speeds blew up); returns (speeds after the
+    substep (7,), the forces (NUM_ROWS,), the inputs)."""
+    from pathlib import Path
+
+    from poetjax import constraints, walker
+
+    d = dict(np.load(Path(__file__).parent / "data" / f"solve_{name}.npz"))
+    j = {k: jnp.asarray(v) for k, v in d.items()}
+    pos_l = j["pos_l"]
+    target_l = -jnp.where(pos_l >= 0.0, pos_l, 0.0 * pos_l) / walker.DT  # as walker.substep
+    lam = jax.jit(lambda *a: constraints.solve(*a[:4], None, *a[4:], walker.DT))(
+        j["mm"], j["minv"], j["qf"], j["rows"], j["aref"], j["lo"], j["hi"], j["active"],
+        j["lam_prev"], j["qd"], j["side"], target_l, j["welded"])
+    lam = np.asarray(lam, np.float64)
+    f64 = {k: np.asarray(v, np.float64) for k, v in d.items()}
+    qd = f64["qd"] + walker.DT * f64["minv"] @ (f64["qf"] + f64["rows"].T @ lam)
+    return qd, lam, f64
+
+
+def test_the_benchs_blow_ups_are_solved_at_their_saved_substeps():
+    """The two substeps where the bench's throughput batches went non-finite (the lightest body,
+    ``morphology.LOW``; docs/design.md, "Non-finite physics"), replayed through the solve:
+    ``pair_edge`` (a knee closing on its limit at its motor's speed: hip -238 rad/s before the
+    pair fix) and ``wrong_weld`` (a stair under a shin whose welds pulled: hip 203, knee -351
+    rad/s before the full solve stopped starting from the wrong weld's forces). Now every speed
+    stays near its motor targets (4 and 6 rad/s) and the forces keep their bounds."""
+    for name in ("pair_edge", "wrong_weld"):
+        qd, lam, d = _saved_solve(name)
+        act = d["active"].astype(bool)
+        assert np.abs(qd).max() < 10.0, (name, qd)
+        assert (lam[act] >= d["lo"][act] - 1e-4).all() and (lam[act] <= d["hi"][act] + 1e-4).all()
+        assert (lam[~act] == 0.0).all()
+        assert np.abs(lam[:16]).max() < 400.0, (name, lam[:16])  # the shin's contact: ~200 N, not 650-1000
