@@ -21,7 +21,10 @@ With Box2D's hip reference angles (7e5c46d) key 0 no longer learnt in 25 generat
 mean -0.5; keys 1-3: best +2.6 / +6.8 / +1.7, mean +6.8 / +34.3 / +12.0), so the test uses key 2:
 best +6.8, mean +34.3; with survivor selection patched out (children always replace) the same key
 gives +1.4 / +1.1 and fails.
-The margins below are about half the measured gains. Runtime on 2 CPU cores: 28 s from a cold
+With the two blow-up fixes (4b54562: a pair at the servo-equals-limit edge, the full solve no
+longer starting from wrong welds' forces) key 2 gives best -7.9 -> +0.4 (5-generation mean,
++8.3) and mean -89.0 -> -74.9 (+14.1).
+The margins below are about half the gains measured at the current physics. Runtime on 2 CPU cores: 28 s from a cold
 compilation cache on idle cores (about 0.3 s per generation, the rest tracing and compiling
 the generation); up to ~90 s when the cores are heavily shared.
 """
@@ -34,8 +37,8 @@ from poetjax import evaluate, ga, terrain
 
 POP, HORIZON, ROLLOUTS, GENERATIONS = 16, 150, 1, 25
 KEY = 2
-BEST_GAIN = 3.0  # measured +6.8 with key 2 at 7e5c46d (+2.9 to +3.2 with box legs before, key 0)
-MEAN_GAIN = 15.0  # measured +34.3 with key 2 at 7e5c46d (+9 with box legs before, key 0)
+BEST_GAIN = 3.0  # measured +8.3 with key 2 at 4b54562 (+6.8 at 7e5c46d)
+MEAN_GAIN = 7.0  # measured +14.1 with key 2 at 4b54562 (+34.3 at 7e5c46d)
 
 
 @pytest.mark.slow
