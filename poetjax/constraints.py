@@ -101,15 +101,14 @@ def solve(mm, minv, qf, rows, reg, aref, lo, hi, active, lam0, qd, side, target_
     def locks(k, locked, lim):  # pass k's welds: the first's, those still pushing, none at last
         return jnp.where(k == last, none, jnp.where(k == 0, welded, locked & (lim > 0.0)))
 
-    start = jnp.where(active, jnp.clip(lam0, lo, hi), 0.0)
-
     def body(carry, k):
         guess, lim, locked = carry
         # a weld still pulling after the last welded pass was wrong, and so are the forces it
         # carried (a light shin's contact loaded with the hull's weight): the full solve then
-        # starts from the step's own warm start instead (docs/design.md, "Non-finite physics")
+        # starts from the step's own warm start instead (docs/design.md, "Non-finite physics");
+        # the PGS clips and masks it as it does every start
         wrong = jnp.any(locked & (lim < 0.0))
-        guess = jnp.where((k == last) & wrong, start, guess)
+        guess = jnp.where((k == last) & wrong, lam0, guess)
         locked = locks(k, locked, lim)
         guess, lim = weld_pass(*args, ent, gate, guess, qd, side, target_l, locked,
                                SOLVER_SWEEPS, dt)

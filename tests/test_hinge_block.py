@@ -175,11 +175,9 @@ def _saved_solve(name):
 
     d = dict(np.load(Path(__file__).parent / "data" / f"solve_{name}.npz"))
     j = {k: jnp.asarray(v) for k, v in d.items()}
-    pos_l = j["pos_l"]
-    target_l = -jnp.where(pos_l >= 0.0, pos_l, 0.0 * pos_l) / walker.DT  # as walker.substep
     lam = jax.jit(lambda *a: constraints.solve(*a[:4], None, *a[4:], walker.DT))(
         j["mm"], j["minv"], j["qf"], j["rows"], j["aref"], j["lo"], j["hi"], j["active"],
-        j["lam_prev"], j["qd"], j["side"], target_l, j["welded"])
+        j["lam_prev"], j["qd"], j["side"], j["target_l"], j["welded"])
     lam = np.asarray(lam, np.float64)
     f64 = {k: np.asarray(v, np.float64) for k, v in d.items()}
     qd = f64["qd"] + walker.DT * f64["minv"] @ (f64["qf"] + f64["rows"].T @ lam)
