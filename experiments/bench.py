@@ -11,8 +11,9 @@ Sections (each in one process, one after the other):
    ``lax.scan`` of ``--steps`` env steps over a vmapped ``env.step`` (full terrain polyline, lidar,
    reward) with random controllers (``policy.init`` weights x 0.3) on a mix of terrains (rough, pits,
    stairs, stumps, everything together) and bodies (``morphology.LOW``, ``HIGH``, the default and
-   random ones). ``done`` is forced to False before every step, so every walker is stepped: this is
-   the cost of lockstep vmap, counted as batch x steps. Compile time (``lower().compile()``) and
+   random ones), from their initial states (the first step is each walker's reset step, the same
+   physics; no reset program of its own to compile). ``done`` is forced to False before every
+   step, so every walker is stepped: this is the cost of lockstep vmap, counted as batch x steps. Compile time (``lower().compile()``) and
    ``LOCKSTEP_REPEATS`` compiled calls (``calls_s``; the figure is the fastest, as gymnasium's is
    the best of ``GYM_REPEATS`` runs) are reported separately, with the peak memory (process RSS
    high-water mark on CPU; the device's ``peak_bytes_in_use`` elsewhere: both are process-wide,
@@ -205,12 +206,14 @@ def _lockstep(states: env.WalkerState, weights: jax.Array, steps: int):
 
 
 def lockstep_levels(key: jax.Array, batch: int):
-    """Reset states (batch,) of the level mix and random controllers (batch, 2720). Walkers are
-    independent, so a prefix of a bigger batch is a smaller one: reset once, slice per batch."""
+    """Initial states (batch,) of the level mix, before their reset step, and random controllers
+    (batch, 2720). A lockstep's first step is each walker's reset step (``env.step`` on a state
+    from ``env.init``; it steps the same physics), so no separate reset program is compiled.
+    Walkers are independent, so a prefix of a bigger batch is a smaller one: slice per batch."""
     k_lvl, k_w, k_reset = jax.random.split(key, 3)
     legs, params, _, _ = level_batch(k_lvl, batch)
-    reset = jax.jit(jax.vmap(env.reset))
-    return _block(reset(jax.random.split(k_reset, batch), legs, params)), random_weights(k_w, batch)
+    init = jax.jit(jax.vmap(env.init))
+    return _block(init(jax.random.split(k_reset, batch), legs, params)), random_weights(k_w, batch)
 
 
 def bench_throughput(states: env.WalkerState, weights: jax.Array, steps: int,

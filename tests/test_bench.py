@@ -17,7 +17,7 @@ import pytest
 from experiments import bench
 from poetjax import constraints, morphology, walker
 
-BATCHES = (1, 4)
+BATCHES = (4,)  # one throughput program (each batch size compiles its own, ~40 s cold)
 ARGS = ["--quick", "--batches", ",".join(map(str, BATCHES)), "--steps", "10", "--pen-batch", "8",
         "--pen-steps", "40", "--gym-steps", "100", "--ga-pop", "8", "--ga-steps", "20",
         "--host-devices", "2"]
