@@ -1,4 +1,6 @@
-"""Episode semantics on CPU with a batch of 4 bodies: one compiled reset and one compiled step."""
+"""Episode semantics on CPU with a batch of 4 bodies: one compiled step program. A reset is
+``env.init`` and then ``env.step`` (on a state from ``init`` it is the reset step, what
+``env.reset`` does and every batched rollout runs), so no reset program compiles."""
 
 from __future__ import annotations
 
@@ -12,16 +14,17 @@ from poetjax import constraints, env, evaluate, morphology, policy, terrain, wal
 B = 4
 LEGS = jnp.stack([morphology.default_legs(), jnp.asarray(morphology.LOW),
                   jnp.asarray(morphology.HIGH), morphology.sample(jax.random.PRNGKey(5))])
-reset_b = jax.jit(jax.vmap(env.reset, (0, 0, None)))
+init_b = jax.jit(jax.vmap(env.init, (0, 0, None)))
 step_b = jax.jit(jax.vmap(env.step))
 step_1 = jax.jit(env.step)
 HARD = terrain.make(roughness=3.0, pit_gap=(2.0, 4.0), stump_height=(1.0, 2.0),
                     stair_height=(1.0, 2.0), stair_steps=5)
 
 
-def _reset(seed=0, params=None):
-    return reset_b(jax.random.split(jax.random.PRNGKey(seed), B), LEGS,
-                   terrain.flat() if params is None else params)
+def _reset(seed=0, params=None, legs=LEGS):
+    s = init_b(jax.random.split(jax.random.PRNGKey(seed), B), legs,
+               terrain.flat() if params is None else params)
+    return step_b(s, jnp.zeros((B, 4)))  # the reset step (its action is ignored)
 
 
 def _finite(tree):
@@ -124,8 +127,7 @@ def test_lightest_legs_hold_limits_under_random_controllers():
     legs = jnp.broadcast_to(jnp.asarray(morphology.LOW), (B, 8))
     worst = []
     for seed in (2, 4, 5):
-        s = reset_b(jax.random.split(jax.random.PRNGKey(20 + seed), B), legs,
-                    terrain.make(roughness=2.0))
+        s = _reset(20 + seed, terrain.make(roughness=2.0), legs)
         w = policy.init(jax.random.PRNGKey(seed), B)
         for _ in range(100):
             s = step_b(s, jax.vmap(policy.apply)(w, s.obs))
@@ -180,7 +182,7 @@ def test_evaluate_matches_stepping_and_stops_early():
     # legs' episodes are chaotic enough for the batched and the single-walker programs' float32
     # round-off to part them within 25 steps)
     keys = jax.random.split(key, p * r).reshape(p, r, -1)
-    s = jax.jit(env.reset)(keys[0, 1], legs[0], terrain.flat())
+    s = step_1(jax.jit(env.init)(keys[0, 1], legs[0], terrain.flat()), jnp.zeros(4))  # the reset
     total = 0.0
     act = jax.jit(policy.apply)
     while not bool(s.done) and int(s.t) < horizon:
