@@ -160,3 +160,28 @@ def test_device_section_compares_one_and_forced_host_devices(result):
     assert dv["ratio_sharded_vs_1"] == pytest.approx(dv["by_devices"]["2"] / dv["by_devices"]["1"])
     assert sh["frac_nonfinite"] == 0.0 and sh["all_obs_finite"]
     assert "devices (forced host devices" in stdout
+
+
+@pytest.mark.slow
+def test_device_check_runs_the_accelerator_sections_and_writes_each(result, tmp_path):
+    """experiments.device_check (the GPU run's script) at the module run's shapes (its programs
+    come from the cache): the lockstep and GA figures, and the JSON written as it goes."""
+    from experiments import device_check
+
+    out = tmp_path / "device.json"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        ret = device_check.main(["--batches", "4", "--steps", "10", "--ga-pop", "8",
+                                 "--ga-steps", "20", "--json", str(out)])
+    saved = json.loads(out.read_text())
+    assert saved["device"] == result[0]["device"] and saved["steps"] == 10
+    r = saved["throughput"]["4"]
+    assert r["env_steps"] == 40 and _finite_pos(r["env_steps_per_s"])
+    assert r["env_steps_per_s"] == pytest.approx(40 / r["run_s"], rel=1e-12)
+    assert r["frac_nonfinite"] == 0.0 and r["all_obs_finite"]
+    g = saved["ga"]
+    assert (g["pop_size"], g["rollouts"], g["max_steps"], g["label"]) == (8, 4, 20, "custom (reduced)")
+    assert 2 * 8 * 4 <= g["env_steps"] <= 2 * 8 * 4 * 20 and _finite_pos(g["seconds_per_generation"])
+    assert saved["wall_s"] == pytest.approx(ret["wall_s"]) and "env-steps/s" in buf.getvalue()
+    with pytest.raises(SystemExit, match="--ga-pop = 7"):
+        device_check.main(["--ga-pop", "7"])
