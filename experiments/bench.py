@@ -13,11 +13,12 @@ Sections (each in one process, one after the other):
    stairs, stumps, everything together) and bodies (``morphology.LOW``, ``HIGH``, the default and
    random ones), from their initial states (the first step is each walker's reset step, the same
    physics; no reset program of its own to compile). ``done`` is forced to False before every
-   step, so every walker is stepped: this is the cost of lockstep vmap, counted as batch x steps. Compile time (``lower().compile()``) and
-   ``LOCKSTEP_REPEATS`` compiled calls (``calls_s``; the figure is the fastest, as gymnasium's is
-   the best of ``GYM_REPEATS`` runs) are reported separately, with the peak memory (process RSS
-   high-water mark on CPU; the device's ``peak_bytes_in_use`` elsewhere: both are process-wide,
-   monotone high-water marks) and XLA's own temp-buffer size of the compiled function.
+   step, so every walker is stepped: this is the cost of lockstep vmap, counted as batch x steps.
+   Compile time (``lower().compile()``) and ``LOCKSTEP_REPEATS`` compiled calls (``calls_s``; the
+   figure is the fastest, as gymnasium's is the best of ``GYM_REPEATS`` runs) are reported
+   separately, with the peak memory (process RSS high-water mark on CPU; the device's
+   ``peak_bytes_in_use`` elsewhere: both are process-wide, monotone high-water marks) and XLA's
+   own temp-buffer size of the compiled function.
 2. **Penetration** from proper episodes (``evaluate.episodes``, 1 rollout, early exit, frozen done
    states) of random controllers, >= 256 walkers over each mix (``MIXES``: the terrain mix above,
    and the obstacle mix of stumps, stairs and pits at mid-range parameters) and the same bodies:
@@ -210,10 +211,10 @@ def lockstep_levels(key: jax.Array, batch: int):
     (batch, 2720). A lockstep's first step is each walker's reset step (``env.step`` on a state
     from ``env.init``; it steps the same physics), so no separate reset program is compiled.
     Walkers are independent, so a prefix of a bigger batch is a smaller one: slice per batch."""
-    k_lvl, k_w, k_reset = jax.random.split(key, 3)
+    k_lvl, k_w, k_init = jax.random.split(key, 3)
     legs, params, _, _ = level_batch(k_lvl, batch)
     init = jax.jit(jax.vmap(env.init))
-    return _block(init(jax.random.split(k_reset, batch), legs, params)), random_weights(k_w, batch)
+    return _block(init(jax.random.split(k_init, batch), legs, params)), random_weights(k_w, batch)
 
 
 def bench_throughput(states: env.WalkerState, weights: jax.Array, steps: int,
@@ -368,6 +369,13 @@ def bench_gym(key: jax.Array, steps: int, seed: int = 0, repeats: int = GYM_REPE
 # --------------------------------------------------------------------------------------------------
 # 4. GA generation
 # --------------------------------------------------------------------------------------------------
+
+
+def ga_label(pop_size: int, rollouts: int, max_steps: int, quick: bool = False) -> str:
+    """The GA section's label: "full" at the paper's 192 x 4 x 1000, else reduced."""
+    if (pop_size, rollouts, max_steps) == (192, 4, 1000):
+        return "full"
+    return "quick (reduced)" if quick else "custom (reduced)"
 
 
 def bench_ga(key: jax.Array, pop_size: int, rollouts: int, max_steps: int, label: str,
@@ -614,7 +622,6 @@ def run(args: argparse.Namespace) -> dict:
     ga_pop = args.ga_pop or (16 if args.quick else 192)
     ga_rollouts = args.ga_rollouts or 4
     ga_steps = args.ga_steps or (100 if args.quick else 1000)
-    full_ga = (ga_pop, ga_rollouts, ga_steps) == (192, 4, 1000)
     key = jax.random.PRNGKey(args.seed)
     k_tp, k_pen, k_gym, k_ga = jax.random.split(key, 4)
 
@@ -701,7 +708,7 @@ def run(args: argparse.Namespace) -> dict:
         res["ga_seconds_per_generation"] = None
         res["ga_settings"] = None
     else:
-        label = "full" if full_ga else "quick (reduced)" if args.quick else "custom (reduced)"
+        label = ga_label(ga_pop, ga_rollouts, ga_steps, args.quick)
         gr = bench_ga(k_ga, ga_pop, ga_rollouts, ga_steps, label, jax.device_count())
         res["ga"] = gr
         res["ga_seconds_per_generation"] = gr["seconds_per_generation"]

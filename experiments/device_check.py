@@ -11,7 +11,7 @@ written to the JSON as soon as it is measured (a run cut off at its time limit k
 
 Usage (docs/benchmark.md, "On a GPU")::
 
-    bash experiments/device_wheels.sh                     # here, once: brax, mujoco as wheels in .whl/
+    bash experiments/device_wheels.sh       # here, once: brax, mujoco as wheels in .whl/
     # on the device machine, carrying .whl:
     python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl
     PYTHONPATH=/tmp/site:. python3 -m experiments.device_check --json $OUT/device.json
@@ -26,6 +26,8 @@ import json
 import time
 
 from poetjax.jsonable import jsonable
+
+ROLLOUTS = 4  # the paper's, as the bench's GA section
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,9 +48,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
-    if args.ga_pop % 2:
-        raise SystemExit(f"--ga-pop = {args.ga_pop} is invalid: must be an even int >= 2")
-    from poetjax import compile_cache
+    from poetjax import compile_cache, ga
+
+    try:  # refused before any work, by the GA's own rule (bench_ga builds this config)
+        ga.GAConfig(pop_size=args.ga_pop, rollouts=ROLLOUTS)
+    except ValueError as e:
+        raise SystemExit(f"--ga-pop: {e}") from None
 
     compile_cache.enable()
     import jax
@@ -80,10 +85,10 @@ def main(argv: list[str] | None = None) -> dict:
               f"{r['compile_s']:.1f} s, fastest of {len(r['calls_s'])} calls {r['run_s']:.3f} s, "
               f"fell {r['frac_fell']:.2f}, non-finite {r['frac_nonfinite']:.3f})", flush=True)
     if not args.skip_ga:
-        print(f"[device_check] GA generation P={args.ga_pop} x 4 x {args.ga_steps}: compiling",
-              flush=True)
-        label = "full" if (args.ga_pop, args.ga_steps) == (192, 1000) else "custom (reduced)"
-        g = bench.bench_ga(k_ga, args.ga_pop, 4, args.ga_steps, label, jax.device_count())
+        print(f"[device_check] GA generation P={args.ga_pop} x {ROLLOUTS} x {args.ga_steps}: "
+              "compiling", flush=True)
+        label = bench.ga_label(args.ga_pop, ROLLOUTS, args.ga_steps)
+        g = bench.bench_ga(k_ga, args.ga_pop, ROLLOUTS, args.ga_steps, label, jax.device_count())
         res["ga"] = g
         save()
         print(f"[device_check] GA generation [{label}]: {g['seconds_per_generation']:.2f} s "

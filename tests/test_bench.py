@@ -180,8 +180,11 @@ def test_device_check_runs_the_accelerator_sections_and_writes_each(result, tmp_
     assert r["env_steps_per_s"] == pytest.approx(40 / r["run_s"], rel=1e-12)
     assert r["frac_nonfinite"] == 0.0 and r["all_obs_finite"]
     g = saved["ga"]
-    assert (g["pop_size"], g["rollouts"], g["max_steps"], g["label"]) == (8, 4, 20, "custom (reduced)")
-    assert 2 * 8 * 4 <= g["env_steps"] <= 2 * 8 * 4 * 20 and _finite_pos(g["seconds_per_generation"])
+    assert (g["pop_size"], g["rollouts"], g["max_steps"]) == (8, 4, 20)
+    assert g["label"] == "custom (reduced)"
+    assert 2 * 8 * 4 <= g["env_steps"] <= 2 * 8 * 4 * 20
+    assert _finite_pos(g["seconds_per_generation"])
     assert saved["wall_s"] == pytest.approx(ret["wall_s"]) and "env-steps/s" in buf.getvalue()
-    with pytest.raises(SystemExit, match="--ga-pop = 7"):
+    bad = r"--ga-pop: GAConfig\.pop_size = 7 is invalid: must be an even"  # the GA's own rule
+    with pytest.raises(SystemExit, match=bad):
         device_check.main(["--ga-pop", "7"])

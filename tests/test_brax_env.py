@@ -46,7 +46,7 @@ def test_brax_ppo_trains_a_few_steps():
     make_policy, params, metrics = train_ppo(
         e, num_timesteps=240, episode_length=30, num_envs=4, unroll_length=5,
         batch_size=4, num_minibatches=2, num_updates_per_batch=1, num_evals=1, num_eval_envs=2,
-        learning_rate=3e-4, seed=0, run_evals=False)  # brax's evaluator would compile 2 more programs
+        learning_rate=3e-4, seed=0, run_evals=False)  # brax's evaluator: 2 more programs
     assert all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree.leaves(params))
     policy = make_policy(params, deterministic=True)
     act, _ = policy(jnp.zeros((1, 24)), jax.random.PRNGKey(1))
