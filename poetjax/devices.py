@@ -53,13 +53,14 @@ def _started() -> bool:
     return xla_bridge.backends_are_initialized()
 
 
-def use_all_cores(n: int | None = None) -> int:
+def use_all_cores(n: int | None = None, processes: bool = False) -> int:
     """Ask XLA for ``n`` host devices (default: ``$POETJAX_DEVICES``, else one per core) before jax
     starts; returns the host device count in force. A count already in XLA_FLAGS is kept (the
     user's choice), and so is everything once jax has started (a warning-free no-op then: the
     count in force is returned). Only the CPU platform reads the flag; accelerators are unaffected.
-    It also lengthens XLA:CPU's collective timeouts (``COLLECTIVE_FLAGS``, each unless XLA_FLAGS
-    sets it): an uneven split would otherwise abort a run whose shares finish > 40 s apart.
+    With more than one device, or ``processes`` (a multi-process run), it also lengthens XLA:CPU's
+    collective timeouts (``COLLECTIVE_FLAGS``, each unless XLA_FLAGS sets it): an uneven split
+    would otherwise abort a run whose shares finish > 40 s apart.
 
     In a notebook: ``import poetjax.devices; poetjax.devices.use_all_cores()`` as the first cell.
     """
@@ -69,12 +70,16 @@ def use_all_cores(n: int | None = None) -> int:
     if _started():
         return len(jax.devices("cpu")) if have is None else have
     flags = os.environ.get("XLA_FLAGS", "")
-    add = [f"{k}={v}" for k, v in COLLECTIVE_FLAGS.items() if k not in flags]
+    add = []
     if have is None:
         if n is None:
             env = os.environ.get(ENV)
             n = _env_count(env) if env else cores()
         add.append(f"{FLAG}={n}")
+    if processes or (n if have is None else have) > 1:  # collectives run between devices; on one
+        # the flags stay unset, since jax's cache key hashes XLA_FLAGS (the device count excepted):
+        # a one-device program has one key whether or not this ran first (a notebook, a test)
+        add += [f"{k}={v}" for k, v in COLLECTIVE_FLAGS.items() if k not in flags]
     os.environ["XLA_FLAGS"] = " ".join([flags, *add]).strip()
     return n if have is None else have
 

@@ -30,6 +30,18 @@ def test_asked_count_and_long_collective_timeouts():
         assert f"{k}={v}" in flags.split()
 
 
+def test_one_device_leaves_the_cache_key_flags_alone():
+    """jax's compilation-cache key hashes XLA_FLAGS except the device count: with one device no
+    other flag is set, so a CLI's one-device program has the key of a process that never called
+    ``use_all_cores`` (a notebook, a test worker) and loads what that one compiled."""
+    n, seen, flags = _probe("1")
+    assert (n, seen) == (1, 1)
+    assert flags.split() == [f"{devices.FLAG}=1"]
+    from jax._src import cache_key
+
+    assert f"{devices.FLAG}" in cache_key.xla_flags_to_exclude_from_cache_key
+
+
 def test_user_flags_are_kept():
     mine = f"{devices.FLAG}=2 --xla_cpu_collective_call_terminate_timeout_seconds=77"
     n, seen, flags = _probe("5", mine)

@@ -24,12 +24,18 @@ def multi() -> bool:
     return jax.process_count() > 1
 
 
+def joining(args) -> bool:
+    """Whether ``join`` will start a multi-process run (any of its flags given)."""
+    return bool(args.distributed) or any(
+        v is not None for v in (args.coordinator, args.num_processes, args.process_id))
+
+
 def join(args) -> None:
     """``jax.distributed.initialize`` when any of ``--coordinator/--num-processes/--process-id/
     --distributed`` is given (``--distributed`` alone: SLURM / Open MPI autodetection)."""
-    explicit = (args.coordinator, args.num_processes, args.process_id)
-    if not args.distributed and all(v is None for v in explicit):
+    if not joining(args):
         return
+    explicit = (args.coordinator, args.num_processes, args.process_id)
     if args.num_processes is not None and args.num_processes < 1:
         raise invalid("--num-processes", args.num_processes, "an int >= 1")
     if args.process_id is not None and args.num_processes is not None and not (
@@ -82,7 +88,7 @@ def configure_devices(args) -> int | None:
             f"evaluation's float32 round-off depends on it); resume with --devices {recorded}, or "
             f"pass --allow-device-change to continue on {args.devices} device(s) anyway")
     want = args.devices if args.devices is not None else recorded
-    devices.use_all_cores(want)
+    devices.use_all_cores(want, processes=joining(args))
     return want
 
 
