@@ -155,8 +155,9 @@ def _play(states: env.WalkerState, actions: jax.Array):
     return jnp.swapaxes(poses, 0, 1), jnp.swapaxes(done, 0, 1), s
 
 
-@functools.partial(jax.jit, static_argnames="max_steps")
+@jax.jit
 def _run_controllers(states: env.WalkerState, weights: jax.Array, max_steps: int):
+    """Closed-loop episodes to their ends; ``max_steps`` traced (one program for every horizon)."""
     act = jax.vmap(policy.apply)
     stp = jax.vmap(functools.partial(env.step, max_steps=max_steps))
     s = stp(states, jnp.zeros((weights.shape[0], 4)))  # the reset step
@@ -175,7 +176,7 @@ def poetjax_controllers(terrain_ys, pushes, weights, max_steps: int = env.MAX_ST
     """Controllers (N, 2720), one episode each on gymnasium's ground and push: ret, length, fell,
     finished, final_x (N,) numpy."""
     s = _run_controllers(initial_states(terrain_ys, pushes), jnp.asarray(weights, jnp.float32),
-                         int(max_steps))
+                         jnp.int32(max_steps))
     return {"ret": np.asarray(s.ret, np.float64), "length": np.asarray(s.t),
             "fell": np.asarray(s.fell), "finished": np.asarray(s.finished),
             "final_x": np.asarray(s.phys.q[:, 0], np.float64)}
@@ -302,9 +303,15 @@ def scripted_gait(gym_env: b2.ParityWalker | None = None, steps: int = GAIT_STEP
                           "poetjax": int(p["length"][0]) if bool(p["fell"][0]) else None}}
 
 
-@functools.partial(jax.jit, static_argnames="max_steps")
-def _step_one(s: env.WalkerState, a: jax.Array, max_steps: int = env.MAX_STEPS) -> env.WalkerState:
+@jax.jit
+def _step_batch(s: env.WalkerState, a: jax.Array, max_steps: jax.Array) -> env.WalkerState:
     return jax.vmap(functools.partial(env.step, max_steps=max_steps))(s, a[None])
+
+
+def _step_one(s: env.WalkerState, a: jax.Array, max_steps: int = env.MAX_STEPS) -> env.WalkerState:
+    """One env step of a batch of one. ``max_steps`` is always passed in, traced, so every horizon
+    shares one program (a default left out of a jitted call would be a constant of its own)."""
+    return _step_batch(s, a, int(max_steps))
 
 
 def heuristic_walk(seeds=(0, 1), max_steps: int = env.MAX_STEPS) -> dict:
