@@ -156,7 +156,7 @@ def _play(states: env.WalkerState, actions: jax.Array):
 
 
 @jax.jit
-def _run_controllers(states: env.WalkerState, weights: jax.Array, max_steps: int):
+def _run_controllers(states: env.WalkerState, weights: jax.Array, max_steps: jax.Array):
     """Closed-loop episodes to their ends; ``max_steps`` traced (one program for every horizon)."""
     act = jax.vmap(policy.apply)
     stp = jax.vmap(functools.partial(env.step, max_steps=max_steps))
@@ -311,7 +311,7 @@ def _step_batch(s: env.WalkerState, a: jax.Array, max_steps: jax.Array) -> env.W
 def _step_one(s: env.WalkerState, a: jax.Array, max_steps: int = env.MAX_STEPS) -> env.WalkerState:
     """One env step of a batch of one. ``max_steps`` is always passed in, traced, so every horizon
     shares one program (a default left out of a jitted call would be a constant of its own)."""
-    return _step_batch(s, a, int(max_steps))
+    return _step_batch(s, a, jnp.int32(max_steps))
 
 
 def heuristic_walk(seeds=(0, 1), max_steps: int = env.MAX_STEPS) -> dict:

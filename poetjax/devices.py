@@ -76,12 +76,13 @@ def use_all_cores(n: int | None = None, processes: bool = False) -> int:
             env = os.environ.get(ENV)
             n = _env_count(env) if env else cores()
         add.append(f"{FLAG}={n}")
-    if processes or (n if have is None else have) > 1:  # collectives run between devices; on one
-        # the flags stay unset, since jax's cache key hashes XLA_FLAGS (the device count excepted):
-        # a one-device program has one key whether or not this ran first (a notebook, a test)
+    count = n if have is None else have
+    if processes or count > 1:  # collectives run between devices; on one device the flags stay
+        # unset, since jax's cache key hashes XLA_FLAGS (the device count excepted): a one-device
+        # program has one key whether or not this ran first (a notebook, a test)
         add += [f"{k}={v}" for k, v in COLLECTIVE_FLAGS.items() if k not in flags]
     os.environ["XLA_FLAGS"] = " ".join([flags, *add]).strip()
-    return n if have is None else have
+    return count
 
 
 def _env_count(text: str) -> int:

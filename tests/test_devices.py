@@ -39,7 +39,7 @@ def test_one_device_leaves_the_cache_key_flags_alone():
     assert flags.split() == [f"{devices.FLAG}=1"]
     from jax._src import cache_key
 
-    assert f"{devices.FLAG}" in cache_key.xla_flags_to_exclude_from_cache_key
+    assert devices.FLAG in cache_key.xla_flags_to_exclude_from_cache_key
 
 
 def test_user_flags_are_kept():
