@@ -16,6 +16,9 @@ if _soft != resource.RLIM_INFINITY and (_hard == resource.RLIM_INFINITY or _hard
     resource.setrlimit(resource.RLIMIT_STACK, (_hard if _hard != resource.RLIM_INFINITY
                                                else max(_soft, 512 << 20), _hard))
 
+from runhelpers import xla_flags  # noqa: E402 (tests/ is on sys.path: pytest's rootdir conftest)
+
+os.environ["XLA_FLAGS"] = xla_flags(base=os.environ.get("XLA_FLAGS", ""))  # before jax starts
 os.environ.setdefault("POETJAX_DEVICES", "1")  # the suite runs one device (in-process programs
 # would otherwise give this process one host device per core); tests of the split set their own
 

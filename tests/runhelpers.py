@@ -8,6 +8,21 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
+# XLA:CPU flags of every test process (tests/conftest.py sets them before jax starts; subprocesses
+# inherit them or get them from ``xla_flags``). The suite is compile-bound: without the fusion
+# emitters XLA compiles a physics program ≈ 30 % faster, with the same ops and float32 results that
+# differ from the default's only in the last bits (docs/design.md, Performance notes). Runs keep
+# XLA's defaults; a flag already in XLA_FLAGS is left as it is.
+TEST_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+
+
+def xla_flags(*extra: str, base: str = "") -> str:
+    """``base`` (an XLA_FLAGS value) with ``TEST_XLA_FLAGS`` (each unless ``base`` sets that flag)
+    and ``extra`` added."""
+    have = {f.split("=")[0] for f in base.split()}
+    add = [f for f in TEST_XLA_FLAGS if f.split("=")[0] not in have]
+    return " ".join([base, *add, *extra]).strip()
+
 
 def subprocess_env(tmp_path_factory) -> dict:
     """Environment for a runner subprocess: the repository importable, CPU, a compilation cache."""

@@ -10,12 +10,16 @@ import subprocess
 import sys
 
 import pytest
+from runhelpers import assert_same_files, records, subprocess_env, xla_flags
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
 def test_sharded_and_batched_runs_equal_plain_runs():
+    # XLA's default flags (not the suite's, ``xla_flags``): vmapped POET seeds equal each seed
+    # alone bit for bit under the default fusion emitters only (without them they differ in the
+    # last bits), and that is the guarantee runs rely on
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
                PYTHONPATH=str(ROOT))
     env.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".jax_cache"))
@@ -73,7 +77,7 @@ def test_two_processes_over_loopback_equal_one_process():
     """jax.distributed with 2 CPU processes on 127.0.0.1: a globally sharded GA run gives the
     single-process result exactly."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = xla_flags()  # the suite's flags without a device count
     port = _free_port()
     script = str(ROOT / "tests" / "_distributed_check.py")
     procs = [subprocess.Popen([sys.executable, script, str(i), str(port)], env=env, cwd=ROOT,
@@ -110,8 +114,6 @@ def test_two_processes_over_loopback_equal_one_process():
 # --------------------------------------------------------------------------------------------------
 
 
-from runhelpers import assert_same_files, records, subprocess_env  # noqa: E402
-
 SMOKE = ["--preset", "smoke", "--evaluation", "stand-in", "--budget", "1200"]  # seeds 0 and 1 end at 14 and 13
 
 
@@ -123,7 +125,7 @@ def test_runner_seeds_batches_and_resumes_like_lone_runs(tmp_path, tmp_path_fact
     crashed (SIGSEGV / abort) loading the lax.map program from the persistent compilation cache,
     which a fresh process, as a user's run is, does not do."""
     env = subprocess_env(tmp_path_factory)
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = xla_flags()  # the suite's flags without a device count
     res = subprocess.run([sys.executable, str(ROOT / "tests" / "_seeds_check.py"), str(tmp_path)],
                          env=env, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, (res.stdout[-3000:], res.stderr[-5000:])
@@ -156,7 +158,7 @@ def test_runner_two_processes_write_once_and_equal_one_process(tmp_path, tmp_pat
     them): process 0 alone writes the run directory, which equals the single-process run; the
     2-process run resumes from its checkpoint the same way."""
     env = subprocess_env(tmp_path_factory)
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = xla_flags()  # the suite's flags without a device count
     run = tmp_path / "run"
 
     def two(*flags):
