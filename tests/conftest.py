@@ -40,6 +40,19 @@ def pytest_xdist_auto_num_workers(config):
     return max(1, min(devices.cores(), MAX_WORKERS))
 
 
+# The dearest files (seconds cold, 2 workers: docs/history.md), sent to the workers first: with a
+# file per worker (``--dist loadfile``) a dear file started last leaves the other worker idle.
+DEAREST_FIRST = ("test_scale.py", "test_queue.py", "test_bench.py", "test_brax_env.py",
+                 "test_parity.py", "test_es.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    """The files of ``DEAREST_FIRST`` ahead of the others, in that order; the rest as collected
+    (a stable sort, so the order within a file stays)."""
+    rank = {name: i for i, name in enumerate(DEAREST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
     """Drop every compiled program after each test file. Each CPU executable holds a few memory
