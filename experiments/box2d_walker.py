@@ -51,16 +51,25 @@ def policy_apply(weights: np.ndarray, obs: np.ndarray) -> np.ndarray:
     return h
 
 
-class ParityWalker(bw.BipedalWalker):
-    """gymnasium's BipedalWalker (non-hardcore) with optional exactly-flat ground and a known,
-    settable reset push (see the module docstring)."""
+DEFAULT_LEGS_PX = (8.0, 34.0, 6.4, 34.0, 8.0, 34.0, 6.4, 34.0)  # gymnasium's body (LEG_W, LEG_H)
 
-    def __init__(self, flat: bool = True):
+
+class ParityWalker(bw.BipedalWalker):
+    """gymnasium's BipedalWalker (non-hardcore) with optional exactly-flat ground, a known,
+    settable reset push (see the module docstring) and optional leg sizes ``legs`` (8,) px in
+    poetjax's order (left upper w, h, left lower w, h, then the right leg; left is gymnasium's
+    first leg): boxes of those sizes, spawned as gymnasium spawns its own (the hull at the ground
+    plus the longer leg's length, each segment where gymnasium puts a segment of its size). The
+    default sizes give gymnasium's walker exactly (``tests/test_box2d_legs.py``)."""
+
+    def __init__(self, flat: bool = True, legs=None):
         super().__init__(render_mode=None, hardcore=False)
         self.flat = bool(flat)
         self.push = 0.0
         self._forced_push: float | None = None
         self._correction: float | None = None
+        self.legs_px = None if legs is None else _checked_legs(legs)
+        self._rebuild = False
 
     def _generate_terrain(self, hardcore):
         if not self.flat:
@@ -94,9 +103,13 @@ class ParityWalker(bw.BipedalWalker):
             raise ValueError(f"options['push'] = {push!r} is invalid: must be a finite force in "
                              f"[-1000, 1000] N")
         self._forced_push = None if push is None else float(push)
+        self._rebuild = self.legs_px is not None
         return super().reset(seed=seed, options=options)
 
     def step(self, action):
+        if self._rebuild:  # the reset step, before any physics: this body's legs for gymnasium's
+            self._rebuild = False
+            _rebuild_legs(self, self.legs_px)
         if self._correction is not None:  # the reset step: make the summed push the forced one
             self.hull.ApplyForceToCenter((self._correction, 0.0), True)
             self._correction = None
@@ -110,6 +123,61 @@ class ParityWalker(bw.BipedalWalker):
         """(hull x, hull y, hull angle, ground height under the hull), metres / radians."""
         p = self.hull.position
         return float(p.x), float(p.y), float(self.hull.angle), self.ground_height(float(p.x))
+
+
+def _checked_legs(legs) -> tuple[float, ...]:
+    """Leg sizes (8,) px as floats; ValueError naming the shape or the value otherwise (the bounds
+    are poetjax's to check: ``morphology.validate``)."""
+    a = np.asarray(legs, np.float64)
+    if a.shape != (8,) or not np.all(np.isfinite(a)) or not np.all(a > 0):
+        raise ValueError(f"legs = {np.asarray(legs).tolist()} is invalid: must be 8 finite sizes "
+                         f"> 0 (px)")
+    return tuple(float(v) for v in a)
+
+
+def _rebuild_legs(env: ParityWalker, legs_px) -> None:
+    """Replace a just-reset walker's four leg bodies and joints by boxes of ``legs_px`` (px), in
+    gymnasium's order and with its fixtures, joints and limits; the hull moves to the ground height
+    plus the longer leg (gymnasium: plus 2 LEG_H)."""
+    for j in env.joints:
+        env.world.DestroyJoint(j)
+    for b in env.legs:
+        env.world.DestroyBody(b)
+    size = np.asarray(legs_px, np.float64).reshape(2, 2, 2) / bw.SCALE  # leg, segment, (w, h)
+    x0 = float(env.hull.position.x)
+    y0 = bw.TERRAIN_HEIGHT + float(size[:, :, 1].sum(axis=1).max())
+    env.hull.position = (x0, y0)
+    env.legs, env.joints = [], []
+    for k, i in enumerate((-1, 1)):
+        (wu, hu), (wl, hl) = size[k]
+        color = dict(color1=(153 - i * 25, 76 - i * 25, 127 - i * 25),
+                     color2=(102 - i * 25, 51 - i * 25, 76 - i * 25))
+        upper = env.world.CreateDynamicBody(
+            position=(x0, y0 - hu / 2 - bw.LEG_DOWN), angle=i * 0.05,
+            fixtures=_leg_fixture(wu, hu))
+        env.joints.append(env.world.CreateJoint(bw.revoluteJointDef(
+            bodyA=env.hull, bodyB=upper, localAnchorA=(0, bw.LEG_DOWN), localAnchorB=(0, hu / 2),
+            enableMotor=True, enableLimit=True, maxMotorTorque=bw.MOTORS_TORQUE, motorSpeed=i,
+            lowerAngle=-0.8, upperAngle=1.1)))
+        lower = env.world.CreateDynamicBody(
+            position=(x0, y0 - hu - hl / 2 - bw.LEG_DOWN), angle=i * 0.05,
+            fixtures=_leg_fixture(wl, hl))
+        env.joints.append(env.world.CreateJoint(bw.revoluteJointDef(
+            bodyA=upper, bodyB=lower, localAnchorA=(0, -hu / 2), localAnchorB=(0, hl / 2),
+            enableMotor=True, enableLimit=True, maxMotorTorque=bw.MOTORS_TORQUE, motorSpeed=1,
+            lowerAngle=-1.6, upperAngle=-0.1)))
+        for b in (upper, lower):
+            b.color1, b.color2 = color["color1"], color["color2"]
+        lower.ground_contact = False
+        env.legs += [upper, lower]
+    env.drawlist = env.terrain + env.legs + [env.hull]
+
+
+def _leg_fixture(w: float, h: float):
+    """gymnasium's leg fixture (``LEG_FD``: density 1, no restitution, colliding with the ground
+    only) as a box w x h (m)."""
+    return bw.fixtureDef(shape=bw.polygonShape(box=(w / 2, h / 2)), density=1.0, restitution=0.0,
+                         categoryBits=0x0020, maskBits=0x001)
 
 
 def assemble(env: ParityWalker, clearance: float) -> None:
@@ -154,14 +222,15 @@ def terrain_and_push(seed: int, terrain: str) -> dict:
 
 def episode(seed: int, terrain: str = "flat", weights: np.ndarray | None = None,
             actions: np.ndarray | None = None, controller=None, push: float | None = None,
-            max_steps: int = MAX_STEPS, trajectory: bool = False, env: ParityWalker | None = None
-            ) -> dict:
+            max_steps: int = MAX_STEPS, trajectory: bool = False, env: ParityWalker | None = None,
+            legs=None) -> dict:
     """One episode on ``terrain`` ("flat" or "grass") with gymnasium's seed ``seed``.
 
     Exactly one of ``weights`` (2720,) (the network acts on each observation), ``actions`` (T, 4)
     (played in order; the episode stops after T steps or at ``max_steps``) or ``controller`` (a
     function obs (24,) -> action (4,)) is given. ``push``
-    overrides the reset push (N). Returns ret, length (policy steps), fell (hull touched the ground
+    overrides the reset push (N); ``legs`` (8,) px a body other than gymnasium's (``ParityWalker``).
+    Returns ret, length (policy steps), fell (hull touched the ground
     or x < 0: the -100 ending), finished (passed the flag), final_x, push; with ``trajectory``
     also ``pose`` (length + 1, 4): hull x, y, angle, ground height under the hull after the reset
     step and after every step.
@@ -180,9 +249,11 @@ def episode(seed: int, terrain: str = "flat", weights: np.ndarray | None = None,
     horizon = max_steps if acts is None else min(max_steps, len(acts))
     own = env is None
     if own:
-        env = ParityWalker(flat=terrain == "flat")
+        env = ParityWalker(flat=terrain == "flat", legs=legs)
     elif env.flat != (terrain == "flat"):
         raise ValueError(f"env: flat={env.flat} does not match terrain = {terrain!r}")
+    elif legs is not None and env.legs_px != _checked_legs(legs):
+        raise ValueError(f"env: legs {env.legs_px} do not match legs = {list(legs)}")
     obs, _ = env.reset(seed=int(seed), options=None if push is None else {"push": push})
     poses = [env.hull_pose()] if trajectory else None
     ret, length, fell, finished = 0.0, 0, False, False
@@ -247,7 +318,9 @@ def make_pool(processes: int | None = None):
 
 
 def controller_tasks(weights: Iterable[np.ndarray], seeds: Iterable[int], terrain: str,
-                     max_steps: int = MAX_STEPS) -> list[dict]:
-    """Tasks for ``episodes``: controller i on gymnasium's episode seed i."""
+                     max_steps: int = MAX_STEPS, legs=None) -> list[dict]:
+    """Tasks for ``episodes``: controller i on gymnasium's episode seed i (with body ``legs`` (8,)
+    px, default gymnasium's)."""
+    body = None if legs is None else _checked_legs(legs)
     return [{"seed": int(s), "terrain": terrain, "weights": np.asarray(w, np.float32),
-             "max_steps": int(max_steps)} for w, s in zip(weights, seeds)]
+             "max_steps": int(max_steps), "legs": body} for w, s in zip(weights, seeds)]

@@ -17,8 +17,8 @@ steps with the body given (default: the default body, ``morphology.DEFAULT_LEGS`
   steps on flat ground, ``CRITERION``);
 * ``--gif``: the first of those episodes, drawn every ``--every``-th step (``poetjax.render``);
 * ``--box2d``: the same controller and number of episodes in gymnasium's Box2D walker too (exactly
-  flat ground, ``box2d_walker.ParityWalker``; gymnasium episode seeds ``--seed`` + i; the default
-  body only), recorded under ``"box2d"`` in the JSON: does what was learnt here walk there?
+  flat ground, ``box2d_walker.ParityWalker`` with the same legs; gymnasium episode seeds
+  ``--seed`` + i), recorded under ``"box2d"`` in the JSON: does what was learnt here walk there?
 """
 
 from __future__ import annotations
@@ -71,12 +71,14 @@ def check(weights: np.ndarray, legs: np.ndarray, seed: int = 0, rollouts: int = 
 
 
 def box2d_check(weights: np.ndarray, seed: int = 0, rollouts: int = 4,
-                steps: int = env.MAX_STEPS) -> dict:
-    """The same controller's episodes in gymnasium's Box2D walker on exactly flat ground
-    (episode seeds seed + i, one process per episode up to the core count)."""
+                steps: int = env.MAX_STEPS, legs=None) -> dict:
+    """The same controller's episodes in gymnasium's Box2D walker on exactly flat ground, with
+    body ``legs`` (8,) px (default gymnasium's; episode seeds seed + i, one process per episode up
+    to the core count)."""
     from experiments import box2d_walker as b2
 
-    tasks = b2.controller_tasks([weights] * rollouts, range(seed, seed + rollouts), "flat", steps)
+    tasks = b2.controller_tasks([weights] * rollouts, range(seed, seed + rollouts), "flat", steps,
+                                legs=legs)
     eps = b2.episodes(tasks, processes=min(rollouts, b2.default_processes()))
     ret = np.asarray([e["ret"] for e in eps], np.float64)
     return {"episode_seeds": list(range(seed, seed + rollouts)), "returns": ret.tolist(),
@@ -98,7 +100,7 @@ def parse(argv=None):
     ap.add_argument("--steps", type=int, default=env.MAX_STEPS)
     ap.add_argument("--every", type=int, default=4, help="GIF: draw every N-th step")
     ap.add_argument("--box2d", action="store_true",
-                    help="also play the controller in gymnasium's Box2D walker (default body)")
+                    help="also play the controller, with its legs, in gymnasium's Box2D walker")
     a = ap.parse_args(argv)
     for name in ("rollouts", "steps", "every"):
         if getattr(a, name) < 1:
@@ -122,9 +124,6 @@ def main(argv=None) -> dict:
         legs = a.legs if a.legs is not None else legs
         legs = np.asarray(morphology.DEFAULT_LEGS if legs is None else legs, np.float32)
         morphology.validate(legs)
-        if a.box2d and not np.array_equal(legs, morphology.DEFAULT_LEGS):
-            raise ValueError(f"--box2d: legs {legs.tolist()} are invalid: gymnasium's walker has "
-                             f"the default body {morphology.DEFAULT_LEGS.tolist()} only")
     except ValueError as e:
         raise SystemExit(str(e))
     where = compile_cache.enable()  # a second check loads the episode program
@@ -132,7 +131,7 @@ def main(argv=None) -> dict:
           f"(20-60 s on a CPU, less from the cache {where})", flush=True)
     res = check(weights, legs, a.seed, a.rollouts, a.steps)
     if a.box2d:
-        res["box2d"] = box2d_check(weights, a.seed, a.rollouts, a.steps)
+        res["box2d"] = box2d_check(weights, a.seed, a.rollouts, a.steps, legs)
     res.update(source=str(a.controller), key=a.key, legs=legs.tolist())
     a.out.parent.mkdir(parents=True, exist_ok=True)
     np.savez(a.out, weights=weights, legs=legs)

@@ -52,8 +52,5 @@ def test_bad_inputs_name_what_is_wrong(tmp_path):
     with pytest.raises(SystemExit, match="outside the allowed range"):
         walker_check.main([str(src), "--key", "theta", "--legs", "8,34,6.4,34,8,34,6.4,99",
                            "--out", str(tmp_path / "w.npz")])
-    with pytest.raises(SystemExit, match="gymnasium's walker has the default body"):
-        walker_check.main([str(src), "--key", "theta", "--legs", "8,34,6.4,34,8,34,6.4,40",
-                           "--box2d", "--out", str(tmp_path / "w.npz")])
     with pytest.raises(SystemExit):
         walker_check.parse([str(src), "--out", str(tmp_path / "w.txt")])
