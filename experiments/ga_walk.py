@@ -18,7 +18,11 @@ writes under ``--out``:
   highest fresh best, the population of its latest checkpoint's ``TOP`` fittest individuals
   re-scored with 4 fresh 1000-step rollouts, the best of them; then checked on 4 more fresh
   1000-step rollouts with a key neither the run nor the choice saw (``walker.json``, as
-  ``experiments.walker_check`` writes it) and drawn (``walker.gif``).
+  ``experiments.walker_check`` writes it) and drawn (``walker.gif``);
+* with ``--box2d``: ``box2d.json``: the same run's ``TOP`` fittest, each with its own legs, on 4
+  fresh 1000-step rollouts in poetjax and 4 episodes in gymnasium's Box2D walker
+  (``box2d_walker.ParityWalker(legs=)``, exactly flat ground): is where the GA stands the physics'
+  doing?
 
 A record's ``fresh_best`` is the best individual going into that generation re-evaluated with
 at least 4 new rollouts (the GA's first step, with ``GAConfig.fresh_copies`` extra copies where
@@ -150,11 +154,52 @@ def export(run_dir: Path, out: Path) -> dict:
     return res
 
 
+def box2d_compare(run_dir: Path, out: Path, rollouts: int = 4) -> dict:
+    """``box2d.json`` of ``run_dir`` (see the module docstring): per individual its legs, stored
+    fitness and both simulators' returns, final hull x and falls; the medians of both."""
+    import jax
+    import jax.numpy as jnp
+
+    from experiments import box2d_walker as b2
+    from poetjax import env, evaluate, terrain
+
+    weights, legs, fitness = _latest_population(run_dir)
+    top = np.argsort(-np.where(np.isfinite(fitness), fitness, -np.inf))[:TOP]
+    print(f"[ga_walk] {len(top)} fittest of {run_dir}'s latest checkpoint: {rollouts} rollouts "
+          f"each in poetjax (compiling the evaluation first) and in gymnasium's Box2D", flush=True)
+    st = evaluate.episodes(jax.random.PRNGKey(CHECK_SEED), jnp.asarray(weights[top]),
+                           jnp.asarray(legs[top]), terrain.flat(), rollouts, env.MAX_STEPS)
+    tasks = [t for i in top for t in b2.controller_tasks(
+        [weights[i]] * rollouts, range(CHECK_SEED, CHECK_SEED + rollouts), "flat", legs=legs[i])]
+    eps = b2.episodes(tasks)
+    rows = []
+    for n, i in enumerate(top):
+        box = eps[n * rollouts:(n + 1) * rollouts]
+        rows.append({"individual": int(i), "legs": legs[i].tolist(), "fitness": float(fitness[i]),
+                     "poetjax": {"returns": np.asarray(st.ret[n], np.float64).tolist(),
+                                 "final_x": np.asarray(st.final_x[n], np.float64).tolist(),
+                                 "fell": np.asarray(st.fell[n]).tolist()},
+                     "box2d": {"returns": [e["ret"] for e in box],
+                               "final_x": [e["final_x"] for e in box],
+                               "fell": [bool(e["fell"]) for e in box]}})
+    mean = {k: [float(np.mean(r[k]["returns"])) for r in rows] for k in ("poetjax", "box2d")}
+    res = {"source": str(run_dir), "rollouts": rollouts, "steps": env.MAX_STEPS,
+           "eval_seed": CHECK_SEED, "individuals": rows,
+           "median_mean_return": {k: float(np.median(v)) for k, v in mean.items()}}
+    runfiles.write_json_atomic(out / "box2d.json", res)
+    for r, a, b in zip(rows, mean["poetjax"], mean["box2d"]):
+        print(f"[ga_walk] individual {r['individual']:3d} (stored {r['fitness']:6.1f}): poetjax "
+              f"{a:7.1f}, Box2D {b:7.1f}", flush=True)
+    return res
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("runs", nargs="+", type=Path, help="Static run directories")
     ap.add_argument("--out", type=Path, required=True, help="directory for the summary and plots")
     ap.add_argument("--export", action="store_true", help="also export and check the best walker")
+    ap.add_argument("--box2d", action="store_true", help="also score the best run's fittest in "
+                    "gymnasium's Box2D walker with their legs (box2d.json)")
     a = ap.parse_args(argv)
     for d in a.runs:
         if not (d / runfiles.CONFIG_FILE).is_file():
@@ -163,12 +208,15 @@ def main(argv=None) -> dict:
     names = labels(a.runs)
     summary = {"criterion": CRITERION, "runs": [summarise(d, n) for d, n in zip(a.runs, names)]}
     plot(a.runs, names, a.out / "curves.png")
-    if a.export:
+    if a.export or a.box2d:
         from poetjax import compile_cache
 
         compile_cache.enable()
         best = max(zip(a.runs, summary["runs"]), key=lambda p: p[1]["best_fresh_best"] or -np.inf)
-        summary["walker"] = export(best[0], a.out)
+        if a.export:
+            summary["walker"] = export(best[0], a.out)
+        if a.box2d:
+            summary["box2d"] = box2d_compare(best[0], a.out)["median_mean_return"]
     runfiles.write_json_atomic(a.out / "summary.json", summary)
     for r in summary["runs"]:
         print(f"[ga_walk] {r['run']}: seed {r['seed']}, P {r['pop_size']}, {r['generations']} "

@@ -34,3 +34,42 @@ def test_labels_tell_apart_runs_of_the_same_name(tmp_path):
     assert ga_walk.labels([a, b, c]) == ["ga_walk/static-seed0", "study_cpu/static-seed0",
                                          "static-seed1"]
     assert ga_walk.labels([a, c]) == ["static-seed0", "static-seed1"]
+
+
+def test_box2d_compare_scores_the_fittest_with_their_legs_in_both(tmp_path, monkeypatch):
+    """box2d.json: the TOP fittest of the latest checkpoint, fittest first, each with its own legs
+    in gymnasium's walker (poetjax's side faked here: its evaluation is tested elsewhere)."""
+    import dataclasses
+
+    import numpy as np
+
+    from experiments import box2d_walker as b2
+    from poetjax import evaluate
+
+    run = tmp_path / "static-seed3"
+    poetjax.train("static", preset="smoke", seed=3, out=run, evaluation="stand-in",
+                  overrides={"generations": 2})
+    weights, legs, fitness = ga_walk._latest_population(run)
+    seen = {}
+
+    def fake_episodes(key, w, lg, params, rollouts, max_steps):
+        seen.update(legs=np.asarray(lg), steps=max_steps)
+        n = w.shape[0]
+        zeros = {f.name: np.zeros((n, rollouts)) for f in dataclasses.fields(evaluate.EpisodeStats)}
+        return evaluate.EpisodeStats(**dict(zeros, ret=np.arange(n * rollouts, dtype=np.float32)
+                                            .reshape(n, rollouts)))
+
+    monkeypatch.setattr(ga_walk, "TOP", 2)
+    monkeypatch.setattr(evaluate, "episodes", fake_episodes)
+    res = ga_walk.box2d_compare(run, tmp_path, rollouts=1)
+    order = np.argsort(-fitness)[:2]
+    assert [r["individual"] for r in res["individuals"]] == order.tolist()
+    np.testing.assert_array_equal(seen["legs"], legs[order])
+    assert seen["steps"] == 1000
+    for r in res["individuals"]:
+        i = r["individual"]
+        direct = b2.episode(ga_walk.CHECK_SEED, "flat", weights=weights[i], legs=legs[i])
+        assert r["box2d"]["returns"] == [direct["ret"]] and r["legs"] == legs[i].tolist()
+    assert [r["poetjax"]["returns"] for r in res["individuals"]] == [[0.0], [1.0]]
+    saved = json.loads((tmp_path / "box2d.json").read_text())
+    assert saved["median_mean_return"]["poetjax"] == 0.5 == res["median_mean_return"]["poetjax"]
