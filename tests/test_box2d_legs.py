@@ -1,13 +1,15 @@
 """The Box2D reference walker with other leg sizes (``experiments.box2d_walker.ParityWalker(legs=)``):
 the default sizes are gymnasium's walker exactly, other sizes build boxes of those sizes."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from experiments import box2d_walker as b2
 from poetjax import morphology
 
-WALKER = "docs/learning/walker.npz"  # the ES walker: a gait that walks in gymnasium's Box2D
+WALKER = Path(__file__).resolve().parents[1] / "docs/learning/walker.npz"  # the ES walker: a gait that walks in gymnasium's Box2D
 SCALE = b2.bw.SCALE
 
 
