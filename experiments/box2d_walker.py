@@ -184,13 +184,19 @@ def assemble(env: ParityWalker, clearance: float) -> None:
     """Re-pose a reset walker as poetjax starts: every joint satisfied at angle 0 (thighs and shins
     at Box2D's +-0.05 rad leg angles, knees straight), at rest, the hull level at its x and
     ``clearance`` (m) above the height at which the lowest box corner touches the ground line.
-    gymnasium's own spawn is dislocated (docs/design.md): its reset step folds the knees to -0.88."""
+    gymnasium's own spawn is dislocated (docs/design.md): its reset step folds the knees to -0.88.
+    A walker with ``legs`` is posed with its own segment sizes."""
     hull = env.hull
     x0 = float(hull.position.x)
+    if env.legs_px is None:  # gymnasium's constants, as the parity figures were measured with
+        seg = [((bw.LEG_H / 2, bw.LEG_H * 1.5), 2 * bw.LEG_H, bw.LEG_W * 0.8 / 2)] * 2
+    else:  # per leg: (upper, lower) centres down the leg, its length, the lower half-width
+        size = np.asarray(env.legs_px, np.float64).reshape(2, 2, 2) / bw.SCALE
+        seg = [((hu / 2, hu + hl / 2), hu + hl, wl / 2) for (_, hu), (wl, hl) in size]
     deepest = 0.0
-    for i in (-1, 1):  # the lowest corner below the hull origin of a straight leg at angle 0.05 i
-        c, s = np.cos(0.05 * i), abs(np.sin(0.05 * i))
-        deepest = max(deepest, -bw.LEG_DOWN + 2 * bw.LEG_H * c + bw.LEG_W * 0.8 / 2 * s)
+    for (_, length, half_w), i in zip(seg, (-1, 1)):  # the lowest corner below the hull origin
+        c, s = np.cos(0.05 * i), abs(np.sin(0.05 * i))  # of a straight leg at angle 0.05 i
+        deepest = max(deepest, -bw.LEG_DOWN + length * c + half_w * s)
     y0 = bw.TERRAIN_HEIGHT + deepest + clearance
     hull.position, hull.angle = (x0, y0), 0.0
     hip = np.array([x0, y0 + bw.LEG_DOWN])
@@ -198,8 +204,13 @@ def assemble(env: ParityWalker, clearance: float) -> None:
         a = 0.05 * i
         axis = np.array([np.sin(a), -np.cos(a)])  # down the leg
         upper, lower = env.legs[2 * k], env.legs[2 * k + 1]
-        upper.position, upper.angle = tuple(hip + axis * bw.LEG_H / 2), a
-        lower.position, lower.angle = tuple(hip + axis * bw.LEG_H * 1.5), a
+        (cu, cl), _, _ = seg[k]
+        if env.legs_px is None:
+            upper.position, lower.position = tuple(hip + axis * bw.LEG_H / 2), tuple(
+                hip + axis * bw.LEG_H * 1.5)
+        else:
+            upper.position, lower.position = tuple(hip + axis * cu), tuple(hip + axis * cl)
+        upper.angle = lower.angle = a
     for b in [hull] + env.legs:
         b.linearVelocity, b.angularVelocity, b.awake = (0.0, 0.0), 0.0, True
 
@@ -223,13 +234,16 @@ def terrain_and_push(seed: int, terrain: str) -> dict:
 def episode(seed: int, terrain: str = "flat", weights: np.ndarray | None = None,
             actions: np.ndarray | None = None, controller=None, push: float | None = None,
             max_steps: int = MAX_STEPS, trajectory: bool = False, env: ParityWalker | None = None,
-            legs=None) -> dict:
+            legs=None, assembled: float | None = None) -> dict:
     """One episode on ``terrain`` ("flat" or "grass") with gymnasium's seed ``seed``.
 
     Exactly one of ``weights`` (2720,) (the network acts on each observation), ``actions`` (T, 4)
     (played in order; the episode stops after T steps or at ``max_steps``) or ``controller`` (a
     function obs (24,) -> action (4,)) is given. ``push``
     overrides the reset push (N); ``legs`` (8,) px a body other than gymnasium's (``ParityWalker``).
+    ``assembled`` (a clearance, m) starts the walker as poetjax does instead of from gymnasium's
+    dislocated spawn: after gymnasium's reset, ``assemble`` re-poses it, the push is applied again
+    and one zero-action step (not counted, as poetjax's reset step) gives the first observation.
     Returns ret, length (policy steps), fell (hull touched the ground
     or x < 0: the -100 ending), finished (passed the flag), final_x, push; with ``trajectory``
     also ``pose`` (length + 1, 4): hull x, y, angle, ground height under the hull after the reset
@@ -255,6 +269,10 @@ def episode(seed: int, terrain: str = "flat", weights: np.ndarray | None = None,
     elif legs is not None and env.legs_px != _checked_legs(legs):
         raise ValueError(f"env: legs {env.legs_px} do not match legs = {list(legs)}")
     obs, _ = env.reset(seed=int(seed), options=None if push is None else {"push": push})
+    if assembled is not None:
+        assemble(env, float(assembled))
+        env.hull.ApplyForceToCenter((env.push, 0.0), True)
+        obs = env.step(np.zeros(ACT_DIM, np.float32))[0]
     poses = [env.hull_pose()] if trajectory else None
     ret, length, fell, finished = 0.0, 0, False, False
     while length < horizon:
@@ -318,9 +336,11 @@ def make_pool(processes: int | None = None):
 
 
 def controller_tasks(weights: Iterable[np.ndarray], seeds: Iterable[int], terrain: str,
-                     max_steps: int = MAX_STEPS, legs=None) -> list[dict]:
+                     max_steps: int = MAX_STEPS, legs=None, assembled: float | None = None
+                     ) -> list[dict]:
     """Tasks for ``episodes``: controller i on gymnasium's episode seed i (with body ``legs`` (8,)
-    px, default gymnasium's)."""
+    px, default gymnasium's; ``assembled``: poetjax's start, see ``episode``)."""
     body = None if legs is None else _checked_legs(legs)
     return [{"seed": int(s), "terrain": terrain, "weights": np.asarray(w, np.float32),
-             "max_steps": int(max_steps), "legs": body} for w, s in zip(weights, seeds)]
+             "max_steps": int(max_steps), "legs": body, "assembled": assembled}
+            for w, s in zip(weights, seeds)]

@@ -21,8 +21,9 @@ writes under ``--out``:
   ``experiments.walker_check`` writes it) and drawn (``walker.gif``);
 * with ``--box2d``: ``box2d.json``: the same run's ``TOP`` fittest, each with its own legs, on 4
   fresh 1000-step rollouts in poetjax and 4 episodes in gymnasium's Box2D walker
-  (``box2d_walker.ParityWalker(legs=)``, exactly flat ground): is where the GA stands the physics'
-  doing?
+  (``box2d_walker.ParityWalker(legs=)``, exactly flat ground), from gymnasium's own spawn
+  (``box2d``) and from poetjax's start, every joint satisfied (``box2d_assembled``): is where the
+  GA stands the physics' doing?
 
 A record's ``fresh_best`` is the best individual going into that generation re-evaluated with
 at least 4 new rollouts (the GA's first step, with ``GAConfig.fresh_copies`` extra copies where
@@ -161,7 +162,7 @@ def box2d_compare(run_dir: Path, out: Path, rollouts: int = 4) -> dict:
     import jax.numpy as jnp
 
     from experiments import box2d_walker as b2
-    from poetjax import env, evaluate, terrain
+    from poetjax import env, evaluate, terrain, walker
 
     weights, legs, fitness = _latest_population(run_dir)
     top = np.argsort(-np.where(np.isfinite(fitness), fitness, -np.inf))[:TOP]
@@ -169,27 +170,30 @@ def box2d_compare(run_dir: Path, out: Path, rollouts: int = 4) -> dict:
           f"each in poetjax (compiling the evaluation first) and in gymnasium's Box2D", flush=True)
     st = evaluate.episodes(jax.random.PRNGKey(CHECK_SEED), jnp.asarray(weights[top]),
                            jnp.asarray(legs[top]), terrain.flat(), rollouts, env.MAX_STEPS)
-    tasks = [t for i in top for t in b2.controller_tasks(
-        [weights[i]] * rollouts, range(CHECK_SEED, CHECK_SEED + rollouts), "flat", legs=legs[i])]
-    eps = b2.episodes(tasks)
+    starts = {"box2d": None, "box2d_assembled": walker.CONTACT_SKIN + 0.01}  # parity's clearance
+    tasks = [t for i in top for a in starts.values() for t in b2.controller_tasks(
+        [weights[i]] * rollouts, range(CHECK_SEED, CHECK_SEED + rollouts), "flat", legs=legs[i],
+        assembled=a)]
+    eps = iter(b2.episodes(tasks))
     rows = []
     for n, i in enumerate(top):
-        box = eps[n * rollouts:(n + 1) * rollouts]
-        rows.append({"individual": int(i), "legs": legs[i].tolist(), "fitness": float(fitness[i]),
-                     "poetjax": {"returns": np.asarray(st.ret[n], np.float64).tolist(),
-                                 "final_x": np.asarray(st.final_x[n], np.float64).tolist(),
-                                 "fell": np.asarray(st.fell[n]).tolist()},
-                     "box2d": {"returns": [e["ret"] for e in box],
-                               "final_x": [e["final_x"] for e in box],
-                               "fell": [bool(e["fell"]) for e in box]}})
-    mean = {k: [float(np.mean(r[k]["returns"])) for r in rows] for k in ("poetjax", "box2d")}
+        row = {"individual": int(i), "legs": legs[i].tolist(), "fitness": float(fitness[i]),
+               "poetjax": {"returns": np.asarray(st.ret[n], np.float64).tolist(),
+                           "final_x": np.asarray(st.final_x[n], np.float64).tolist(),
+                           "fell": np.asarray(st.fell[n]).tolist()}}
+        for name in starts:
+            box = [next(eps) for _ in range(rollouts)]
+            row[name] = {"returns": [e["ret"] for e in box], "final_x": [e["final_x"] for e in box],
+                         "fell": [bool(e["fell"]) for e in box]}
+        rows.append(row)
+    mean = {k: [float(np.mean(r[k]["returns"])) for r in rows] for k in ("poetjax", *starts)}
     res = {"source": str(run_dir), "rollouts": rollouts, "steps": env.MAX_STEPS,
            "eval_seed": CHECK_SEED, "individuals": rows,
            "median_mean_return": {k: float(np.median(v)) for k, v in mean.items()}}
     runfiles.write_json_atomic(out / "box2d.json", res)
-    for r, a, b in zip(rows, mean["poetjax"], mean["box2d"]):
+    for r, a, b, c in zip(rows, mean["poetjax"], mean["box2d"], mean["box2d_assembled"]):
         print(f"[ga_walk] individual {r['individual']:3d} (stored {r['fitness']:6.1f}): poetjax "
-              f"{a:7.1f}, Box2D {b:7.1f}", flush=True)
+              f"{a:7.1f}, Box2D {b:7.1f} (from poetjax's start {c:7.1f})", flush=True)
     return res
 
 

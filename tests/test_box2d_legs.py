@@ -67,3 +67,31 @@ def test_bad_sizes_are_refused_naming_them():
     with pytest.raises(ValueError, match="do not match legs"):
         b2.episode(0, "flat", weights=_weights(), env=env, legs=2 * morphology.DEFAULT_LEGS)
     env.close()
+
+
+def test_assembled_start_poses_any_body_with_its_joints_satisfied():
+    """``episode(assembled=)``: poetjax's start (``assemble``) for gymnasium's body and others:
+    joint anchors coincide, the lowest corner sits the clearance above the ground, and the ES
+    walker still walks from it."""
+    for legs in (None, [10.1, 43.3, 3.5, 21.8, 9.8, 48.1, 6.1, 51.6]):
+        env = b2.ParityWalker(flat=True, legs=legs)
+        env.reset(seed=0)
+        b2.assemble(env, 0.03)
+        for j in env.joints:
+            np.testing.assert_allclose(j.anchorA, j.anchorB, atol=1e-6)
+        low = min(min(b.GetWorldPoint(v)[1] for v in b.fixtures[0].shape.vertices)
+                  for b in env.legs)
+        np.testing.assert_allclose(low - b2.bw.TERRAIN_HEIGHT, 0.03, atol=1e-6)
+        env.close()
+    default = b2.ParityWalker(flat=True)
+    default.reset(seed=0)
+    b2.assemble(default, 0.03)
+    sized = b2.ParityWalker(flat=True, legs=morphology.DEFAULT_LEGS)
+    sized.reset(seed=0)
+    b2.assemble(sized, 0.03)
+    for a, b in zip(default.legs, sized.legs):  # the two ways of posing gymnasium's body agree
+        np.testing.assert_allclose(a.position, b.position, atol=1e-9)
+    w = _weights()
+    r = b2.episode(3, "flat", weights=w, max_steps=300, assembled=0.03)
+    assert r["length"] == 300 and r["final_x"] > 15.0
+    assert r["ret"] != b2.episode(3, "flat", weights=w, max_steps=300)["ret"]

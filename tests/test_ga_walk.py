@@ -70,6 +70,9 @@ def test_box2d_compare_scores_the_fittest_with_their_legs_in_both(tmp_path, monk
         i = r["individual"]
         direct = b2.episode(ga_walk.CHECK_SEED, "flat", weights=weights[i], legs=legs[i])
         assert r["box2d"]["returns"] == [direct["ret"]] and r["legs"] == legs[i].tolist()
+        posed = b2.episode(ga_walk.CHECK_SEED, "flat", weights=weights[i], legs=legs[i],
+                           assembled=0.03)
+        assert r["box2d_assembled"]["returns"] == [posed["ret"]] != [direct["ret"]]
     assert [r["poetjax"]["returns"] for r in res["individuals"]] == [[0.0], [1.0]]
     saved = json.loads((tmp_path / "box2d.json").read_text())
     assert saved["median_mean_return"]["poetjax"] == 0.5 == res["median_mean_return"]["poetjax"]
