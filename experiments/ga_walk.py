@@ -22,8 +22,9 @@ writes under ``--out``:
 * with ``--box2d``: ``box2d.json``: the same run's ``TOP`` fittest, each with its own legs, on 4
   fresh 1000-step rollouts in poetjax and 4 episodes in gymnasium's Box2D walker
   (``box2d_walker.ParityWalker(legs=)``, exactly flat ground), from gymnasium's own spawn
-  (``box2d``) and from poetjax's start, every joint satisfied (``box2d_assembled``): is where the
-  GA stands the physics' doing?
+  (``box2d``) and from poetjax's start, every joint satisfied (``box2d_assembled``), and the
+  ``LIMP`` fittest bodies' limp collapse (zero torque, ``parity.limp_walker``) in both (``limp``):
+  is where the GA stands the physics' doing?
 
 A record's ``fresh_best`` is the best individual going into that generation re-evaluated with
 at least 4 new rollouts (the GA's first step, with ``GAConfig.fresh_copies`` extra copies where
@@ -43,6 +44,7 @@ from poetjax import runfiles
 CRITERION = 200.0  # POET's reproduction criterion: a fresh 4-rollout mean above it
 TOP = 8  # individuals of the latest checkpoint re-scored to choose the exported walker
 CHOICE_SEED, CHECK_SEED = 1_000_003, 2_000_003  # keys no run uses (runs fold method ids in)
+LIMP = 3  # bodies of ``box2d_compare`` whose limp collapse is compared
 
 
 def labels(runs: list[Path]) -> list[str]:
@@ -114,7 +116,8 @@ def plot(runs: list[Path], names: list[str], path: Path) -> None:
 
 
 def _latest_population(run_dir: Path):
-    """(weights (P, 2720), legs (P, 8), stored fitness (P,)) of the run's latest checkpoint."""
+    """(weights (P, 2720), legs (P, 8), stored fitness (P,), its generation) of the run's latest
+    checkpoint."""
     import jax
 
     from poetjax import checkpoint
@@ -126,7 +129,7 @@ def _latest_population(run_dir: Path):
     cfg = presets.config_from_saved(saved["method"], saved)
     state, _ = checkpoint.restore(run_dir, method.init(jax.random.PRNGKey(0), cfg))
     return (np.asarray(state.pop.weights), np.asarray(state.pop.legs),
-            np.asarray(state.pop.fitness))
+            np.asarray(state.pop.fitness), int(state.generation))
 
 
 def export(run_dir: Path, out: Path) -> dict:
@@ -137,7 +140,7 @@ def export(run_dir: Path, out: Path) -> dict:
     from experiments import walker_check
     from poetjax import env, evaluate, terrain
 
-    weights, legs, fitness = _latest_population(run_dir)
+    weights, legs, fitness, _ = _latest_population(run_dir)
     top = np.argsort(-np.where(np.isfinite(fitness), fitness, -np.inf))[:TOP]
     print(f"[ga_walk] re-scoring the {len(top)} fittest of {run_dir}'s latest checkpoint "
           f"(4 fresh 1000-step rollouts each; compiling the evaluation first)", flush=True)
@@ -162,12 +165,14 @@ def box2d_compare(run_dir: Path, out: Path, rollouts: int = 4) -> dict:
     import jax.numpy as jnp
 
     from experiments import box2d_walker as b2
+    from experiments import parity
     from poetjax import env, evaluate, terrain, walker
 
-    weights, legs, fitness = _latest_population(run_dir)
+    weights, legs, fitness, generation = _latest_population(run_dir)
     top = np.argsort(-np.where(np.isfinite(fitness), fitness, -np.inf))[:TOP]
-    print(f"[ga_walk] {len(top)} fittest of {run_dir}'s latest checkpoint: {rollouts} rollouts "
-          f"each in poetjax (compiling the evaluation first) and in gymnasium's Box2D", flush=True)
+    print(f"[ga_walk] {len(top)} fittest of {run_dir}'s checkpoint {generation}: {rollouts} "
+          f"rollouts each in poetjax (compiling the evaluation first) and in gymnasium's Box2D",
+          flush=True)
     st = evaluate.episodes(jax.random.PRNGKey(CHECK_SEED), jnp.asarray(weights[top]),
                            jnp.asarray(legs[top]), terrain.flat(), rollouts, env.MAX_STEPS)
     starts = {"box2d": None, "box2d_assembled": walker.CONTACT_SKIN + 0.01}  # parity's clearance
@@ -187,8 +192,10 @@ def box2d_compare(run_dir: Path, out: Path, rollouts: int = 4) -> dict:
                          "fell": [bool(e["fell"]) for e in box]}
         rows.append(row)
     mean = {k: [float(np.mean(r[k]["returns"])) for r in rows] for k in ("poetjax", *starts)}
-    res = {"source": str(run_dir), "rollouts": rollouts, "steps": env.MAX_STEPS,
-           "eval_seed": CHECK_SEED, "individuals": rows,
+    limp = [{"individual": r["individual"], "legs": r["legs"],
+             **parity.limp_walker(legs=np.asarray(r["legs"], np.float32))} for r in rows[:LIMP]]
+    res = {"source": str(run_dir), "generation": generation, "rollouts": rollouts,
+           "steps": env.MAX_STEPS, "eval_seed": CHECK_SEED, "individuals": rows, "limp": limp,
            "median_mean_return": {k: float(np.median(v)) for k, v in mean.items()}}
     runfiles.write_json_atomic(out / "box2d.json", res)
     for r, a, b, c in zip(rows, mean["poetjax"], mean["box2d"], mean["box2d_assembled"]):

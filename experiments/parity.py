@@ -227,8 +227,9 @@ def _limp_figures(heights, knees) -> dict:
     return out
 
 
-def limp_walker(steps: int = max(LIMP_STEPS)) -> dict:
-    """Zero action (zero motor torque) on flat ground, push 0, default body, from two starts that
+def limp_walker(steps: int = max(LIMP_STEPS), legs=None) -> dict:
+    """Zero action (zero motor torque) on flat ground, push 0, default body (or ``legs`` (8,) px in
+    both simulators), from two starts that
     both simulators share: ``box2d_reset``, Box2D's own state after its reset step (gymnasium's
     dislocated spawn leaves the knees at -0.88 rad there), copied into poetjax; and ``assembled``,
     each simulator's walker with every joint satisfied at angle 0 (poetjax's start,
@@ -236,13 +237,13 @@ def limp_walker(steps: int = max(LIMP_STEPS)) -> dict:
     gymnasium heights."""
     out = {}
     for start in ("box2d_reset", "assembled"):
-        e = b2.ParityWalker(flat=True)
+        e = b2.ParityWalker(flat=True, legs=legs)
         e.reset(seed=0, options={"push": 0.0})
         if start == "assembled":
             b2.assemble(e, walker.CONTACT_SKIN + 0.01)
         e.step(np.zeros(4))  # the reset step
         q0, qd0 = box2d_generalized(e)
-        s = _step_one(initial_states(_flat_y()[None], [0.0]), jnp.zeros(4))
+        s = _step_one(initial_states(_flat_y()[None], [0.0], legs), jnp.zeros(4))
         if start == "box2d_reset":
             s = s.replace(phys=physics_of(q0, qd0))
         ground = float(b2.bw.TERRAIN_HEIGHT)

@@ -9,7 +9,8 @@ import pytest
 from experiments import box2d_walker as b2
 from poetjax import morphology
 
-WALKER = Path(__file__).resolve().parents[1] / "docs/learning/walker.npz"  # the ES walker: a gait that walks in gymnasium's Box2D
+# the ES walker: a gait that walks in gymnasium's Box2D
+WALKER = Path(__file__).resolve().parents[1] / "docs/learning/walker.npz"
 SCALE = b2.bw.SCALE
 
 

@@ -49,7 +49,8 @@ def test_box2d_compare_scores_the_fittest_with_their_legs_in_both(tmp_path, monk
     run = tmp_path / "static-seed3"
     poetjax.train("static", preset="smoke", seed=3, out=run, evaluation="stand-in",
                   overrides={"generations": 2})
-    weights, legs, fitness = ga_walk._latest_population(run)
+    weights, legs, fitness, generation = ga_walk._latest_population(run)
+    assert generation == 2
     seen = {}
 
     def fake_episodes(key, w, lg, params, rollouts, max_steps):
@@ -59,8 +60,12 @@ def test_box2d_compare_scores_the_fittest_with_their_legs_in_both(tmp_path, monk
         return evaluate.EpisodeStats(**dict(zeros, ret=np.arange(n * rollouts, dtype=np.float32)
                                             .reshape(n, rollouts)))
 
+    from experiments import parity
+
+    limp_legs = []
     monkeypatch.setattr(ga_walk, "TOP", 2)
     monkeypatch.setattr(evaluate, "episodes", fake_episodes)
+    monkeypatch.setattr(parity, "limp_walker", lambda legs: limp_legs.append(legs) or {"x": 1})
     res = ga_walk.box2d_compare(run, tmp_path, rollouts=1)
     order = np.argsort(-fitness)[:2]
     assert [r["individual"] for r in res["individuals"]] == order.tolist()
@@ -74,5 +79,10 @@ def test_box2d_compare_scores_the_fittest_with_their_legs_in_both(tmp_path, monk
                            assembled=0.03)
         assert r["box2d_assembled"]["returns"] == [posed["ret"]] != [direct["ret"]]
     assert [r["poetjax"]["returns"] for r in res["individuals"]] == [[0.0], [1.0]]
+    # the fittest bodies' limp collapse (parity's, faked here: it is tested in test_parity)
+    assert [r["individual"] for r in res["limp"]] == order.tolist()
+    np.testing.assert_array_equal(np.stack(limp_legs), legs[order])
+    assert res["limp"][0]["x"] == 1
     saved = json.loads((tmp_path / "box2d.json").read_text())
+    assert saved["generation"] == 2
     assert saved["median_mean_return"]["poetjax"] == 0.5 == res["median_mean_return"]["poetjax"]

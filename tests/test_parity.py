@@ -133,6 +133,16 @@ def test_limp_walker_kneels_as_box2d_from_the_same_state():
             assert abs(r[start]["gap"][f"height_{t}"]) < 0.10, (start, r[start])
     # kneeling drops the hull by about 0.5 m; the straight-kneed walker stays up
     assert r["box2d_reset"]["poetjax"]["height_25"] < r["assembled"]["poetjax"]["height_25"] - 0.4
+    # an evolved body (the long Static run's best, docs/ga_walk) in both simulators: from Box2D's
+    # state it stands 0.74 m taller and the two agree within 10 cm (measured 0.5 / 5 cm at steps
+    # 25 / 60). Not asserted, measured (docs/ga_walk/box2d.json "limp"): from the assembled start
+    # poetjax's long leg folds sooner (hull 0.47 m lower at step 25), and the earlier run's best
+    # [9.7, 59.2, 9.7, 33.8, 2.0, 28.2, 1.6, 24.9] from Box2D's state ends 0.9 m lower at step 60
+    e = parity.limp_walker(legs=np.array([10.1, 43.3, 3.5, 21.8, 9.8, 48.1, 6.1, 51.6], np.float32))
+    for side in ("gymnasium", "poetjax"):
+        assert e["box2d_reset"][side]["height_25"] > r["box2d_reset"][side]["height_25"] + 0.5
+    for t in parity.LIMP_STEPS:
+        assert abs(e["box2d_reset"]["gap"][f"height_{t}"]) < 0.10, e["box2d_reset"]
 
 
 def test_heuristic_walk_plays_gymnasiums_controller_in_both():
