@@ -51,9 +51,6 @@ def policy_apply(weights: np.ndarray, obs: np.ndarray) -> np.ndarray:
     return h
 
 
-DEFAULT_LEGS_PX = (8.0, 34.0, 6.4, 34.0, 8.0, 34.0, 6.4, 34.0)  # gymnasium's body (LEG_W, LEG_H)
-
-
 class ParityWalker(bw.BipedalWalker):
     """gymnasium's BipedalWalker (non-hardcore) with optional exactly-flat ground, a known,
     settable reset push (see the module docstring) and optional leg sizes ``legs`` (8,) px in
@@ -135,6 +132,12 @@ def _checked_legs(legs) -> tuple[float, ...]:
     return tuple(float(v) for v in a)
 
 
+def _segment_sizes(legs_px) -> np.ndarray:
+    """Leg sizes (8,) px -> (leg, segment, (w, h)) in metres, (2, 2, 2): left then right leg,
+    upper then lower segment."""
+    return np.asarray(legs_px, np.float64).reshape(2, 2, 2) / bw.SCALE
+
+
 def _rebuild_legs(env: ParityWalker, legs_px) -> None:
     """Replace a just-reset walker's four leg bodies and joints by boxes of ``legs_px`` (px), in
     gymnasium's order and with its fixtures, joints and limits; the hull moves to the ground height
@@ -143,15 +146,13 @@ def _rebuild_legs(env: ParityWalker, legs_px) -> None:
         env.world.DestroyJoint(j)
     for b in env.legs:
         env.world.DestroyBody(b)
-    size = np.asarray(legs_px, np.float64).reshape(2, 2, 2) / bw.SCALE  # leg, segment, (w, h)
+    size = _segment_sizes(legs_px)
     x0 = float(env.hull.position.x)
     y0 = bw.TERRAIN_HEIGHT + float(size[:, :, 1].sum(axis=1).max())
     env.hull.position = (x0, y0)
     env.legs, env.joints = [], []
     for k, i in enumerate((-1, 1)):
         (wu, hu), (wl, hl) = size[k]
-        color = dict(color1=(153 - i * 25, 76 - i * 25, 127 - i * 25),
-                     color2=(102 - i * 25, 51 - i * 25, 76 - i * 25))
         upper = env.world.CreateDynamicBody(
             position=(x0, y0 - hu / 2 - bw.LEG_DOWN), angle=i * 0.05,
             fixtures=_leg_fixture(wu, hu))
@@ -166,8 +167,9 @@ def _rebuild_legs(env: ParityWalker, legs_px) -> None:
             bodyA=upper, bodyB=lower, localAnchorA=(0, -hu / 2), localAnchorB=(0, hl / 2),
             enableMotor=True, enableLimit=True, maxMotorTorque=bw.MOTORS_TORQUE, motorSpeed=1,
             lowerAngle=-1.6, upperAngle=-0.1)))
-        for b in (upper, lower):
-            b.color1, b.color2 = color["color1"], color["color2"]
+        for b in (upper, lower):  # gymnasium's leg colours
+            b.color1 = (153 - i * 25, 76 - i * 25, 127 - i * 25)
+            b.color2 = (102 - i * 25, 51 - i * 25, 76 - i * 25)
         lower.ground_contact = False
         env.legs += [upper, lower]
     env.drawlist = env.terrain + env.legs + [env.hull]
@@ -191,8 +193,8 @@ def assemble(env: ParityWalker, clearance: float) -> None:
     if env.legs_px is None:  # gymnasium's constants, as the parity figures were measured with
         seg = [((bw.LEG_H / 2, bw.LEG_H * 1.5), 2 * bw.LEG_H, bw.LEG_W * 0.8 / 2)] * 2
     else:  # per leg: (upper, lower) centres down the leg, its length, the lower half-width
-        size = np.asarray(env.legs_px, np.float64).reshape(2, 2, 2) / bw.SCALE
-        seg = [((hu / 2, hu + hl / 2), hu + hl, wl / 2) for (_, hu), (wl, hl) in size]
+        seg = [((hu / 2, hu + hl / 2), hu + hl, wl / 2)
+               for (_, hu), (wl, hl) in _segment_sizes(env.legs_px)]
     deepest = 0.0
     for (_, length, half_w), i in zip(seg, (-1, 1)):  # the lowest corner below the hull origin
         c, s = np.cos(0.05 * i), abs(np.sin(0.05 * i))  # of a straight leg at angle 0.05 i

@@ -132,6 +132,11 @@ def _latest_population(run_dir: Path):
             np.asarray(state.pop.fitness), int(state.generation))
 
 
+def _fittest(fitness: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the k fittest (non-finite fitness last), fittest first."""
+    return np.argsort(-np.where(np.isfinite(fitness), fitness, -np.inf))[:k]
+
+
 def export(run_dir: Path, out: Path) -> dict:
     """walker.npz / .json / .gif of ``run_dir``'s best individual (see the module docstring)."""
     import jax
@@ -141,7 +146,7 @@ def export(run_dir: Path, out: Path) -> dict:
     from poetjax import env, evaluate, terrain
 
     weights, legs, fitness, _ = _latest_population(run_dir)
-    top = np.argsort(-np.where(np.isfinite(fitness), fitness, -np.inf))[:TOP]
+    top = _fittest(fitness, TOP)
     print(f"[ga_walk] re-scoring the {len(top)} fittest of {run_dir}'s latest checkpoint "
           f"(4 fresh 1000-step rollouts each; compiling the evaluation first)", flush=True)
     score = evaluate.evaluate(jax.random.PRNGKey(CHOICE_SEED), jnp.asarray(weights[top]),
@@ -169,7 +174,7 @@ def box2d_compare(run_dir: Path, out: Path, rollouts: int = 4) -> dict:
     from poetjax import env, evaluate, terrain, walker
 
     weights, legs, fitness, generation = _latest_population(run_dir)
-    top = np.argsort(-np.where(np.isfinite(fitness), fitness, -np.inf))[:TOP]
+    top = _fittest(fitness, TOP)
     print(f"[ga_walk] {len(top)} fittest of {run_dir}'s checkpoint {generation}: {rollouts} "
           f"rollouts each in poetjax (compiling the evaluation first) and in gymnasium's Box2D",
           flush=True)
@@ -192,8 +197,8 @@ def box2d_compare(run_dir: Path, out: Path, rollouts: int = 4) -> dict:
                          "fell": [bool(e["fell"]) for e in box]}
         rows.append(row)
     mean = {k: [float(np.mean(r[k]["returns"])) for r in rows] for k in ("poetjax", *starts)}
-    limp = [{"individual": r["individual"], "legs": r["legs"],
-             **parity.limp_walker(legs=np.asarray(r["legs"], np.float32))} for r in rows[:LIMP]]
+    limp = [{"individual": int(i), "legs": legs[i].tolist(), **parity.limp_walker(legs=legs[i])}
+            for i in top[:LIMP]]
     res = {"source": str(run_dir), "generation": generation, "rollouts": rollouts,
            "steps": env.MAX_STEPS, "eval_seed": CHECK_SEED, "individuals": rows, "limp": limp,
            "median_mean_return": {k: float(np.median(v)) for k, v in mean.items()}}

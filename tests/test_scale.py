@@ -17,9 +17,10 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 @pytest.mark.slow
 def test_sharded_and_batched_runs_equal_plain_runs():
-    # XLA's default flags (not the suite's, ``xla_flags``): vmapped POET seeds equal each seed
-    # alone bit for bit under the default fusion emitters only (without them they differ in the
-    # last bits), and that is the guarantee runs rely on
+    # XLA's default flags (not the suite's, ``xla_flags``): this checks vmapped POET seeds equal
+    # each seed alone bit for bit (stand-in evaluation), which holds under the default fusion
+    # emitters only (without them they differ in the last bits; docs/scaling.md promises vmap
+    # only to round-off)
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
                PYTHONPATH=str(ROOT))
     env.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".jax_cache"))
