@@ -11,9 +11,12 @@ writes under ``--out``:
 * ``summary.json``: per run ``seed``, its settings (population, horizon, rollouts, initial weight bound), ``generations``,
   ``first_generation_200`` (the first generation whose fresh best reached ``CRITERION``, or
   null), ``final_fresh_best``, ``best_fresh_best``, ``env_steps`` and ``wall_seconds`` summed
-  over its records, and ``legs`` (8,) of the last generation's best body;
-* ``curves.png``: best, mean and fresh best fitness per generation of every run, and the fresh
-  best against the hours of each run's generation steps;
+  over its records, ``legs`` (8,) of the last generation's best body, and ``trend`` (``trend``:
+  the fresh best's robust slope over the last ``TREND_WINDOW`` generations and where that line
+  reaches the criterion, in generations and in hours at the window's median generation step);
+* ``curves.png``: best, mean and fresh best fitness per generation of every run (with each
+  run's trend line over its window), and the fresh best against the hours of each run's
+  generation steps;
 * with ``--export``: ``walker.npz`` (``weights`` (2720,), ``legs`` (8,)): of the run with the
   highest fresh best, the population of its latest checkpoint's ``TOP`` fittest individuals
   re-scored with 4 fresh 1000-step rollouts, the best of them; then checked on 4 more fresh
@@ -45,6 +48,8 @@ CRITERION = 200.0  # POET's reproduction criterion: a fresh 4-rollout mean above
 TOP = 8  # individuals of the latest checkpoint re-scored to choose the exported walker
 CHOICE_SEED, CHECK_SEED = 1_000_003, 2_000_003  # keys no run uses (runs fold method ids in)
 LIMP = 3  # bodies of ``box2d_compare`` whose limp collapse is compared
+TREND_WINDOW = 100  # generations (the latest) the fresh best's trend is fitted over
+TREND_MIN = 20  # fewer fresh-best records than this: no trend
 
 
 def labels(runs: list[Path]) -> list[str]:
@@ -53,6 +58,37 @@ def labels(runs: list[Path]) -> list[str]:
     names = [d.name for d in runs]
     return [f"{d.resolve().parent.parent.name}/{d.name}" if names.count(d.name) > 1 else d.name
             for d in runs]
+
+
+def trend(generations, fresh, seconds, window: int = TREND_WINDOW) -> dict | None:
+    """The fresh best's trend over the last ``window`` generations: the Theil-Sen slope (robust to
+    the fresh best's rollout noise and to a lone lucky generation) with its 95 % interval, per
+    100 generations; the line's value at the last generation; where it reaches ``CRITERION``
+    (``reaches_200_at``: a generation, or None where the slope is not above 0), and the hours
+    left to it at the window's median ``step_seconds`` (a median: paused generations read long).
+    None with fewer than ``TREND_MIN`` fresh-best records in the window."""
+    from scipy import stats
+
+    g = np.asarray(generations, np.float64)
+    f = np.asarray([np.nan if v is None else v for v in fresh], np.float64)
+    sec = np.asarray(seconds, np.float64)
+    keep = g > g.max() - window if g.size else g.astype(bool)
+    g, f, sec = g[keep], f[keep], sec[keep]
+    ok = np.isfinite(f)
+    if ok.sum() < TREND_MIN:
+        return None
+    slope, icept, lo, hi = (float(v) for v in stats.theilslopes(f[ok], g[ok], alpha=0.95))
+    end = float(g.max())
+    at_end = icept + slope * end
+    reach = None if slope <= 0 else max(end, float(np.ceil((CRITERION - icept) / slope)))
+    step = float(np.median(sec))
+    return {"window": [int(g.min()), int(end)], "records": int(ok.sum()),
+            "slope_per_100": round(100 * slope, 2),
+            "slope_per_100_95ci": [round(100 * lo, 2), round(100 * hi, 2)],
+            "intercept": round(icept, 3), "fresh_best_at_end": round(at_end, 2),
+            "median_step_seconds": round(step, 1),
+            "reaches_200_at": None if reach is None else int(reach),
+            "hours_to_200": None if reach is None else round((reach - end) * step / 3600, 1)}
 
 
 def summarise(run_dir: Path, label: str | None = None) -> dict:
@@ -75,7 +111,9 @@ def summarise(run_dir: Path, label: str | None = None) -> dict:
             "final_best": recs[-1]["best_fitness"] if recs else None,
             "env_steps": int(sum(r.get("env_steps", 0) for r in recs)),
             "wall_seconds": round(float(sum(r.get("step_seconds", 0.0) for r in recs)), 1),
-            "legs": recs[-1]["best_legs"] if recs else None}
+            "legs": recs[-1]["best_legs"] if recs else None,
+            "trend": trend([r["generation"] for r in recs], fresh,
+                           [r.get("step_seconds", 0.0) for r in recs])}
 
 
 def plot(runs: list[Path], names: list[str], path: Path) -> None:
@@ -97,6 +135,11 @@ def plot(runs: list[Path], names: list[str], path: Path) -> None:
         fresh = get("fresh_best")
         ax.plot(g, fresh, c, lw=2.0, alpha=0.6, label=f"{name}: fresh best")
         ax.plot(g, get("mean_fitness"), c, lw=1.0, ls=":", label=f"{name}: mean")
+        tr = trend(g, fresh, [r.get("step_seconds", 0.0) for r in recs])
+        if tr is not None:
+            x = np.array(tr["window"], np.float64)
+            ax.plot(x, tr["intercept"] + tr["slope_per_100"] / 100 * x, c, lw=1.2, ls="--",
+                    label=f"{name}: trend {tr['slope_per_100']:+.1f} per 100")
         hours = np.cumsum([r.get("step_seconds", 0.0) for r in recs]) / 3600.0
         ax_t.plot(hours, fresh, c, lw=1.5, alpha=0.8, label=name)
     for a in (ax, ax_t):

@@ -22,10 +22,41 @@ def test_summary_and_curves_of_a_static_run(tmp_path):
     fresh = [r["fresh_best"] for r in recs]
     want = next((r["generation"] for r, f in zip(recs, fresh) if f >= ga_walk.CRITERION), None)
     assert s["first_generation_200"] == want and s["best_fresh_best"] == max(fresh)
+    assert s["trend"] is None  # 3 records: too few to fit
     out = ga_walk.main([str(run), "--out", str(tmp_path / "docs")])
     assert (tmp_path / "docs" / "curves.png").stat().st_size > 10_000
     saved = json.loads((tmp_path / "docs" / "summary.json").read_text())
     assert saved["runs"] == [s] == out["runs"] and saved["criterion"] == 200.0
+
+
+def test_trend_fits_the_latest_window_robustly_and_extrapolates_to_the_criterion():
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    g = np.arange(1, 301)
+    # flat at 40 for 150 generations, then +0.5 per generation, noisy, with lucky outliers
+    f = np.where(g <= 150, 40.0, 40.0 + 0.5 * (g - 150)) + rng.normal(0, 3, g.size)
+    f[[210, 250, 280]] = 190.0
+    fresh = [float(v) for v in f]
+    fresh[200] = None  # a record without a fresh best
+    sec = np.full(g.size, 60.0)
+    sec[260] = 2000.0  # a paused generation
+    t = ga_walk.trend(g, fresh, sec)
+    assert t["window"] == [201, 300] and t["records"] == 99
+    assert json.loads(json.dumps(t)) == t and type(t["slope_per_100"]) is float
+    assert abs(t["slope_per_100"] - 50.0) < 3.0
+    assert t["slope_per_100_95ci"][0] < t["slope_per_100"] < t["slope_per_100_95ci"][1]
+    assert abs(t["fresh_best_at_end"] - 115.0) < 2.0
+    want = (200.0 - t["intercept"]) / (t["slope_per_100"] / 100)
+    assert abs(t["reaches_200_at"] - want) <= 1.5 and 460 <= t["reaches_200_at"] <= 480
+    assert t["median_step_seconds"] == 60.0
+    assert t["hours_to_200"] == round((t["reaches_200_at"] - 300) * 60.0 / 3600, 1)
+    flat = ga_walk.trend(g, [40.0 - 0.01 * x for x in g], sec)  # falling: never reaches 200
+    assert flat["slope_per_100"] < 0 and flat["reaches_200_at"] is None
+    assert flat["hours_to_200"] is None
+    assert ga_walk.trend(g[:19], fresh[:19], sec[:19]) is None
+    whole = ga_walk.trend(g, fresh, sec, window=1000)  # the whole run, the flat start included
+    assert whole["window"] == [1, 300] and whole["slope_per_100"] < t["slope_per_100"]
 
 
 def test_labels_tell_apart_runs_of_the_same_name(tmp_path):
