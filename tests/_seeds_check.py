@@ -67,9 +67,10 @@ before = records(top / "seed0")
 assert "had already finished" in run("--resume", str(top))
 assert records(top / "seed0") == before
 
-# 4. one seed of a batch continues alone from its own run directory
+# 4. one seed of a batch continues alone from its own run directory (the batch of case 1, so
+# its programs are compiled already, as the lone runs' are)
 single = base / "one"
-run(*SMOKE, "--seeds", "1", "--out", str(single), "--generations", "5")
+run(*SMOKE, "--seeds", "0,1", "--out", str(single), "--generations", "5")
 run("--resume", str(single / "seed1"), "--generations", "1000")
 same(single / "seed1", alone / "seed1")
 print("seeds checks passed")
