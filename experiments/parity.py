@@ -141,17 +141,17 @@ def _pose(s: env.WalkerState) -> jax.Array:
 
 @jax.jit
 def _play(states: env.WalkerState, actions: jax.Array):
-    """Reset step, then actions (N, T, 4) in order: poses (N, T + 1, 4), done (N, T + 1)."""
+    """Reset step, then actions (N, T, 4) in order: poses (N, T + 1, 4), done (N, T + 1). The
+    reset step is the scan's first trip (a step of an ``env.init`` state ignores its action), so
+    the program holds one copy of the physics."""
     stp = jax.vmap(env.step)
-    s0 = stp(states, jnp.zeros((states.t.shape[0], 4)))
 
     def body(s, a):
         s = stp(s, a)
         return s, (jax.vmap(_pose)(s), s.done)
 
-    s, (poses, done) = jax.lax.scan(body, s0, jnp.swapaxes(actions, 0, 1))
-    poses = jnp.concatenate([jax.vmap(_pose)(s0)[None], poses], 0)
-    done = jnp.concatenate([s0.done[None], done], 0)
+    acts = jnp.concatenate([jnp.zeros_like(actions[:, :1]), actions], 1)
+    s, (poses, done) = jax.lax.scan(body, states, jnp.swapaxes(acts, 0, 1))
     return jnp.swapaxes(poses, 0, 1), jnp.swapaxes(done, 0, 1), s
 
 
@@ -267,16 +267,18 @@ def limp_walker(steps: int = max(LIMP_STEPS), legs=None) -> dict:
 
 @functools.partial(jax.jit, static_argnames="steps")
 def _hold_scan(states, steps: int):
+    """The hold controller from ``env.init`` states: poses (steps + 1, 4) of walker 0 after the
+    reset step (the scan's first trip: its action is ignored; one copy of the physics) and each
+    step after it."""
     stp = jax.vmap(env.step)
-    s0 = stp(states, jnp.zeros((states.t.shape[0], 4)))
     m, c = jnp.asarray(HOLD_M), jnp.asarray(HOLD_C)
 
     def body(s, _):
         s = stp(s, s.obs @ m + c)
         return s, jax.vmap(_pose)(s)
 
-    _, poses = jax.lax.scan(body, s0, None, length=steps)
-    return jnp.concatenate([jax.vmap(_pose)(s0)[None], poses], 0)[:, 0]
+    _, poses = jax.lax.scan(body, states, None, length=steps + 1)
+    return poses[:, 0]
 
 
 def _poetjax_hold_pose(terrain_ys, steps):
