@@ -265,6 +265,54 @@ def limp_walker(steps: int = max(LIMP_STEPS), legs=None) -> dict:
     return out
 
 
+REPLAY_TOL = {"x": 0.05, "angle": 0.05, "joint": 0.2}  # m, rad, rad: where ``open_loop_replay`` calls them parted
+
+
+def open_loop_replay(weights, legs=None, steps: int = 300) -> dict:
+    """A controller (2720,) on body ``legs`` (8,) px (default: gymnasium's) in Box2D from the
+    assembled start (flat, push 0), its actions recorded, then replayed open-loop in poetjax from
+    Box2D's state after the reset step: how soon the two simulators part when neither can correct
+    (the closed-loop scores compare controllers that correct; these compare the physics alone).
+    Returns per-step generalised positions ``box2d`` / ``poetjax`` (n, 7), the ``actions`` (T, 4),
+    the mean clipped |action| (``torque``, 1 = every motor at full torque on every step) and the
+    first step each of hull x, hull angle and the largest joint angle differs by more than
+    ``REPLAY_TOL`` (``parted``, None where it never does while both run)."""
+    mats = b2.unflatten(np.asarray(weights, np.float32))
+    e = b2.ParityWalker(flat=True, legs=legs)
+    e.reset(seed=0, options={"push": 0.0})
+    b2.assemble(e, walker.CONTACT_SKIN + 0.01)
+    obs = e.step(np.zeros(4, np.float32))[0]  # the reset step
+    q0, qd0 = box2d_generalized(e)
+    acts, gq = [], [q0]
+    for _ in range(int(steps)):
+        a = np.asarray(obs, np.float32)
+        for m in mats:
+            a = a @ m
+        acts.append(a)
+        obs, _, terminated, _, _ = e.step(a)
+        gq.append(box2d_generalized(e)[0])
+        if terminated:
+            break
+    e.close()
+    s = _step_one(initial_states(_flat_y()[None], [0.0], legs), jnp.zeros(4))
+    s = s.replace(phys=physics_of(q0, qd0))
+    pq = [np.asarray(s.phys.q[0])]
+    for a in acts:
+        s = _step_one(s, jnp.asarray(a))
+        pq.append(np.asarray(s.phys.q[0]))
+        if bool(s.done[0]):
+            break
+    gq, pq = np.asarray(gq, np.float64), np.asarray(pq, np.float64)
+    n = min(len(gq), len(pq))
+    d = np.abs(gq[:n] - pq[:n])
+    first = lambda m: int(np.flatnonzero(m)[0]) if m.any() else None  # noqa: E731
+    return {"box2d": gq, "poetjax": pq, "actions": np.asarray(acts),
+            "torque": float(np.mean(np.clip(np.abs(acts), 0.0, 1.0))),
+            "parted": {"x": first(d[:, 0] > REPLAY_TOL["x"]),
+                       "angle": first(d[:, 2] > REPLAY_TOL["angle"]),
+                       "joint": first(d[:, 3:].max(1) > REPLAY_TOL["joint"])}}
+
+
 @functools.partial(jax.jit, static_argnames="steps")
 def _hold_scan(states, steps: int):
     """The hold controller from ``env.init`` states: poses (steps + 1, 4) of walker 0 after the

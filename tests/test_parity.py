@@ -3,6 +3,8 @@ the numpy controller, the flat subclass, the replayed push and ground, and the s
 
 from __future__ import annotations
 
+import pathlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,6 +14,8 @@ from scipy import stats
 from experiments import box2d_walker as b2
 from experiments import parity
 from poetjax import contacts, policy, terrain, walker
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def test_numpy_policy_equals_poetjax_policy():
@@ -143,6 +147,27 @@ def test_limp_walker_kneels_as_box2d_from_the_same_state():
         assert e["box2d_reset"][side]["height_25"] > r["box2d_reset"][side]["height_25"] + 0.5
     for t in parity.LIMP_STEPS:
         assert abs(e["box2d_reset"]["gap"][f"height_{t}"]) < 0.10, e["box2d_reset"]
+
+
+def test_open_loop_replay_parts_within_tens_of_steps_even_for_the_es_walker():
+    """Box2D's actions of the ES walker (docs/learning/walker.npz, which scores alike in both
+    closed-loop) replayed open-loop in poetjax from Box2D's state: the same start, agreement for
+    the first steps (a wrong state copy or an action off by one step parts at once), then parted
+    within tens of steps (measured: hull angle at step 8, hull x at 24): the simulators agree per
+    step, not over an uncorrected episode. Reuses the limp test's one-walker step program."""
+    z = np.load(ROOT / "docs" / "learning" / "walker.npz")
+    r = parity.open_loop_replay(z["weights"], steps=300)
+    np.testing.assert_allclose(r["box2d"][0], r["poetjax"][0], atol=1e-6)
+    assert r["actions"].shape == (300, 4)  # it walks the 300 steps in Box2D
+    assert 0.5 < r["torque"] < 0.9, r["torque"]  # measured 0.72: not saturated
+    p = r["parted"]
+    assert p["angle"] is not None and p["x"] is not None, p
+    assert 5 <= p["angle"] <= 60 and 15 <= p["x"] <= 100, p
+    # hull and knees agree over the first 5 steps (measured within 1.5 cm / 0.015 rad); the
+    # right hip, a stance leg's partial-torque motor while both knees fold at full speed, parts
+    # first (0.16 rad in Box2D against 0.00 at step 4; docs/parity.md): measured, not asserted
+    cols = [0, 1, 2, 4, 6]
+    assert np.abs(r["box2d"][:5, cols] - r["poetjax"][:5, cols]).max() < 0.05
 
 
 def test_heuristic_walk_plays_gymnasiums_controller_in_both():
