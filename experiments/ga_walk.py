@@ -11,9 +11,9 @@ writes under ``--out``:
 * ``summary.json``: per run ``seed``, its settings (population, horizon, rollouts, initial weight bound), ``generations``,
   ``first_generation_200`` (the first generation whose fresh best reached ``CRITERION``, or
   null), ``final_fresh_best``, ``best_fresh_best``, ``env_steps`` and ``wall_seconds`` summed
-  over its records, ``legs`` (8,) of the last generation's best body, and ``trend`` (``trend``:
-  the fresh best's robust slope over the last ``TREND_WINDOW`` generations and where that line
-  reaches the criterion, in generations and in hours at the window's median generation step);
+  over its records, ``legs`` (8,) of the last generation's best body, and ``trend`` (the fresh
+  best's robust slope over the last ``TREND_WINDOW`` generations and where that line reaches the
+  criterion, in generations and in hours at the window's median generation step; ``trend``);
 * ``curves.png``: best, mean and fresh best fitness per generation of every run (with each
   run's trend line over its window), and the fresh best against the hours of each run's
   generation steps;
@@ -70,9 +70,11 @@ def trend(generations, fresh, seconds, window: int = TREND_WINDOW) -> dict | Non
     from scipy import stats
 
     g = np.asarray(generations, np.float64)
+    if g.size == 0:
+        return None
     f = np.asarray([np.nan if v is None else v for v in fresh], np.float64)
     sec = np.asarray(seconds, np.float64)
-    keep = g > g.max() - window if g.size else g.astype(bool)
+    keep = g > g.max() - window
     g, f, sec = g[keep], f[keep], sec[keep]
     ok = np.isfinite(f)
     if ok.sum() < TREND_MIN:

@@ -265,7 +265,7 @@ def limp_walker(steps: int = max(LIMP_STEPS), legs=None) -> dict:
     return out
 
 
-REPLAY_TOL = {"x": 0.05, "angle": 0.05, "joint": 0.2}  # m, rad, rad: where ``open_loop_replay`` calls them parted
+REPLAY_TOL = {"x": 0.05, "angle": 0.05, "joint": 0.2}  # m, rad, rad: ``open_loop_replay``'s "parted"
 
 
 def open_loop_replay(weights, legs=None, steps: int = 300) -> dict:
@@ -277,7 +277,7 @@ def open_loop_replay(weights, legs=None, steps: int = 300) -> dict:
     the mean clipped |action| (``torque``, 1 = every motor at full torque on every step) and the
     first step each of hull x, hull angle and the largest joint angle differs by more than
     ``REPLAY_TOL`` (``parted``, None where it never does while both run)."""
-    mats = b2.unflatten(np.asarray(weights, np.float32))
+    weights = np.asarray(weights, np.float32)
     e = b2.ParityWalker(flat=True, legs=legs)
     e.reset(seed=0, options={"push": 0.0})
     b2.assemble(e, walker.CONTACT_SKIN + 0.01)
@@ -285,9 +285,7 @@ def open_loop_replay(weights, legs=None, steps: int = 300) -> dict:
     q0, qd0 = box2d_generalized(e)
     acts, gq = [], [q0]
     for _ in range(int(steps)):
-        a = np.asarray(obs, np.float32)
-        for m in mats:
-            a = a @ m
+        a = b2.policy_apply(weights, obs)
         acts.append(a)
         obs, _, terminated, _, _ = e.step(a)
         gq.append(box2d_generalized(e)[0])

@@ -55,6 +55,7 @@ def test_trend_fits_the_latest_window_robustly_and_extrapolates_to_the_criterion
     assert flat["slope_per_100"] < 0 and flat["reaches_200_at"] is None
     assert flat["hours_to_200"] is None
     assert ga_walk.trend(g[:19], fresh[:19], sec[:19]) is None
+    assert ga_walk.trend([], [], []) is None  # a run without records yet
     whole = ga_walk.trend(g, fresh, sec, window=1000)  # the whole run, the flat start included
     assert whole["window"] == [1, 300] and whole["slope_per_100"] < t["slope_per_100"]
 
