@@ -207,11 +207,7 @@ def assemble(env: ParityWalker, clearance: float) -> None:
         axis = np.array([np.sin(a), -np.cos(a)])  # down the leg
         upper, lower = env.legs[2 * k], env.legs[2 * k + 1]
         (cu, cl), _, _ = seg[k]
-        if env.legs_px is None:
-            upper.position, lower.position = tuple(hip + axis * bw.LEG_H / 2), tuple(
-                hip + axis * bw.LEG_H * 1.5)
-        else:
-            upper.position, lower.position = tuple(hip + axis * cu), tuple(hip + axis * cl)
+        upper.position, lower.position = tuple(hip + axis * cu), tuple(hip + axis * cl)
         upper.angle = lower.angle = a
     for b in [hull] + env.legs:
         b.linearVelocity, b.angularVelocity, b.awake = (0.0, 0.0), 0.0, True

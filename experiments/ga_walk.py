@@ -118,10 +118,11 @@ def summarise(run_dir: Path, label: str | None = None) -> dict:
                            [r.get("step_seconds", 0.0) for r in recs])}
 
 
-def plot(runs: list[Path], names: list[str], path: Path) -> None:
+def plot(runs: list[Path], names: list[str], path: Path, trends: list) -> None:
     """curves.png, one colour per run (named ``names``, as ``labels`` gives): best, mean and fresh
-    best per generation (left), and the fresh best against the hours of the run's own generation
-    steps (right: runs of different settings at equal cost)."""
+    best per generation (left, with each run's ``trend`` from ``trends``, None for none, dashed
+    over its window), and the fresh best against the hours of the run's own generation steps
+    (right: runs of different settings at equal cost)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -137,7 +138,7 @@ def plot(runs: list[Path], names: list[str], path: Path) -> None:
         fresh = get("fresh_best")
         ax.plot(g, fresh, c, lw=2.0, alpha=0.6, label=f"{name}: fresh best")
         ax.plot(g, get("mean_fitness"), c, lw=1.0, ls=":", label=f"{name}: mean")
-        tr = trend(g, fresh, [r.get("step_seconds", 0.0) for r in recs])
+        tr = trends[i]
         if tr is not None:
             x = np.array(tr["window"], np.float64)
             ax.plot(x, tr["intercept"] + tr["slope_per_100"] / 100 * x, c, lw=1.2, ls="--",
@@ -268,7 +269,7 @@ def main(argv=None) -> dict:
     a.out.mkdir(parents=True, exist_ok=True)
     names = labels(a.runs)
     summary = {"criterion": CRITERION, "runs": [summarise(d, n) for d, n in zip(a.runs, names)]}
-    plot(a.runs, names, a.out / "curves.png")
+    plot(a.runs, names, a.out / "curves.png", [r["trend"] for r in summary["runs"]])
     if a.export or a.box2d:
         from poetjax import compile_cache
 

@@ -227,6 +227,24 @@ def _limp_figures(heights, knees) -> dict:
     return out
 
 
+def _box2d_started(legs=None, assembled: bool = False) -> tuple[b2.ParityWalker, np.ndarray]:
+    """gymnasium's walker with ``legs`` on flat ground, seed 0, push 0, after its reset step (zero
+    action), from gymnasium's spawn or, ``assembled``, from poetjax's start (``b2.assemble`` at
+    the parity clearance), and its first observation (24,)."""
+    e = b2.ParityWalker(flat=True, legs=legs)
+    e.reset(seed=0, options={"push": 0.0})
+    if assembled:
+        b2.assemble(e, walker.CONTACT_SKIN + 0.01)
+    obs = e.step(np.zeros(4))[0]  # the reset step
+    return e, obs
+
+
+def _poetjax_started(legs=None) -> env.WalkerState:
+    """poetjax's walker (a batch of one) with ``legs`` on gymnasium's flat ground, push 0, after
+    its reset step: the state a Box2D state is copied into (``physics_of``)."""
+    return _step_one(initial_states(_flat_y()[None], [0.0], legs), jnp.zeros(4))
+
+
 def limp_walker(steps: int = max(LIMP_STEPS), legs=None) -> dict:
     """Zero action (zero motor torque) on flat ground, push 0, default body (or ``legs`` (8,) px in
     both simulators), from two starts that
@@ -237,13 +255,9 @@ def limp_walker(steps: int = max(LIMP_STEPS), legs=None) -> dict:
     gymnasium heights."""
     out = {}
     for start in ("box2d_reset", "assembled"):
-        e = b2.ParityWalker(flat=True, legs=legs)
-        e.reset(seed=0, options={"push": 0.0})
-        if start == "assembled":
-            b2.assemble(e, walker.CONTACT_SKIN + 0.01)
-        e.step(np.zeros(4))  # the reset step
+        e, _ = _box2d_started(legs, assembled=start == "assembled")
         q0, qd0 = box2d_generalized(e)
-        s = _step_one(initial_states(_flat_y()[None], [0.0], legs), jnp.zeros(4))
+        s = _poetjax_started(legs)
         if start == "box2d_reset":
             s = s.replace(phys=physics_of(q0, qd0))
         ground = float(b2.bw.TERRAIN_HEIGHT)
@@ -278,10 +292,7 @@ def open_loop_replay(weights, legs=None, steps: int = 300) -> dict:
     first step each of hull x, hull angle and the largest joint angle differs by more than
     ``REPLAY_TOL`` (``parted``, None where it never does while both run)."""
     weights = np.asarray(weights, np.float32)
-    e = b2.ParityWalker(flat=True, legs=legs)
-    e.reset(seed=0, options={"push": 0.0})
-    b2.assemble(e, walker.CONTACT_SKIN + 0.01)
-    obs = e.step(np.zeros(4, np.float32))[0]  # the reset step
+    e, obs = _box2d_started(legs, assembled=True)
     q0, qd0 = box2d_generalized(e)
     acts, gq = [], [q0]
     for _ in range(int(steps)):
@@ -292,8 +303,7 @@ def open_loop_replay(weights, legs=None, steps: int = 300) -> dict:
         if terminated:
             break
     e.close()
-    s = _step_one(initial_states(_flat_y()[None], [0.0], legs), jnp.zeros(4))
-    s = s.replace(phys=physics_of(q0, qd0))
+    s = _poetjax_started(legs).replace(phys=physics_of(q0, qd0))
     pq = [np.asarray(s.phys.q[0])]
     for a in acts:
         s = _step_one(s, jnp.asarray(a))
@@ -405,8 +415,7 @@ def heuristic_tracking(start: int = 30, steps: int = 70, seed: int = 0) -> dict:
         og, *_ = e.step(hg.step_heuristic(og))
     hp = copy.deepcopy(hg)
     q0, qd0 = box2d_generalized(e)
-    base = _step_one(initial_states(_flat_y()[None], [0.0]), jnp.zeros(4))
-    s = base.replace(phys=physics_of(q0, qd0))
+    s = _poetjax_started().replace(phys=physics_of(q0, qd0))
     op, gaps = og.copy(), []
     for _ in range(int(steps)):
         og, _, term, *_ = e.step(hg.step_heuristic(og))
