@@ -16,6 +16,15 @@ ROOT = Path(__file__).resolve().parents[1]
 TEST_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
 
 
+def es_walker_weights():
+    """The committed ES walker's weights (2720,) float32 (docs/learning/walker.npz, default
+    body): a gait that walks in gymnasium's Box2D and in poetjax."""
+    import numpy as np
+
+    with np.load(ROOT / "docs" / "learning" / "walker.npz") as d:
+        return np.asarray(d["weights"], np.float32)
+
+
 def xla_flags(*extra: str, base: str = "") -> str:
     """``base`` (an XLA_FLAGS value) with ``TEST_XLA_FLAGS`` (each unless ``base`` sets that flag)
     and ``extra`` added."""

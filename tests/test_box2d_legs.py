@@ -1,22 +1,14 @@
 """The Box2D reference walker with other leg sizes (``experiments.box2d_walker.ParityWalker(legs=)``):
 the default sizes are gymnasium's walker exactly, other sizes build boxes of those sizes."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
+from runhelpers import es_walker_weights as _weights  # a gait that walks in gymnasium's Box2D
 
 from experiments import box2d_walker as b2
 from poetjax import morphology
 
-# the ES walker: a gait that walks in gymnasium's Box2D
-WALKER = Path(__file__).resolve().parents[1] / "docs/learning/walker.npz"
 SCALE = b2.bw.SCALE
-
-
-def _weights():
-    with np.load(WALKER) as d:
-        return np.asarray(d["weights"], np.float32)
 
 
 def test_default_sizes_are_gymnasiums_walker_exactly():

@@ -3,19 +3,16 @@ the numpy controller, the flat subclass, the replayed push and ground, and the s
 
 from __future__ import annotations
 
-import pathlib
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from runhelpers import es_walker_weights
 from scipy import stats
 
 from experiments import box2d_walker as b2
 from experiments import parity
 from poetjax import contacts, policy, terrain, walker
-
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def test_numpy_policy_equals_poetjax_policy():
@@ -155,8 +152,7 @@ def test_open_loop_replay_parts_within_tens_of_steps_even_for_the_es_walker():
     the first steps (a wrong state copy or an action off by one step parts at once), then parted
     within tens of steps (measured: hull angle at step 8, hull x at 24): the simulators agree per
     step, not over an uncorrected episode. Reuses the limp test's one-walker step program."""
-    z = np.load(ROOT / "docs" / "learning" / "walker.npz")
-    r = parity.open_loop_replay(z["weights"], steps=300)
+    r = parity.open_loop_replay(es_walker_weights(), steps=300)
     np.testing.assert_allclose(r["box2d"][0], r["poetjax"][0], atol=1e-6)
     assert r["actions"].shape == (300, 4)  # it walks the 300 steps in Box2D
     assert 0.5 < r["torque"] < 0.9, r["torque"]  # measured 0.72: not saturated
