@@ -8,12 +8,13 @@ Usage::
 Reads Static run directories (any preset; each may still be running or be resumed later) and
 writes under ``--out``:
 
-* ``summary.json``: per run ``seed``, its settings (population, horizon, rollouts, initial weight bound), ``generations``,
-  ``first_generation_200`` (the first generation whose fresh best reached ``CRITERION``, or
-  null), ``final_fresh_best``, ``best_fresh_best``, ``env_steps`` and ``wall_seconds`` summed
-  over its records, ``legs`` (8,) of the last generation's best body, and ``trend`` (the fresh
-  best's robust slope over the last ``TREND_WINDOW`` generations and where that line reaches the
-  criterion, in generations and in hours at the window's median generation step; ``trend``);
+* ``summary.json``: per run ``seed``, its settings (population, horizon, rollouts, initial
+  weight bound, survivor selection ``crowding``), ``generations``, ``first_generation_200`` (the
+  first generation whose fresh best reached ``CRITERION``, or null), ``final_fresh_best``,
+  ``best_fresh_best``, ``env_steps`` and ``wall_seconds`` summed over its records, ``legs`` (8,)
+  of the last generation's best body, and ``trend`` (the fresh best's robust slope over the last
+  ``TREND_WINDOW`` generations and where that line reaches the criterion, in generations and in
+  hours at the window's median generation step; ``trend``);
 * ``curves.png``: best, mean and fresh best fitness per generation of every run (with each
   run's trend line over its window), and the fresh best against the hours of each run's
   generation steps;
@@ -93,10 +94,16 @@ def trend(generations, fresh, seconds, window: int = TREND_WINDOW) -> dict | Non
             "hours_to_200": None if reach is None else round((reach - end) * step / 3600, 1)}
 
 
-def summarise(run_dir: Path, label: str | None = None) -> dict:
-    """The summary entry of one run directory (see the module docstring), named ``label``."""
+def records(run_dir: Path) -> list[dict]:
+    """The run's generation records (generation 0, the initial population's, left out)."""
+    return [r for r in runfiles.read_metrics(run_dir) if r.get("generation", 0) > 0]
+
+
+def summarise(run_dir: Path, label: str | None = None, recs: list[dict] | None = None) -> dict:
+    """The summary entry of one run directory (see the module docstring), named ``label``;
+    ``recs``: its ``records`` where already read."""
     cfg = runfiles.read_config(run_dir)
-    recs = [r for r in runfiles.read_metrics(run_dir) if r.get("generation", 0) > 0]
+    recs = records(run_dir) if recs is None else recs
     fresh = [r.get("fresh_best") for r in recs]
     first = next((r["generation"] for r, f in zip(recs, fresh) if f is not None and f >= CRITERION),
                  None)
@@ -106,6 +113,7 @@ def summarise(run_dir: Path, label: str | None = None) -> dict:
             "preset": cfg["run"].get("preset"),
             "pop_size": ga["pop_size"], "rollouts": ga.get("rollouts", 4),
             "init_bound": ga.get("init_bound", 1.0),
+            "crowding": ga.get("crowding", "deterministic"),
             "horizon": cfg["run"].get("max_steps"), "generations": len(recs),
             "first_generation_200": first,
             "final_fresh_best": recs[-1].get("fresh_best") if recs else None,
@@ -118,44 +126,51 @@ def summarise(run_dir: Path, label: str | None = None) -> dict:
                            [r.get("step_seconds", 0.0) for r in recs])}
 
 
-def plot(runs: list[Path], names: list[str], path: Path, trends: list) -> None:
-    """curves.png, one colour per run (named ``names``, as ``labels`` gives): best, mean and fresh
-    best per generation (left, with each run's ``trend`` from ``trends``, None for none, dashed
-    over its window), and the fresh best against the hours of the run's own generation steps
-    (right: runs of different settings at equal cost)."""
+def plot(names: list[str], runs_records: list[list[dict]], path: Path, trends: list) -> None:
+    """curves.png, one colour per run (named ``names``, as ``labels`` gives; ``runs_records``
+    their ``records``): fresh best (thick), best of the generation (thin) and mean (dotted) per
+    generation (left, with each run's ``trend`` from ``trends``, None for none, dashed over its
+    window), and the fresh best against the hours of the run's own generation steps (right: runs
+    of different settings at equal cost). One legend entry per run, one per line style."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
-    fig, (ax, ax_t) = plt.subplots(1, 2, figsize=(13, 5), gridspec_kw={"width_ratios": [3, 2]})
-    for i, (d, name) in enumerate(zip(runs, names)):
-        recs = [r for r in runfiles.read_metrics(d) if r.get("generation", 0) > 0]
+    fig, (ax, ax_t) = plt.subplots(1, 2, figsize=(13, 5.5), gridspec_kw={"width_ratios": [3, 2]})
+    for i, (name, recs) in enumerate(zip(names, runs_records)):
         g = [r["generation"] for r in recs]
-        c = f"C{i}"
+        c = f"C{i % 10}"
         get = lambda k: [np.nan if r.get(k) is None else r[k] for r in recs]
-        ax.plot(g, get("best_fitness"), c, lw=1.0, label=f"{name}: best (this generation)")
         fresh = get("fresh_best")
-        ax.plot(g, fresh, c, lw=2.0, alpha=0.6, label=f"{name}: fresh best")
-        ax.plot(g, get("mean_fitness"), c, lw=1.0, ls=":", label=f"{name}: mean")
+        ax.plot(g, get("best_fitness"), c, lw=0.6, alpha=0.7)
+        ax.plot(g, fresh, c, lw=2.0, alpha=0.7)
+        ax.plot(g, get("mean_fitness"), c, lw=0.8, ls=":")
         tr = trends[i]
         if tr is not None:
             x = np.array(tr["window"], np.float64)
-            ax.plot(x, tr["intercept"] + tr["slope_per_100"] / 100 * x, c, lw=1.2, ls="--",
-                    label=f"{name}: trend {tr['slope_per_100']:+.1f} per 100")
+            ax.plot(x, tr["intercept"] + tr["slope_per_100"] / 100 * x, "k", lw=1.0, ls="--")
         hours = np.cumsum([r.get("step_seconds", 0.0) for r in recs]) / 3600.0
-        ax_t.plot(hours, fresh, c, lw=1.5, alpha=0.8, label=name)
+        last = f", trend {tr['slope_per_100']:+.1f} / 100 gen" if tr is not None else ""
+        ax_t.plot(hours, fresh, c, lw=1.5, alpha=0.8, label=f"{name}{last}")
     for a in (ax, ax_t):
-        a.axhline(CRITERION, color="k", lw=0.8, ls="--", label="POET's criterion (200)")
+        a.axhline(CRITERION, color="k", lw=0.8, ls="-.")
+    styles = [Line2D([], [], color="grey", lw=2.0, alpha=0.7, label="fresh best (>= 4 rollouts)"),
+              Line2D([], [], color="grey", lw=0.6, label="best of the generation"),
+              Line2D([], [], color="grey", lw=0.8, ls=":", label="mean"),
+              Line2D([], [], color="k", lw=1.0, ls="--", label="trend (last 100 generations)"),
+              Line2D([], [], color="k", lw=0.8, ls="-.", label=f"POET's criterion ({CRITERION:g})")]
+    ax.legend(handles=styles, fontsize=7, loc="upper left", framealpha=0.85)
     ax.set_xlabel("generation")
     ax.set_ylabel("fitness (best, mean: the run's rollouts; fresh best: >= 4)")
     ax.set_title("Static GA on flat ground: bodies and controllers evolving")
-    ax.set_ylim(top=max(ax.get_ylim()[1], 1.55 * CRITERION))  # room for the legend above the curves
-    ax.legend(fontsize=6, loc="upper left", ncol=3, framealpha=0.85)
+    ax.set_ylim(top=max(ax.get_ylim()[1], 1.3 * CRITERION))  # room for the legend above the curves
     ax_t.set_xlabel("hours of generation steps (summed step_seconds)")
     ax_t.set_ylabel("fresh best")
-    ax_t.set_title("at equal cost")
-    ax_t.legend(fontsize=7, loc="lower right")
+    ax_t.set_title("at equal cost (colour: run)")
+    ax_t.set_ylim(ax.get_ylim())
+    ax_t.legend(fontsize=6, loc="upper left", framealpha=0.85)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -268,8 +283,10 @@ def main(argv=None) -> dict:
             ap.error(f"{d} is invalid: not a run directory (no {runfiles.CONFIG_FILE})")
     a.out.mkdir(parents=True, exist_ok=True)
     names = labels(a.runs)
-    summary = {"criterion": CRITERION, "runs": [summarise(d, n) for d, n in zip(a.runs, names)]}
-    plot(a.runs, names, a.out / "curves.png", [r["trend"] for r in summary["runs"]])
+    recs = [records(d) for d in a.runs]
+    summary = {"criterion": CRITERION,
+               "runs": [summarise(d, n, r) for d, n, r in zip(a.runs, names, recs)]}
+    plot(names, recs, a.out / "curves.png", [r["trend"] for r in summary["runs"]])
     if a.export or a.box2d:
         from poetjax import compile_cache
 

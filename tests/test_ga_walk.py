@@ -15,7 +15,7 @@ def test_summary_and_curves_of_a_static_run(tmp_path):
     recs = [r for r in runfiles.read_metrics(run) if r["generation"] > 0]
     s = ga_walk.summarise(run)
     assert (s["seed"], s["pop_size"], s["horizon"], s["generations"]) == (3, 8, 100, 3)
-    assert (s["rollouts"], s["init_bound"]) == (4, 1.0)
+    assert (s["rollouts"], s["init_bound"], s["crowding"]) == (4, 1.0, "deterministic")
     assert s["final_fresh_best"] == recs[-1]["fresh_best"] and s["legs"] == recs[-1]["best_legs"]
     assert s["env_steps"] == sum(r["env_steps"] for r in recs)
     assert s["wall_seconds"] > 0.0
