@@ -12,9 +12,10 @@ writes under ``--out``:
   weight bound, survivor selection ``crowding``), ``generations``, ``first_generation_200`` (the
   first generation whose fresh best reached ``CRITERION``, or null), ``final_fresh_best``,
   ``best_fresh_best``, ``env_steps`` and ``wall_seconds`` summed over its records, ``legs`` (8,)
-  of the last generation's best body, and ``trend`` (the fresh best's robust slope over the last
-  ``TREND_WINDOW`` generations and where that line reaches the criterion, in generations and in
-  hours at the window's median generation step; ``trend``);
+  of the last generation's best body, ``spans`` (per ``SPAN`` generations: the fresh best's
+  median and maximum, the mean's median, the hours) and ``trend`` (the fresh best's robust slope
+  over the last ``TREND_WINDOW`` generations and where that line reaches the criterion, in
+  generations and in hours at the window's median generation step);
 * ``curves.png``: best, mean and fresh best fitness per generation of every run (with each
   run's trend line over its window), and the fresh best against the hours of each run's
   generation steps;
@@ -51,6 +52,7 @@ CHOICE_SEED, CHECK_SEED = 1_000_003, 2_000_003  # keys no run uses (runs fold me
 LIMP = 3  # bodies of ``box2d_compare`` whose limp collapse is compared
 TREND_WINDOW = 100  # generations (the latest) the fresh best's trend is fitted over
 TREND_MIN = 20  # fewer fresh-best records than this: no trend
+SPAN = 40  # generations per row of a run's ``spans`` (the tables of docs/ga_walk/README.md)
 
 
 def labels(runs: list[Path]) -> list[str]:
@@ -99,6 +101,21 @@ def records(run_dir: Path) -> list[dict]:
     return [r for r in runfiles.read_metrics(run_dir) if r.get("generation", 0) > 0]
 
 
+def spans(recs: list[dict], span: int = SPAN) -> list[dict]:
+    """Per ``span`` generations of ``recs`` (1-40, 41-80, ...; the last may be shorter): the fresh
+    best's median and maximum, the mean fitness's median and the summed step seconds (hours)."""
+    out = []
+    for a in range(0, len(recs), span):
+        seg = recs[a:a + span]
+        f = [r["fresh_best"] for r in seg if r.get("fresh_best") is not None]
+        out.append({"generations": [seg[0]["generation"], seg[-1]["generation"]],
+                    "fresh_best_median": round(float(np.median(f)), 1) if f else None,
+                    "fresh_best_max": round(float(np.max(f)), 1) if f else None,
+                    "mean_median": round(float(np.median([r["mean_fitness"] for r in seg])), 1),
+                    "hours": round(sum(r.get("step_seconds", 0.0) for r in seg) / 3600, 2)})
+    return out
+
+
 def summarise(run_dir: Path, label: str | None = None, recs: list[dict] | None = None) -> dict:
     """The summary entry of one run directory (see the module docstring), named ``label``;
     ``recs``: its ``records`` where already read."""
@@ -122,6 +139,7 @@ def summarise(run_dir: Path, label: str | None = None, recs: list[dict] | None =
             "env_steps": int(sum(r.get("env_steps", 0) for r in recs)),
             "wall_seconds": round(float(sum(r.get("step_seconds", 0.0) for r in recs)), 1),
             "legs": recs[-1]["best_legs"] if recs else None,
+            "spans": spans(recs),
             "trend": trend([r["generation"] for r in recs], fresh,
                            [r.get("step_seconds", 0.0) for r in recs])}
 

@@ -23,6 +23,9 @@ def test_summary_and_curves_of_a_static_run(tmp_path):
     want = next((r["generation"] for r, f in zip(recs, fresh) if f >= ga_walk.CRITERION), None)
     assert s["first_generation_200"] == want and s["best_fresh_best"] == max(fresh)
     assert s["trend"] is None  # 3 records: too few to fit
+    (span,) = s["spans"]  # 3 generations: one span, shorter than SPAN
+    assert span["generations"] == [1, 3] and span["fresh_best_max"] == round(max(fresh), 1)
+    assert span["mean_median"] == round(sorted(r["mean_fitness"] for r in recs)[1], 1)
     out = ga_walk.main([str(run), "--out", str(tmp_path / "docs")])
     assert (tmp_path / "docs" / "curves.png").stat().st_size > 10_000
     saved = json.loads((tmp_path / "docs" / "summary.json").read_text())
