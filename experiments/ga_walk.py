@@ -177,7 +177,7 @@ def plot(names: list[str], runs_records: list[list[dict]], path: Path, trends: l
     styles = [Line2D([], [], color="grey", lw=2.0, alpha=0.7, label="fresh best (>= 4 rollouts)"),
               Line2D([], [], color="grey", lw=0.6, label="best of the generation"),
               Line2D([], [], color="grey", lw=0.8, ls=":", label="mean"),
-              Line2D([], [], color="k", lw=1.0, ls="--", label="trend (last 100 generations)"),
+              Line2D([], [], color="k", lw=1.0, ls="--", label=f"trend (last {TREND_WINDOW} generations)"),
               Line2D([], [], color="k", lw=0.8, ls="-.", label=f"POET's criterion ({CRITERION:g})")]
     ax.legend(handles=styles, fontsize=7, loc="upper left", framealpha=0.85)
     ax.set_xlabel("generation")

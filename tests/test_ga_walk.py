@@ -5,14 +5,14 @@ import json
 
 import poetjax
 from experiments import ga_walk
-from poetjax import runfiles
 
 
 def test_summary_and_curves_of_a_static_run(tmp_path):
     run = tmp_path / "static-seed3"
     poetjax.train("static", preset="smoke", seed=3, out=run, evaluation="stand-in",
                   overrides={"generations": 3})
-    recs = [r for r in runfiles.read_metrics(run) if r["generation"] > 0]
+    recs = ga_walk.records(run)
+    assert [r["generation"] for r in recs] == [1, 2, 3]  # generation 0 left out
     s = ga_walk.summarise(run)
     assert (s["seed"], s["pop_size"], s["horizon"], s["generations"]) == (3, 8, 100, 3)
     assert (s["rollouts"], s["init_bound"], s["crowding"]) == (4, 1.0, "deterministic")
