@@ -14,7 +14,8 @@ writes under ``--out``:
   ``best_fresh_best``, ``env_steps`` and ``wall_seconds`` summed over its records, ``legs`` (8,)
   of the last generation's best body, ``spans`` (per ``SPAN`` generations: the fresh best's
   median and maximum, the mean's median, the hours) and ``trend`` (the fresh best's robust slope
-  over the last ``TREND_WINDOW`` generations and where that line reaches the criterion, in
+  over the last ``TREND_WINDOW`` generations, from their latest level shift where there is one,
+  and where that line reaches the criterion, in
   generations and in hours at the window's median generation step);
 * ``curves.png``: best, mean and fresh best fitness per generation of every run (with each
   run's trend line over its window), and the fresh best against the hours of each run's
@@ -64,7 +65,8 @@ def labels(runs: list[Path]) -> list[str]:
 
 
 def trend(generations, fresh, seconds, window: int = TREND_WINDOW) -> dict | None:
-    """The fresh best's trend over the last ``window`` generations: the Theil-Sen slope (robust to
+    """The fresh best's trend over the last ``window`` generations, from their ``level_shift``
+    where there is one (``level_shift``: its generation, else None): the Theil-Sen slope (robust to
     the fresh best's rollout noise and to a lone lucky generation) with its 95 % interval, per
     100 generations; the line's value at the last generation; where it reaches ``CRITERION``
     (``reaches_200_at``: a generation, or None where the slope is not above 0), and the hours
@@ -82,18 +84,75 @@ def trend(generations, fresh, seconds, window: int = TREND_WINDOW) -> dict | Non
     ok = np.isfinite(f)
     if ok.sum() < TREND_MIN:
         return None
+    shift = level_shift(g[ok], f[ok])  # fit the latest regime: a climb before a level is not
+    if shift is not None:  # the level's slope
+        keep = g >= shift
+        g, f, sec, ok = g[keep], f[keep], sec[keep], ok[keep]
     slope, icept, lo, hi = (float(v) for v in stats.theilslopes(f[ok], g[ok], alpha=0.95))
     end = float(g.max())
     at_end = icept + slope * end
     reach = None if slope <= 0 else max(end, float(np.ceil((CRITERION - icept) / slope)))
     step = float(np.median(sec))
     return {"window": [int(g.min()), int(end)], "records": int(ok.sum()),
+            "level_shift": None if shift is None else int(shift),
             "slope_per_100": round(100 * slope, 2),
             "slope_per_100_95ci": [round(100 * lo, 2), round(100 * hi, 2)],
             "intercept": round(icept, 3), "fresh_best_at_end": round(at_end, 2),
             "median_step_seconds": round(step, 1),
             "reaches_200_at": None if reach is None else int(reach),
             "hours_to_200": None if reach is None else round((reach - end) * step / 3600, 1)}
+
+
+SEGMENT_MIN = 10  # records of a regime before the latest one, at least (the latest: TREND_MIN)
+
+
+def _cleaned(f: np.ndarray) -> tuple[np.ndarray, float]:
+    """f with its outliers (more than 4 noise scales off the centred running median of 9) set to
+    that median, and the noise scale (from successive differences, so a slope does not inflate it): a
+    generation whose best fell in its fresh rollouts (a lone −100) is not a regime."""
+    half = 4  # the first and last ``half`` records have no centred window: kept as they are
+    med = np.array([np.median(f[i - half:i + half + 1]) if half <= i < f.size - half else f[i]
+                    for i in range(f.size)])
+    d = np.diff(f)
+    sigma = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / np.sqrt(2)
+    sigma = max(sigma, 1e-6 * (1.0 + float(np.ptp(f))))
+    return np.where(np.abs(f - med) > 4 * sigma, med, f), sigma
+
+
+def level_shift(g: np.ndarray, f: np.ndarray, most: int = 4) -> float | None:
+    """Where the fresh best's latest regime begins: of the least-squares partitions of (g, f)
+    into up to ``most`` lines (outliers cleaned; each line at least ``SEGMENT_MIN`` records, the
+    latest ``TREND_MIN``; dynamic programming), the one the Bayesian information criterion
+    prefers (per line a slope, an intercept and a start); the generation of its latest line's
+    first record, or None where one line is preferred. A climb then a level is two lines."""
+    n = g.size
+    if n < TREND_MIN + SEGMENT_MIN:
+        return None
+    y, _ = _cleaned(f)
+    x = g - g[0]
+    c = [np.concatenate([[0.0], np.cumsum(v)]) for v in (np.ones(n), x, y, x * x, x * y, y * y)]
+
+    def rss(i, j):  # residual sums of the least-squares lines through records i..j-1 (arrays)
+        s0, sx, sy, sxx, sxy, syy = (v[j] - v[i] for v in c)
+        vxx, vxy, vyy = sxx - sx * sx / s0, sxy - sx * sy / s0, syy - sy * sy / s0
+        return np.maximum(vyy - np.where(vxx > 0, vxy * vxy / np.maximum(vxx, 1e-300), 0.0), 0.0)
+
+    floor = 1e-9 * n * (1.0 + float(np.var(y)))  # an exact line: round-off splits nothing
+    prev = np.full(n + 1, np.inf)  # prev[j]: least residual of records 0..j-1 in k-1 lines
+    prev[0] = 0.0
+    best, at = np.inf, None
+    for k in range(1, most + 1):
+        last = np.arange(0, n - TREND_MIN + 1)  # where the latest line may start
+        tot = prev[last] + rss(last, np.full(last.size, n))
+        b = n * np.log(max(float(np.min(tot)), floor) / n) + 3 * k * np.log(n)
+        if b < best:
+            best, at = b, int(last[np.argmin(tot)])
+        cur = np.full(n + 1, np.inf)  # k lines, each of at least SEGMENT_MIN records
+        for j in range(SEGMENT_MIN, n + 1):
+            i = np.arange(0, j - SEGMENT_MIN + 1)
+            cur[j] = np.min(prev[i] + rss(i, np.full(i.size, j)))
+        prev = cur
+    return None if not at else float(g[at])
 
 
 def records(run_dir: Path) -> list[dict]:
@@ -177,7 +236,8 @@ def plot(names: list[str], runs_records: list[list[dict]], path: Path, trends: l
     styles = [Line2D([], [], color="grey", lw=2.0, alpha=0.7, label="fresh best (>= 4 rollouts)"),
               Line2D([], [], color="grey", lw=0.6, label="best of the generation"),
               Line2D([], [], color="grey", lw=0.8, ls=":", label="mean"),
-              Line2D([], [], color="k", lw=1.0, ls="--", label=f"trend (last {TREND_WINDOW} generations)"),
+              Line2D([], [], color="k", lw=1.0, ls="--",
+                     label=f"trend (latest regime in the last {TREND_WINDOW} generations)"),
               Line2D([], [], color="k", lw=0.8, ls="-.", label=f"POET's criterion ({CRITERION:g})")]
     ax.legend(handles=styles, fontsize=7, loc="upper left", framealpha=0.85)
     ax.set_xlabel("generation")

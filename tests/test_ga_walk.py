@@ -45,7 +45,7 @@ def test_trend_fits_the_latest_window_robustly_and_extrapolates_to_the_criterion
     sec = np.full(g.size, 60.0)
     sec[260] = 2000.0  # a paused generation
     t = ga_walk.trend(g, fresh, sec)
-    assert t["window"] == [201, 300] and t["records"] == 99
+    assert t["window"] == [201, 300] and t["records"] == 99 and t["level_shift"] is None
     assert json.loads(json.dumps(t)) == t and type(t["slope_per_100"]) is float
     assert abs(t["slope_per_100"] - 50.0) < 3.0
     assert t["slope_per_100_95ci"][0] < t["slope_per_100"] < t["slope_per_100_95ci"][1]
@@ -59,8 +59,26 @@ def test_trend_fits_the_latest_window_robustly_and_extrapolates_to_the_criterion
     assert flat["hours_to_200"] is None
     assert ga_walk.trend(g[:19], fresh[:19], sec[:19]) is None
     assert ga_walk.trend([], [], []) is None  # a run without records yet
-    whole = ga_walk.trend(g, fresh, sec, window=1000)  # the whole run, the flat start included
-    assert whole["window"] == [1, 300] and whole["slope_per_100"] < t["slope_per_100"]
+    whole = ga_walk.trend(g, fresh, sec, window=1000)  # the whole run: the flat start is split off
+    assert 140 <= whole["level_shift"] <= 165 and whole["window"] == [whole["level_shift"], 300]
+    assert abs(whole["slope_per_100"] - 50.0) < 5.0
+
+
+def test_trend_after_a_climb_fits_the_level_and_a_fall_is_not_a_shift():
+    import numpy as np
+
+    rng = np.random.default_rng(1)
+    g = np.arange(1, 101)
+    # level at 0 for 40 generations, a climb of 50 over 20, level at 50 since: no slope to 200
+    f = np.clip((g - 40) * 2.5, 0.0, 50.0) + rng.normal(0, 2, g.size)
+    f[[75, 90]] = -100.0  # two generations whose best fell in its fresh rollouts
+    t = ga_walk.trend(g, [float(v) for v in f], np.full(g.size, 60.0))
+    assert 55 <= t["level_shift"] <= 66 and t["window"] == [t["level_shift"], 100]
+    lo, hi = t["slope_per_100_95ci"]
+    assert lo < 0 < hi and abs(t["slope_per_100"]) < 4 and abs(t["fresh_best_at_end"] - 50) < 2
+    assert ga_walk.level_shift(g[60:].astype(float), f[60:]) is None  # the level alone: one line
+    line = np.arange(100, dtype=float)
+    assert ga_walk.level_shift(line, 3.0 * line) is None  # an exact line: round-off splits nothing
 
 
 def test_labels_tell_apart_runs_of_the_same_name(tmp_path):
