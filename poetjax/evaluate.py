@@ -134,14 +134,22 @@ def _run_queue(states: env.WalkerState, owner: jax.Array, weights: jax.Array, sl
         s, ep, live, nxt, out = c
         s = stp(s, act(tuple(m[owner[ep]] for m in mats), s.obs))
         ended = live & s.done
-        dst = jnp.where(ended, ep, e)  # out of range: dropped
-        out = jax.tree.map(lambda o, v: o.at[dst].set(v, mode="drop"), out, _stats(s))
-        new_ep = nxt + jnp.cumsum(ended, dtype=jnp.int32) - 1
-        refill = ended & (new_ep < e)
-        fresh = take(states, jnp.minimum(new_ep, e - 1))
-        s = jax.tree.map(lambda f, o: jnp.where(
-            refill.reshape(refill.shape + (1,) * (o.ndim - 1)), f, o), fresh, s)
-        ep = jnp.where(refill, new_ep, ep)
+
+        def on_end(s, ep, out):  # record the ended episodes, refill their slots
+            dst = jnp.where(ended, ep, e)  # out of range: dropped
+            out = jax.tree.map(lambda o, v: o.at[dst].set(v, mode="drop"), out, _stats(s))
+            new_ep = nxt + jnp.cumsum(ended, dtype=jnp.int32) - 1
+            refill = ended & (new_ep < e)
+            fresh = take(states, jnp.minimum(new_ep, e - 1))
+            s = jax.tree.map(lambda f, o: jnp.where(
+                refill.reshape(refill.shape + (1,) * (o.ndim - 1)), f, o), fresh, s)
+            return s, jnp.where(refill, new_ep, ep), out, refill
+
+        # most steps end no episode: skipping the bookkeeping then is ≈ 9 % of a walking
+        # population's evaluation (docs/design.md, "Episode queue"); the same values either way
+        s, ep, out, refill = jax.lax.cond(ended.any(), on_end,
+                                          lambda s, ep, out: (s, ep, out, jnp.zeros_like(ended)),
+                                          s, ep, out)
         return s, ep, (live & ~ended) | refill, nxt + ended.sum(dtype=jnp.int32), out
 
     c = (take(states, slot_ep), slot_ep, jnp.ones(slots, bool), jnp.int32(slots), out)
