@@ -69,7 +69,8 @@ def trend(generations, fresh, seconds, window: int = TREND_WINDOW) -> dict | Non
     where there is one (``level_shift``: its generation, else None): the Theil-Sen slope (robust to
     the fresh best's rollout noise and to a lone lucky generation) with its 95 % interval, per
     100 generations; the line's value at the last generation; where it reaches ``CRITERION``
-    (``reaches_200_at``: a generation, or None where the slope is not above 0), and the hours
+    (``reaches_200_at``: a generation, or None where the interval does not put the slope above 0:
+    a line indistinguishable from level extrapolates to nothing), and the hours
     left to it at the window's median ``step_seconds`` (a median: paused generations read long).
     None with fewer than ``TREND_MIN`` fresh-best records in the window."""
     from scipy import stats
@@ -91,7 +92,7 @@ def trend(generations, fresh, seconds, window: int = TREND_WINDOW) -> dict | Non
     slope, icept, lo, hi = (float(v) for v in stats.theilslopes(f[ok], g[ok], alpha=0.95))
     end = float(g.max())
     at_end = icept + slope * end
-    reach = None if slope <= 0 else max(end, float(np.ceil((CRITERION - icept) / slope)))
+    reach = None if lo <= 0 else max(end, float(np.ceil((CRITERION - icept) / slope)))
     step = float(np.median(sec))
     return {"window": [int(g.min()), int(end)], "records": int(ok.sum()),
             "level_shift": None if shift is None else int(shift),

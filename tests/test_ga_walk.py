@@ -76,6 +76,7 @@ def test_trend_after_a_climb_fits_the_level_and_a_fall_is_not_a_shift():
     assert 55 <= t["level_shift"] <= 66 and t["window"] == [t["level_shift"], 100]
     lo, hi = t["slope_per_100_95ci"]
     assert lo < 0 < hi and abs(t["slope_per_100"]) < 4 and abs(t["fresh_best_at_end"] - 50) < 2
+    assert t["reaches_200_at"] is None and t["hours_to_200"] is None  # level: no extrapolation
     assert ga_walk.level_shift(g[60:].astype(float), f[60:]) is None  # the level alone: one line
     line = np.arange(100, dtype=float)
     assert ga_walk.level_shift(line, 3.0 * line) is None  # an exact line: round-off splits nothing
