@@ -67,7 +67,7 @@ import numpy as np
 
 from poetjax.jsonable import jsonable
 from poetjax import compile_cache, devices, env, evaluate, ga, morphology, policy, sharding, terrain
-from poetjax import constraints, walker
+from poetjax import constraints, runfiles, walker
 
 WEIGHT_SCALE = 0.3  # random controllers: policy.init x 0.3, so not every episode dies at once
 DEFAULT_BATCHES = (1, 64, 768, 3072)
@@ -550,16 +550,10 @@ def _per_devices(batch: int, n: int) -> int:
 
 def _device_info() -> dict:
     d = jax.devices()[0]
-    cpu_model = None
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu_model = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")),
-                             None)
-    except OSError:
-        pass
     return {"platform": d.platform, "device_kind": d.device_kind, "backend": jax.default_backend(),
             "num_devices": jax.device_count(), "jax_version": jax.__version__,
-            "python": platform.python_version(), "cpu_model": cpu_model}
+            "python": platform.python_version(), "cpu_model": runfiles.cpu_model(),
+            "vector_isa": runfiles.vector_isa()}
 
 
 def _parse_batches(text: str) -> list[int]:

@@ -9,7 +9,9 @@ that wrote it. ``options`` (e.g. the generation limit, checkpoint interval) may 
 The other files: ``metrics.jsonl`` (one JSON object per generation; a record cut by a kill ends
 it), ``checkpoints/`` (orbax, ``poetjax.checkpoint``), ``quarantine/`` (refused checkpoints),
 ``lineage.json``, ``final_population.npz``, ``morphologies.bin`` (``poetjax.analysis.history``),
-``clips/`` and, above a batch of seeds' run directories, ``seeds.json``. The run library writes
+``clips/``, ``starts.jsonl`` (one line per start or resume: the generation it started from and
+the machine, ``host``; XLA:CPU's round-off depends on the CPU model, so these say which
+generations reproduce where) and, above a batch of seeds' run directories, ``seeds.json``. The run library writes
 them (``poetjax.run.rundir.RunDir``); the analysis reads them with the readers here. Nothing here
 imports jax, so a program can read a run directory before jax starts.
 """
@@ -22,6 +24,7 @@ import hashlib
 import json
 import math
 import os
+import platform
 import shutil
 import tempfile
 from pathlib import Path
@@ -39,6 +42,7 @@ LINEAGE_FILE = "lineage.json"
 FINAL_FILE = "final_population.npz"
 CLIPS_DIR = "clips"
 SEEDS_FILE = "seeds.json"  # marks a batched-seeds directory: {"method", "seeds", "runs"}
+STARTS_FILE = "starts.jsonl"  # one line per start or resume: where its generations ran
 IDENTITY_KEYS = ("method", "run", "config")
 
 
@@ -241,6 +245,59 @@ def _complete_lines(path: Path):
 def read_metrics(run_dir) -> list[dict]:
     """The complete records of ``run_dir/metrics.jsonl`` ([] if it does not exist)."""
     return [rec for _, rec in _complete_lines(Path(run_dir) / METRICS_FILE)]
+
+
+def cpu_model() -> str | None:
+    """The CPU's model name (Linux ``/proc/cpuinfo``; else ``platform.processor()``), or None."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            name = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")),
+                        None)
+    except OSError:
+        name = None
+    return name or platform.processor() or None
+
+
+def vector_isa() -> str | None:
+    """The widest x86 vector extension the CPU reports (``/proc/cpuinfo`` flags), or None:
+    XLA:CPU compiles for it, so it is what makes the round-off of two machines differ."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((set(ln.split(":", 1)[1].split()) for ln in f
+                          if ln.startswith(("flags", "Features"))), set())
+    except OSError:
+        return None
+    return next((x for x in ("avx512f", "avx2", "avx", "sse4_2", "asimd") if x in flags), None)
+
+
+def host() -> dict:
+    """The machine a run's generations run on: CPU model, vector extension, architecture,
+    Python (the caller adds jax's versions, backend and devices)."""
+    return {"cpu": cpu_model(), "vector_isa": vector_isa(), "machine": platform.machine() or None,
+            "python": platform.python_version()}
+
+
+def append_start(run_dir, entry: dict) -> None:
+    """Append one start's (or resume's) line to ``run_dir/starts.jsonl``."""
+    path = Path(run_dir) / STARTS_FILE
+    cut = path.exists() and path.stat().st_size and not path.read_bytes().endswith(b"\n")
+    with open(path, "a") as f:  # a line cut by a kill stays a line of its own
+        f.write(("\n" if cut else "") + json.dumps(entry, sort_keys=True) + "\n")
+
+
+def read_starts(run_dir) -> list[dict]:
+    """The lines of ``run_dir/starts.jsonl`` that parse (a line cut by a kill is skipped; [] if
+    there is no file: a run from before it)."""
+    path = Path(run_dir) / STARTS_FILE
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except ValueError:
+            continue
+    return out
 
 
 def count_records(path) -> int:

@@ -115,6 +115,8 @@ def test_history_roundtrip_truncate_and_tracked(tmp_path):
 
 
 def test_runner_writes_history_and_resume_truncates(tmp_path):
+    import jax
+
     from poetjax.run import train
     from poetjax.analysis import rundirs
 
@@ -133,9 +135,18 @@ def test_runner_writes_history_and_resume_truncates(tmp_path):
     with open(d / runfiles.MORPHOLOGIES_FILE, "ab") as f:
         f.write(np.full(10, 6, np.float32).tobytes())
     shutil.rmtree(d / "checkpoints" / "5")
+    with open(d / runfiles.STARTS_FILE, "a") as f:
+        f.write('{"generation": 4, "cut by a ki')  # a line cut by a kill
     train.main("static", ["--resume", str(d), "--generations", "7"])
     h = history.load(d)
     assert list(h.generation) == list(range(8))
+    # every start and resume recorded where it ran: the cut line skipped, the resume's own kept
+    starts = runfiles.read_starts(d)
+    assert [(s["generation"], s["resumed"]) for s in starts] == [(0, False), (4, True)]
+    for s in starts:
+        assert s["cpu"] == runfiles.cpu_model() and s["vector_isa"] == runfiles.vector_isa()
+        assert s["backend"] == "cpu" and s["devices"] >= 1 and s["processes"] == 1
+        assert s["jax"] == jax.__version__ and s["utc"].endswith("+00:00")
 
 
 def test_score_in_envs_matches_loop():

@@ -5,7 +5,9 @@ A fresh run writes config.json, an empty metrics.jsonl, generation 0's bodies an
 every generation its record and bodies, every ``checkpoint_every`` generations a checkpoint and
 lineage.json, and at the end the final checkpoint and final_population.npz. A resume truncates
 metrics.jsonl and morphologies.bin back to the restored checkpoint, so the files equal an
-uninterrupted run's. ``write=False`` writes nothing (another process than 0, or a run in memory).
+uninterrupted run's. Every start and resume appends its line to starts.jsonl (``start_entry``:
+which machine ran the generations from there). ``write=False`` writes nothing (another process
+than 0, or a run in memory).
 """
 
 from __future__ import annotations
@@ -47,6 +49,21 @@ def record_of(mod, state, metrics: dict) -> dict:
     if "nonfinite" in metrics:
         rec["nonfinite"] = int(metrics["nonfinite"])
     return rec
+
+
+def start_entry(generation: int, resumed: bool) -> dict:
+    """A starts.jsonl line: the generation this start continues from, the time (UTC), the
+    machine (``runfiles.host``), jax's versions, backend and device and process counts."""
+    import datetime
+
+    import jax
+    import jaxlib
+
+    return {"generation": int(generation), "resumed": bool(resumed),
+            "utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            **runfiles.host(), "jax": jax.__version__, "jaxlib": jaxlib.__version__,
+            "backend": jax.default_backend(), "devices": jax.device_count(),
+            "processes": jax.process_count()}
 
 
 class RunDir:
@@ -138,6 +155,11 @@ class RunDir:
             self.metrics_path.write_text("")
             _history.HistoryWriter(self.run_dir, fresh=True).append(state)  # generation 0 bodies
             self.ck.save(0, state)  # last: a run killed before it has no checkpoint, starts over
+        try:  # provenance only: a full disk here costs the line, not the run
+            runfiles.append_start(self.run_dir, start_entry(gen, self.resume))
+        except OSError as e:
+            self._say(f"warning: this start was not recorded in {runfiles.STARTS_FILE}: "
+                      f"{runfiles.describe_os_error(e)}")
         self.mf = open(self.metrics_path, "a")
 
     def record(self, state, metrics, dt: float) -> dict:
