@@ -13,7 +13,9 @@ writes under ``--out``:
   first generation whose fresh best reached ``CRITERION``, or null), ``final_fresh_best``,
   ``best_fresh_best``, ``env_steps`` and ``wall_seconds`` summed over its records, ``legs`` (8,)
   of the last generation's best body, ``spans`` (per ``SPAN`` generations: the fresh best's
-  median and maximum, the mean's median, the hours) and ``trend`` (the fresh best's robust slope
+  median and maximum, the mean's median, the hours), ``machines`` (from its starts.jsonl: each
+  start's generation, CPU model, vector extension, devices; XLA:CPU's round-off depends on the
+  CPU) and ``trend`` (the fresh best's robust slope
   over the last ``TREND_WINDOW`` generations, from their latest level shift where there is one,
   and where that line reaches the criterion, in
   generations and in hours at the window's median generation step);
@@ -200,6 +202,8 @@ def summarise(run_dir: Path, label: str | None = None, recs: list[dict] | None =
             "wall_seconds": round(float(sum(r.get("step_seconds", 0.0) for r in recs)), 1),
             "legs": recs[-1]["best_legs"] if recs else None,
             "spans": spans(recs),
+            "machines": [{k: st.get(k) for k in ("generation", "cpu", "vector_isa", "devices")}
+                         for st in runfiles.read_starts(run_dir)],
             "trend": trend([r["generation"] for r in recs], fresh,
                            [r.get("step_seconds", 0.0) for r in recs])}
 

@@ -5,6 +5,7 @@ import json
 
 import poetjax
 from experiments import ga_walk
+from poetjax import runfiles
 
 
 def test_summary_and_curves_of_a_static_run(tmp_path):
@@ -19,6 +20,8 @@ def test_summary_and_curves_of_a_static_run(tmp_path):
     assert s["final_fresh_best"] == recs[-1]["fresh_best"] and s["legs"] == recs[-1]["best_legs"]
     assert s["env_steps"] == sum(r["env_steps"] for r in recs)
     assert s["wall_seconds"] > 0.0
+    (machine,) = s["machines"]  # one start, on this machine
+    assert machine["generation"] == 0 and machine["cpu"] == runfiles.cpu_model()
     fresh = [r["fresh_best"] for r in recs]
     want = next((r["generation"] for r, f in zip(recs, fresh) if f >= ga_walk.CRITERION), None)
     assert s["first_generation_200"] == want and s["best_fresh_best"] == max(fresh)
