@@ -109,9 +109,9 @@ def trend(generations, fresh, seconds, window: int = TREND_WINDOW) -> dict | Non
 SEGMENT_MIN = 10  # records of a regime before the latest one, at least (the latest: TREND_MIN)
 
 
-def _cleaned(f: np.ndarray) -> tuple[np.ndarray, float]:
+def _cleaned(f: np.ndarray) -> np.ndarray:
     """f with its outliers (more than 4 noise scales off the centred running median of 9) set to
-    that median, and the noise scale (from successive differences, so a slope does not inflate it): a
+    that median; the noise scale from successive differences, so a slope does not inflate it: a
     generation whose best fell in its fresh rollouts (a lone −100) is not a regime."""
     half = 4  # the first and last ``half`` records have no centred window: kept as they are
     med = np.array([np.median(f[i - half:i + half + 1]) if half <= i < f.size - half else f[i]
@@ -119,7 +119,7 @@ def _cleaned(f: np.ndarray) -> tuple[np.ndarray, float]:
     d = np.diff(f)
     sigma = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / np.sqrt(2)
     sigma = max(sigma, 1e-6 * (1.0 + float(np.ptp(f))))
-    return np.where(np.abs(f - med) > 4 * sigma, med, f), sigma
+    return np.where(np.abs(f - med) > 4 * sigma, med, f)
 
 
 def level_shift(g: np.ndarray, f: np.ndarray, most: int = 4) -> float | None:
@@ -131,7 +131,7 @@ def level_shift(g: np.ndarray, f: np.ndarray, most: int = 4) -> float | None:
     n = g.size
     if n < TREND_MIN + SEGMENT_MIN:
         return None
-    y, _ = _cleaned(f)
+    y = _cleaned(f)
     x = g - g[0]
     c = [np.concatenate([[0.0], np.cumsum(v)]) for v in (np.ones(n), x, y, x * x, x * y, y * y)]
 
@@ -144,8 +144,8 @@ def level_shift(g: np.ndarray, f: np.ndarray, most: int = 4) -> float | None:
     prev = np.full(n + 1, np.inf)  # prev[j]: least residual of records 0..j-1 in k-1 lines
     prev[0] = 0.0
     best, at = np.inf, None
+    last = np.arange(0, n - TREND_MIN + 1)  # where the latest line may start
     for k in range(1, most + 1):
-        last = np.arange(0, n - TREND_MIN + 1)  # where the latest line may start
         tot = prev[last] + rss(last, np.full(last.size, n))
         b = n * np.log(max(float(np.min(tot)), floor) / n) + 3 * k * np.log(n)
         if b < best:

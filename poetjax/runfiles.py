@@ -231,15 +231,17 @@ def free_bytes(directory) -> int:
     return int(shutil.disk_usage(d).free)
 
 
-def _complete_lines(path: Path):
-    """(line, record) of metrics.jsonl up to the first unparsable line (a record cut by a kill)."""
+def _complete_lines(path: Path, skip_cut: bool = False):
+    """(line, record) of a JSON-lines file up to the first unparsable line (a record cut by a
+    kill), or with ``skip_cut`` past every such line (a file only ever appended to)."""
     if not path.exists():
         return
     for line in path.read_text().splitlines():
         try:
             yield line, json.loads(line)
         except ValueError:
-            return
+            if not skip_cut:
+                return
 
 
 def read_metrics(run_dir) -> list[dict]:
@@ -288,16 +290,7 @@ def append_start(run_dir, entry: dict) -> None:
 def read_starts(run_dir) -> list[dict]:
     """The lines of ``run_dir/starts.jsonl`` that parse (a line cut by a kill is skipped; [] if
     there is no file: a run from before it)."""
-    path = Path(run_dir) / STARTS_FILE
-    if not path.exists():
-        return []
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except ValueError:
-            continue
-    return out
+    return [rec for _, rec in _complete_lines(Path(run_dir) / STARTS_FILE, skip_cut=True)]
 
 
 def count_records(path) -> int:
