@@ -16,9 +16,10 @@ if _soft != resource.RLIM_INFINITY and (_hard == resource.RLIM_INFINITY or _hard
     resource.setrlimit(resource.RLIMIT_STACK, (_hard if _hard != resource.RLIM_INFINITY
                                                else max(_soft, 512 << 20), _hard))
 
-from runhelpers import xla_flags  # noqa: E402 (tests/ is on sys.path: pytest's rootdir conftest)
+from runhelpers import LESS_OPTIMISED, xla_flags  # noqa: E402 (tests/ is on sys.path: pytest's rootdir conftest)
 
 os.environ["XLA_FLAGS"] = xla_flags(base=os.environ.get("XLA_FLAGS", ""))  # before jax starts
+os.environ.setdefault(LESS_OPTIMISED, "1")  # XLA at -O0 (runhelpers; subprocesses inherit it)
 os.environ.setdefault("POETJAX_DEVICES", "1")  # the suite runs one device (in-process programs
 # would otherwise give this process one host device per core); tests of the split set their own
 
@@ -62,3 +63,31 @@ def _release_compiled_programs():
     yield
     jax.clear_caches()
     gc.collect()
+
+
+OPT_FLAG = "jax_disable_most_optimizations"  # jax's flag behind runhelpers.LESS_OPTIMISED
+
+
+@pytest.fixture(autouse=True)
+def _optimised(request):
+    """A test marked ``optimized`` compiles with XLA's default optimisation, as runs do, where the
+    suite compiles at -O0 (runhelpers.LESS_OPTIMISED): its programs run long enough to pay for
+    the slower compile, or it checks that two programs agree bit for bit, which the optimised
+    code of those programs does and -O0 code does not (their float32 round-off differs). Its
+    subprocesses inherit the setting."""
+    if request.node.get_closest_marker("optimized") is None:
+        yield
+        return
+    before, env_before = jax.config.read(OPT_FLAG), os.environ.get(LESS_OPTIMISED)
+    jax.config.update(OPT_FLAG, False)
+    os.environ[LESS_OPTIMISED] = "0"
+    jax.clear_caches()  # jit's own cache is not keyed on the flag: drop this file's -O0 programs
+    try:
+        yield
+    finally:
+        jax.clear_caches()
+        jax.config.update(OPT_FLAG, before)
+        if env_before is None:
+            os.environ.pop(LESS_OPTIMISED, None)
+        else:
+            os.environ[LESS_OPTIMISED] = env_before

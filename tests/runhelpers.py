@@ -14,6 +14,11 @@ ROOT = Path(__file__).resolve().parents[1]
 # differ from the default's only in the last bits (docs/design.md, Performance notes). Runs keep
 # XLA's defaults; a flag already in XLA_FLAGS is left as it is.
 TEST_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+# ... and XLA at -O0 (jax's ``jax_disable_most_optimizations``, set from this variable before jax
+# starts): most tests run their programs for seconds after compiling them for tens of seconds, and
+# a physics program compiles ≈ 2x faster at -O0 but runs ≈ 3x slower. Tests marked ``optimized``
+# (conftest) run long enough to want XLA's default; runs keep it always.
+LESS_OPTIMISED = "JAX_DISABLE_MOST_OPTIMIZATIONS"
 
 
 def es_walker_weights():

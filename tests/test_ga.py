@@ -89,6 +89,7 @@ def test_init():
     assert np.all(pop.legs >= LOW) and np.all(pop.legs <= HIGH)
 
 
+@pytest.mark.optimized  # bit-identity of two programs: holds for optimised code
 def test_init_bound_scales_the_initial_and_redrawn_weights_only():
     """``init_bound`` b: initial weights U(-b, b) and replacement redraws U(-b, b); legs and the
     modification offsets are unchanged."""

@@ -7,6 +7,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from poetjax import solver
 
@@ -70,6 +71,7 @@ def test_hinge_block_solves_every_two_hinge_problem_exactly():
     assert ((np.abs(x_m) < p["cap"] - 1e-3) & p["act_m"]).mean() > 0.05
 
 
+@pytest.mark.optimized  # bit-identity of two programs: holds for optimised code
 def test_blocks_make_eight_sweeps_exact_on_a_light_leg():
     """An airborne light leg (hip and knee rows 0.99-colinear in M^-1), both hinges' limits and
     motors active: 8 sweeps with the leg as one block meet every hinge's law; 8 pairwise sweeps

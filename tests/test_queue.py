@@ -37,6 +37,7 @@ def _flat_lockstep(key, w, legs, params):
 
 
 @pytest.mark.slow
+@pytest.mark.optimized  # bit-identity of two programs: holds for optimised code
 def test_queue_gives_each_episode_its_lockstep_result():
     lock = _run(P * R)  # as many slots as episodes: lockstep (the nested (P, R) vmap)
     flat = _flat_lockstep(*_inputs())

@@ -39,6 +39,7 @@ def test_sharded_and_batched_runs_equal_plain_runs():
 
 
 @pytest.mark.slow
+@pytest.mark.optimized  # bit-identity of two programs: holds for optimised code
 def test_batched_seeds_with_the_physics_equal_each_seed_alone():
     """With the real physics, ``seeds.step`` in its default ``map`` mode gives every seed the bits
     of its lone run (``vmap`` would change the physics' batch size, hence XLA's code and the
@@ -74,6 +75,7 @@ def _free_port() -> int:
 
 
 @pytest.mark.slow
+@pytest.mark.optimized  # bit-identity of two programs: holds for optimised code
 def test_two_processes_over_loopback_equal_one_process():
     """jax.distributed with 2 CPU processes on 127.0.0.1: a globally sharded GA run gives the
     single-process result exactly."""
@@ -119,6 +121,7 @@ SMOKE = ["--preset", "smoke", "--evaluation", "stand-in", "--budget", "1200"]  #
 
 
 @pytest.mark.slow
+@pytest.mark.optimized  # bit-identity of two programs: holds for optimised code
 def test_runner_seeds_batches_and_resumes_like_lone_runs(tmp_path, tmp_path_factory):
     """``--seeds`` runs (batch == each seed alone, seeds ending at different generations; a batched
     resume after a damaged newest checkpoint; one seed of a batch resumed alone), driven by
