@@ -42,6 +42,21 @@ def test_poet_generations_govern_paper_and_quick(tmp_path, preset):
     assert presets.GENERATIONS["paper"] == 1000  # the default length of a paper run
 
 
+def test_cpu_preset_is_the_papers_ga_with_restricted_tournament_replacement():
+    """The cpu preset keeps the paper's GA but for its survivor selection: the original code's
+    restricted tournament replacement (window 20); the paper preset keeps deterministic
+    crowding. Every method of a preset shares one GA."""
+    import dataclasses
+
+    from poetjax import ga
+
+    for method in ("static", "rri", "poet"):
+        cpu, paper = (presets.build_config(method, p).ga for p in ("cpu", "paper"))
+        assert paper == ga.GAConfig() and paper.crowding == "deterministic"
+        assert (cpu.crowding, cpu.rtr_window) == ("rtr", 20)
+        assert dataclasses.replace(cpu, crowding="deterministic") == paper
+
+
 @pytest.mark.slow
 def test_quick_poet_and_static_end_at_the_same_generation(tmp_path):
     """No --generations: every method of a preset runs the preset's generations, POET too (its

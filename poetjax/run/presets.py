@@ -8,10 +8,13 @@ config.json's ``run.limit`` says which govern: ``"generations"`` or ``"generatio
 * ``paper``: the paper's values (P = 192, 4 rollouts, 1000-step episodes, 1000 generations: a
   Static run's 384 000 evaluations, and POET's root pair trains as long with up to 20 pairs).
 * ``cpu``: the paper's GA, episodes and criteria (P = 192, horizon 1000, 4 rollouts, POET's
-  200 / 50-300, RRI's 150) with at most 4 POET pairs (20 children, creation every 20, transfer
-  every 5 generations) and 200 generations. P = 192 rather than fewer: on a 2-core CPU a
-  generation's fixed cost per step makes P 64 cost 140 ms per evaluation against P 192's 90, and
-  P 64 stood still longer (docs/ga_walk/README.md).
+  200 / 50-300, RRI's 150) with the original code's survivor selection, restricted tournament
+  replacement (window 20), instead of the paper's deterministic crowding, at most 4 POET pairs
+  (20 children, creation every 20, transfer every 5 generations) and 200 generations. RTR because
+  on Static seed 0 it was the only selection whose fresh best passed 100 (≈ 106 over generations
+  148-188, crowding ≈ 36-44 over its 200 and ≈ 60 by 413; docs/ga_walk/README.md). P = 192
+  rather than fewer: on a 2-core CPU a generation's fixed cost per step makes P 64 cost 140 ms
+  per evaluation against P 192's 90, and P 64 stood still longer.
 * ``quick``: for a CPU: P = 32, 400-step episodes, fewer POET pairs/children, thresholds scaled by
   the horizon (400/1000), 50 generations (a quick POET run is about an hour on a 2-core CPU;
   docs/benchmark.md "Run time" says how that was estimated).
@@ -78,7 +81,7 @@ def build_config(method, preset: str, budget: int | None = None,
     if preset not in PRESETS:
         raise ValueError(f"--preset = {preset!r} is invalid: must be one of {PRESETS}")
     scale = HORIZON[preset] / 1000.0
-    gcfg = {"paper": ga.GAConfig(), "cpu": ga.GAConfig(),
+    gcfg = {"paper": ga.GAConfig(), "cpu": ga.GAConfig(crowding="rtr"),
             "quick": ga.GAConfig(pop_size=32),
             "smoke": ga.GAConfig(pop_size=8)}[preset]
     extra = {} if budget is None else {"budget": int(budget)}
