@@ -110,16 +110,35 @@ SEGMENT_MIN = 10  # records of a regime before the latest one, at least (the lat
 
 
 def _cleaned(f: np.ndarray) -> np.ndarray:
-    """f with its outliers (more than 4 noise scales off the centred running median of 9) set to
-    that median; the noise scale from successive differences, so a slope does not inflate it: a
-    generation whose best fell in its fresh rollouts (a lone −100) is not a regime."""
-    half = 4  # the first and last ``half`` records have no centred window: kept as they are
-    med = np.array([np.median(f[i - half:i + half + 1]) if half <= i < f.size - half else f[i]
-                    for i in range(f.size)])
+    """f with its outliers (more than 4 noise scales off the local level) set to that level: the
+    centred running median of 9, and for the first and last 4 records, which have no centred
+    window, the Theil-Sen line through the 9 records at that end (a one-sided median would sit
+    off a slope); the noise scale from successive differences, so a slope does not inflate it: a
+    generation whose best fell in its fresh rollouts (a lone −100) is not a regime, at an end
+    either."""
+    half = 4
+    n = f.size
+    level = np.empty(n)
+    for i in range(n):
+        if half <= i < n - half:
+            level[i] = np.median(f[i - half:i + half + 1])
+        else:
+            lo = 0 if i < half else max(0, n - 2 * half - 1)
+            level[i] = _theil_sen_at(np.arange(lo, min(n, lo + 2 * half + 1)), f, i)
     d = np.diff(f)
-    sigma = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / np.sqrt(2)
+    sigma = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / np.sqrt(2) if n > 1 else 0.0
     sigma = max(sigma, 1e-6 * (1.0 + float(np.ptp(f))))
-    return np.where(np.abs(f - med) > 4 * sigma, med, f)
+    return np.where(np.abs(f - level) > 4 * sigma, level, f)
+
+
+def _theil_sen_at(idx: np.ndarray, f: np.ndarray, at: int) -> float:
+    """The Theil-Sen line through (idx, f[idx]) at ``at``: the median pairwise slope and the
+    median intercept, robust to a fall among the records."""
+    if idx.size < 2:
+        return float(f[at])
+    i, j = np.triu_indices(idx.size, 1)
+    slope = float(np.median((f[idx[j]] - f[idx[i]]) / (idx[j] - idx[i])))
+    return float(np.median(f[idx] - slope * idx)) + slope * at
 
 
 def level_shift(g: np.ndarray, f: np.ndarray, most: int = 4) -> float | None:

@@ -83,6 +83,15 @@ def test_trend_after_a_climb_fits_the_level_and_a_fall_is_not_a_shift():
     assert ga_walk.level_shift(g[60:].astype(float), f[60:]) is None  # the level alone: one line
     line = np.arange(100, dtype=float)
     assert ga_walk.level_shift(line, 3.0 * line) is None  # an exact line: round-off splits nothing
+    # a fall in the first or last generation is cleaned as one inside: its end's level is the
+    # Theil-Sen line of the 9 records there (an exact line's ends are left where they are)
+    climb = 40.0 + 0.5 * line + rng.normal(0, 2, line.size)
+    fell = climb.copy()
+    fell[[0, -1]] = -100.0
+    got = ga_walk._cleaned(fell)
+    assert abs(got[0] - 40.0) < 6 and abs(got[-1] - 89.5) < 6, (got[0], got[-1])
+    np.testing.assert_array_equal(got[1:-1], ga_walk._cleaned(climb)[1:-1])
+    np.testing.assert_allclose(ga_walk._cleaned(3.0 * line), 3.0 * line, atol=1e-9)
 
 
 def test_labels_tell_apart_runs_of_the_same_name(tmp_path):
