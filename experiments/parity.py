@@ -264,14 +264,17 @@ def limp_walker(steps: int = max(LIMP_STEPS), legs=None) -> dict:
         gh, gk, ph, pk = [q0[1] - ground], [q0[[4, 6]]], [], []
         ph.append(float(s.phys.q[0, 1]) - ground)
         pk.append(np.asarray(s.phys.q[0, [4, 6]]))
-        for _ in range(int(steps)):
-            e.step(np.zeros(4))
-            s = _step_one(s, jnp.zeros(4))
-            g, _ = box2d_generalized(e)
-            gh.append(g[1] - ground)
-            gk.append(g[[4, 6]])
-            ph.append(float(s.phys.q[0, 1]) - ground)
-            pk.append(np.asarray(s.phys.q[0, [4, 6]]))
+        try:
+            for _ in range(int(steps)):
+                e.step(np.zeros(4))
+                s = _step_one(s, jnp.zeros(4))
+                g, _ = box2d_generalized(e)
+                gh.append(g[1] - ground)
+                gk.append(g[[4, 6]])
+                ph.append(float(s.phys.q[0, 1]) - ground)
+                pk.append(np.asarray(s.phys.q[0, [4, 6]]))
+        finally:
+            e.close()
         gf, pf = _limp_figures(gh, gk), _limp_figures(ph, pk)
         out[start] = {"gymnasium": gf, "poetjax": pf,
                       "gap": {f"height_{t}": pf[f"height_{t}"] - gf[f"height_{t}"]
