@@ -17,7 +17,8 @@ TEST_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
 # ... and XLA at -O0 (jax's ``jax_disable_most_optimizations``, set from this variable before jax
 # starts): most tests run their programs for seconds after compiling them for tens of seconds, and
 # a physics program compiles ≈ 2x faster at -O0 but runs ≈ 3x slower. Tests marked ``optimized``
-# (conftest) run long enough to want XLA's default; runs keep it always.
+# (conftest) compile with XLA's default, as runs always do: they run long, or check that two
+# programs agree bit for bit, which -O0 code does not keep.
 LESS_OPTIMISED = "JAX_DISABLE_MOST_OPTIMIZATIONS"
 
 

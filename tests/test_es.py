@@ -329,7 +329,7 @@ def test_es_run_killed_and_resumed_is_bit_identical(tmp_path, tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.optimized  # hundreds of generations: XLA's optimised code pays
+@pytest.mark.optimized  # a learning run: long programs, a bar measured on optimised code
 def test_learns_on_flat_ground():
     """ES with K = 8 (17 evaluations of 4 rollouts x 100 steps per generation) on flat ground,
     two seeds.

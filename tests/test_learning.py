@@ -42,7 +42,7 @@ MEAN_GAIN = 7.0  # measured +14.1 with key 2 at 4b54562 (+34.3 at 7e5c46d)
 
 
 @pytest.mark.slow
-@pytest.mark.optimized  # hundreds of generations: XLA's optimised code pays
+@pytest.mark.optimized  # a learning run: long programs, a bar measured on optimised code
 def test_ga_learns_to_walk_on_flat_ground():
     cfg = ga.GAConfig(pop_size=POP, rollouts=ROLLOUTS)
     generation = ga.make_generation(cfg, evaluate.make_eval_fn(ROLLOUTS, HORIZON))

@@ -11,8 +11,8 @@ config.json's ``run.limit`` says which govern: ``"generations"`` or ``"generatio
   200 / 50-300, RRI's 150) with the original code's survivor selection, restricted tournament
   replacement (window 20), instead of the paper's deterministic crowding, at most 4 POET pairs
   (20 children, creation every 20, transfer every 5 generations) and 200 generations. RTR because
-  on Static seed 0 it was the only selection whose fresh best passed 100 (≈ 106 over generations
-  148-188, crowding ≈ 36-44 over its 200 and ≈ 60 by 413; docs/ga_walk/README.md). P = 192
+  on Static seed 0 it was the only selection whose fresh best passed 100 (median 95.1 over
+  generations 148-200, crowding ≈ 36-44 over its 200 and ≈ 60 by 413; docs/design.md). P = 192
   rather than fewer: on a 2-core CPU a generation's fixed cost per step makes P 64 cost 140 ms
   per evaluation against P 192's 90, and P 64 stood still longer.
 * ``quick``: for a CPU: P = 32, 400-step episodes, fewer POET pairs/children, thresholds scaled by
