@@ -22,7 +22,7 @@ from typing import Callable
 import jax
 
 from poetjax import runfiles
-from poetjax.run import processes
+from poetjax.run import processes, watchdog
 
 LONG_RUN_S = 15 * 60
 
@@ -160,6 +160,11 @@ def _loop_body(b: Batch, state, step, budget, generations, options, render_every
     steps_here, t_first_done, evals_first_done, estimated = 0, None, None, False
     per_run = b.views(host)
     sync = {}
+    # a run with files, in one process: a step that uses no CPU for $POETJAX_WATCHDOG_S ends the
+    # process, to be resumed (a run in memory has nothing to resume from; several processes wait
+    # on each other's collectives, where one process's hang is the others' too)
+    dog = watchdog.Watchdog(watchdog.window_from_env() if b.files and not processes.multi()
+                            else 0.0, _resume_hint(b) if b.files else "")
     try:
         while True:
             if _preempted(gen, sync):
@@ -171,9 +176,10 @@ def _loop_body(b: Batch, state, step, budget, generations, options, render_every
             if all(r.done for r in runs):
                 break
             t0 = time.perf_counter()
-            new_state, metrics = step(state)
-            metrics = jax.device_get(processes.to_host(metrics))
-            new_host = processes.to_host(new_state)
+            with dog.armed():
+                new_state, metrics = step(state)
+                metrics = jax.device_get(processes.to_host(metrics))
+                new_host = processes.to_host(new_state)
             dt = time.perf_counter() - t0
             with sig.protect():  # the generation's records are written whole, or not at all
                 state, host = new_state, new_host
@@ -232,13 +238,16 @@ def _loop_body(b: Batch, state, step, budget, generations, options, render_every
                 raise KeyboardInterrupt from None
             raise SystemExit(128 + int(signum))
         if b.say:
-            print(f"\n[{method}] {name} received: checkpoint saved at generation {gen}; resume "
-                  f"with --resume {runs[0].run_dir.parent if b.batched else runs[0].run_dir}",
-                  flush=True)
+            print(f"\n[{method}] {name} received: checkpoint saved at generation {gen}; "
+                  f"{_resume_hint(b)}", flush=True)
         raise SystemExit(128 + int(signum))
     for r in runs:
         r.close()
     return state
+
+
+def _resume_hint(b: Batch) -> str:
+    return f"resume with --resume {b.runs[0].run_dir.parent if b.batched else b.runs[0].run_dir}"
 
 
 def progress_line(b: Batch, metrics, recs, budget, generations, dt, eta) -> str:
