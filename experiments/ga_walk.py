@@ -23,7 +23,7 @@ writes under ``--out``:
   run's trend line over its window), and the fresh best against the hours of each run's
   generation steps;
 * with ``--export``: ``walker.npz`` (``weights`` (2720,), ``legs`` (8,)): of the run with the
-  highest fresh best, the population of its latest checkpoint's ``TOP`` fittest individuals
+  highest fresh best (or ``--walker-from RUN``), the population of its latest checkpoint's ``TOP`` fittest individuals
   re-scored with 4 fresh 1000-step rollouts, the best of them; then checked on 4 more fresh
   1000-step rollouts with a key neither the run nor the choice saw (``walker.json``, as
   ``experiments.walker_check`` writes it) and drawn (``walker.gif``);
@@ -377,12 +377,17 @@ def main(argv=None) -> dict:
     ap.add_argument("runs", nargs="+", type=Path, help="Static run directories")
     ap.add_argument("--out", type=Path, required=True, help="directory for the summary and plots")
     ap.add_argument("--export", action="store_true", help="also export and check the best walker")
+    ap.add_argument("--walker-from", type=Path, default=None, metavar="RUN",
+                    help="the run --export / --box2d take their walkers from (one of the runs; "
+                         "default: the run with the highest fresh best)")
     ap.add_argument("--box2d", action="store_true", help="also score the best run's fittest in "
                     "gymnasium's Box2D walker with their legs (box2d.json)")
     a = ap.parse_args(argv)
     for d in a.runs:
         if not (d / runfiles.CONFIG_FILE).is_file():
             ap.error(f"{d} is invalid: not a run directory (no {runfiles.CONFIG_FILE})")
+    if a.walker_from is not None and a.walker_from.resolve() not in [d.resolve() for d in a.runs]:
+        ap.error(f"--walker-from {a.walker_from} is invalid: must be one of the runs given")
     a.out.mkdir(parents=True, exist_ok=True)
     names = labels(a.runs)
     recs = [records(d) for d in a.runs]
@@ -393,11 +398,12 @@ def main(argv=None) -> dict:
         from poetjax import compile_cache
 
         compile_cache.enable()
-        best = max(zip(a.runs, summary["runs"]), key=lambda p: p[1]["best_fresh_best"] or -np.inf)
+        source = a.walker_from or max(zip(a.runs, summary["runs"]),
+                                      key=lambda p: p[1]["best_fresh_best"] or -np.inf)[0]
         if a.export:
-            summary["walker"] = export(best[0], a.out)
+            summary["walker"] = export(source, a.out)
         if a.box2d:
-            summary["box2d"] = box2d_compare(best[0], a.out)["median_mean_return"]
+            summary["box2d"] = box2d_compare(source, a.out)["median_mean_return"]
     runfiles.write_json_atomic(a.out / "summary.json", summary)
     for r in summary["runs"]:
         print(f"[ga_walk] {r['run']}: seed {r['seed']}, P {r['pop_size']}, {r['generations']} "

@@ -3,6 +3,8 @@ the summary's counts and first-200 generation come from metrics.jsonl, and the c
 
 import json
 
+import pytest
+
 import poetjax
 from experiments import ga_walk
 from poetjax import runfiles
@@ -33,6 +35,10 @@ def test_summary_and_curves_of_a_static_run(tmp_path):
     assert (tmp_path / "docs" / "curves.png").stat().st_size > 10_000
     saved = json.loads((tmp_path / "docs" / "summary.json").read_text())
     assert saved["runs"] == [s] == out["runs"] and saved["criterion"] == 200.0
+    with pytest.raises(SystemExit) as refused:  # the walker's run must be one of those summarised
+        ga_walk.main([str(run), "--out", str(tmp_path / "docs"), "--export",
+                      "--walker-from", str(tmp_path / "other")])
+    assert refused.value.code == 2
 
 
 def test_trend_fits_the_latest_window_robustly_and_extrapolates_to_the_criterion():
