@@ -154,3 +154,39 @@ def test_report_matches_generations_refuses_unequal_runs_and_names_the_tracked_s
     assert (f"from generation {sw['generation']} on it is environment {sw['env_id']}, not the "
             f"root (flat) pair") in md
     assert run_rows["static"]["tracked_switch"] is None
+
+
+def test_a_study_run_stopped_by_a_signal_keeps_its_time(tmp_path, monkeypatch):
+    """SIGTERM ends ``train`` with SystemExit(143) after saving a checkpoint; the study still adds
+    the run's time, generations and evaluations to study.json before the exit goes on."""
+    from poetjax.run import study
+
+    import signal
+
+    from poetjax.run import loop
+
+    real = study.train
+
+    def at_generation_3(generation, record):  # SIGTERM's own path: save, then SystemExit(143)
+        if generation == 3:
+            raise loop.Interrupted(signal.SIGTERM)
+
+    def stopped(method, **kw):
+        return real(method, **dict(kw, progress_fn=at_generation_3))
+
+    monkeypatch.setattr(study, "train", stopped)
+    out = tmp_path / "study"
+    with pytest.raises(SystemExit) as e:
+        study.run(out=out, seeds=[0], methods=["static"], preset="smoke", generations=4,
+                  evaluation="stand-in")
+    assert e.value.code == 143
+    entry = json.loads((out / "study.json").read_text())["runs"]["static-seed0"]
+    assert entry["generations"] == 3 and entry["evaluations"] == 3 * 16 and entry["seconds"] > 0
+    assert runfiles.status(out / "static-seed0") == "unfinished"
+    first = entry["seconds"]
+    monkeypatch.setattr(study, "train", real)  # rerun: resumed to the 4 generations, time added
+    study.run(out=out, seeds=[0], methods=["static"], preset="smoke", generations=4,
+              evaluation="stand-in")
+    entry = json.loads((out / "study.json").read_text())["runs"]["static-seed0"]
+    assert entry["generations"] == 4 and entry["seconds"] > first
+    assert runfiles.status(out / "static-seed0") == "finished"

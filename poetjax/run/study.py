@@ -5,7 +5,7 @@ Each run goes to ``OUT/<method>-seed<s>`` through ``poetjax.train`` (the same ru
 skipped, an unfinished one is resumed from its latest checkpoint, a missing one is started. Runs go
 seed by seed (seed 0 of every method first), so a partial study already compares the methods.
 ``OUT/study.json`` records every run's wall time (this process's time for it, compilation
-included), generations and evaluations. A method may carry an optimiser variant,
+included; a run stopped by a signal adds its time too), generations and evaluations. A method may carry an optimiser variant,
 ``<method>-<optimizer>``: ``poet-es`` is POET with OpenAI-ES on the controller and a fixed body
 (``--optimizer es``), in ``OUT/poet-es-seed<s>``.
 """
@@ -59,6 +59,22 @@ def _options(m: str, seed: int, d: Path, st: str, preset: str, budget, generatio
     return dict(opts, generations=generations, set=list(sets) or None)
 
 
+def _log_run(log: dict, log_path: Path, d: Path, m: str, seed: int, dt: float) -> None:
+    """Add ``dt`` seconds and the run's latest generation and evaluations to ``OUT/study.json``
+    (nothing where the run never wrote its config)."""
+    if runfiles.status(d) == "missing":
+        return
+    metrics = runfiles.read_metrics(d)
+    entry = log["runs"].get(d.name, {"seconds": 0.0})
+    entry.update(method=m, seed=seed, preset=runfiles.read_config(d)["run"]["preset"],
+                 seconds=round(entry.get("seconds", 0.0) + dt, 2),
+                 backend=jax.default_backend(), device=str(jax.devices()[0].device_kind),
+                 generations=metrics[-1]["generation"] if metrics else 0,
+                 evaluations=metrics[-1]["evaluations"] if metrics else 0)
+    log["runs"][d.name] = entry
+    runfiles.write_json_atomic(log_path, log)
+
+
 def run(out, seeds, methods=STUDY_METHODS, preset: str = "paper", budget: int | None = None,
         generations: int | None = None, devices: int | None = None, sets=(),
         evaluation: str | None = None) -> list[Path]:
@@ -81,18 +97,12 @@ def run(out, seeds, methods=STUDY_METHODS, preset: str = "paper", budget: int | 
             if st == "unfinished":
                 print(f"[study] {d}: unfinished, resuming", flush=True)
             t0 = time.perf_counter()
-            train(variant(m)[0], **_options(m, seed, d, st, preset, budget, generations, devices,
-                                            sets, evaluation))
-            dt = time.perf_counter() - t0
-            metrics = runfiles.read_metrics(d)
-            entry = log["runs"].get(d.name, {"seconds": 0.0})
-            entry.update(method=m, seed=seed, preset=runfiles.read_config(d)["run"]["preset"],
-                         seconds=round(entry.get("seconds", 0.0) + dt, 2),
-                         backend=jax.default_backend(), device=str(jax.devices()[0].device_kind),
-                         generations=metrics[-1]["generation"] if metrics else 0,
-                         evaluations=metrics[-1]["evaluations"] if metrics else 0)
-            log["runs"][d.name] = entry
-            log_path.write_text(json.dumps(log, indent=1))
+            try:
+                train(variant(m)[0], **_options(m, seed, d, st, preset, budget, generations,
+                                                devices, sets, evaluation))
+            finally:  # a signal's SystemExit too: the time spent on a run is counted, not lost
+                dt = time.perf_counter() - t0
+                _log_run(log, log_path, d, m, seed, dt)
             print(f"[study] {d}: {dt:.0f} s", flush=True)
     print(f"[study] {len(dirs)} runs in {out} ({time.perf_counter() - t_study:.0f} s this call)",
           flush=True)
