@@ -131,8 +131,9 @@ def test_a_hanging_generation_ends_the_process_with_status_75():
 
 def test_a_run_in_memory_has_no_watchdog():
     """Nothing to resume from: a notebook's in-memory run is never ended by the watchdog."""
-    src = _HANGING_LOOP.replace("files=True", "files=False").replace("time.sleep(60)",
-                                                                       "time.sleep(2)")
+    src = (_HANGING_LOOP.replace("files=True", "files=False").replace("time.sleep(60)",
+                                                                        "time.sleep(2.5)")
+           .replace("None, 3,", "None, 1,"))  # one generation idle for 2.5 windows
     env = dict(os.environ, **{watchdog.ENV: "1"})
     p = subprocess.run([sys.executable, "-c", src], env=env, capture_output=True, text=True,
                        timeout=60)
