@@ -160,11 +160,13 @@ def _loop_body(b: Batch, state, step, budget, generations, options, render_every
     steps_here, t_first_done, evals_first_done, estimated = 0, None, None, False
     per_run = b.views(host)
     sync = {}
-    # a run with files, in one process: a step that uses no CPU for $POETJAX_WATCHDOG_S ends the
-    # process, to be resumed (a run in memory has nothing to resume from; several processes wait
-    # on each other's collectives, where one process's hang is the others' too)
-    dog = watchdog.Watchdog(watchdog.window_from_env() if b.files and not processes.multi()
-                            else 0.0, _resume_hint(b) if b.files else "")
+    # a CPU run with files, in one process: a step that uses no CPU for $POETJAX_WATCHDOG_S ends
+    # the process, to be resumed (a run in memory has nothing to resume from; several processes
+    # wait on each other's collectives, where one process's hang is the others' too; on an
+    # accelerator the host idles while the device computes)
+    watched = b.files and not processes.multi() and jax.default_backend() == "cpu"
+    dog = watchdog.Watchdog(watchdog.window_from_env() if watched else 0.0,
+                            _resume_hint(b) if b.files else "")
     try:
         while True:
             if _preempted(gen, sync):

@@ -8,11 +8,13 @@ the process's CPU time (every thread's) while a step runs; when the process has 
 thread's stack and ends the process with ``HUNG_EXIT`` (75). Nothing is lost: the run resumes from
 its last checkpoint with ``--resume``, as after any kill. A stopped process (SIGSTOP, a suspended
 machine) is not a hang: a sample more than ``GAP_INTERVALS`` intervals after the one before starts
-the window again. ``$POETJAX_WATCHDOG_S`` sets the window (default 600 s; 0 turns it off).
+the window again. ``$POETJAX_WATCHDOG_S`` sets the window (default 600 s; 0 turns it off). On an
+accelerator the host waits for the device without using CPU, so only CPU runs have one.
 """
 
 from __future__ import annotations
 
+import contextlib
 import faulthandler
 import math
 import os
@@ -61,6 +63,7 @@ def hung(samples, window_s: float, interval_s: float, min_cpu: float = MIN_CPU) 
     wall0, cpu0 = inside[-1]  # the latest sample a whole window back: the last window alone
     return (cpu1 - cpu0) < min_cpu * (wall1 - wall0)
 
+
 class Watchdog:
     """Arm it around a step (``with dog.armed(): ...``); while armed, a daemon thread samples
     ``cpu()`` and ``clock()`` every ``interval_s`` and calls ``on_hang()`` once when ``hung``.
@@ -81,18 +84,13 @@ class Watchdog:
         self._thread = None
         self.fired = False
 
+    @contextlib.contextmanager
     def armed(self):
-        dog = self
-
-        class _Armed:
-            def __enter__(self):
-                dog.arm()
-
-            def __exit__(self, *exc):
-                dog.disarm()
-                return False
-
-        return _Armed()
+        self.arm()
+        try:
+            yield self
+        finally:
+            self.disarm()
 
     def arm(self) -> None:
         if self.window_s <= 0:
