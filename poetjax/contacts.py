@@ -50,10 +50,11 @@ def sphere_contact(tx: jax.Array, ty: jax.Array, centre: jax.Array, radius: jax.
     # x and y kept apart (no trailing axis of 2): the same arithmetic vectorises ~1.5x faster
     # the ground goes on flat before the polyline's first point: without this segment a foot
     # reaching past x = tx[0] below its height measured a deep contact with that end point
-    ax = jnp.concatenate([tx[:1] - FAR, tx[idx[:-1]]])
-    ay = jnp.concatenate([ty[:1], ty[idx[:-1]]])
-    bx = jnp.concatenate([tx[:1], tx[idx[1:]]])
-    by = jnp.concatenate([ty[:1], ty[idx[1:]]])
+    wx, wy = tx[idx], ty[idx]  # one gather of the window; its segments are its neighbours
+    ax = jnp.concatenate([tx[:1] - FAR, wx[:-1]])
+    ay = jnp.concatenate([ty[:1], wy[:-1]])
+    bx = jnp.concatenate([tx[:1], wx[1:]])
+    by = jnp.concatenate([ty[:1], wy[1:]])
     px, py = centre[0], centre[1]
     abx, aby = bx - ax, by - ay
     u = jnp.clip(((px - ax) * abx + (py - ay) * aby) / jnp.maximum(abx * abx + aby * aby, _EPS),
@@ -76,25 +77,33 @@ def sphere_contact(tx: jax.Array, ty: jax.Array, centre: jax.Array, radius: jax.
 CONVEX_TURN = 0.05  # rad: a terrain vertex whose edges turn downwards by more is a corner
 
 
-def _distinct(px, py, i, step):
-    """The first point from ``i`` in direction ``step`` (+-1) that differs from point ``i``
-    (repeated points pad the polyline), within RUN points: (x, y) arrays like ``i``."""
-    n = px.shape[0]
-    ox, oy = px[i], py[i]
+def _distinct(wx, wy, size: int, step: int):
+    """For each of the ``size`` points at offsets RUN .. RUN + size - 1 of the window (wx, wy)
+    (RUN + size + RUN points: the points themselves with RUN more on each side), the first point
+    in direction ``step`` (+-1) that differs from it (repeated points pad the polyline), within
+    RUN points: (x, y) arrays (size,)."""
+    ox, oy = wx[RUN:RUN + size], wy[RUN:RUN + size]
+    px, py = ox, oy
     for k in range(RUN, 0, -1):  # nearest distinct wins: visited last
-        j = jnp.clip(i + step * k, 0, n - 1)
-        diff = (jnp.abs(px[j] - px[i]) + jnp.abs(py[j] - py[i])) > _EPS
-        ox, oy = jnp.where(diff, px[j], ox), jnp.where(diff, py[j], oy)
+        jx, jy = wx[RUN + step * k:RUN + step * k + size], wy[RUN + step * k:RUN + step * k + size]
+        diff = (jnp.abs(jx - px) + jnp.abs(jy - py)) > _EPS
+        ox, oy = jnp.where(diff, jx, ox), jnp.where(diff, jy, oy)
     return ox, oy
 
 
-def convex_vertices(tx: jax.Array, ty: jax.Array, idx: jax.Array):
-    """For the polyline points ``idx`` (W,): whether each is a convex corner of the solid (its
-    edges turn downwards by more than CONVEX_TURN: a stump's top corners, a stair's nose, a pit's
-    rim; not flat ground) and the unit bisector (W, 2) of its two edges' outward normals."""
-    ax, ay = _distinct(tx, ty, idx, -1)
-    bx, by = _distinct(tx, ty, idx, 1)
-    vx, vy = tx[idx], ty[idx]
+def convex_vertices(tx: jax.Array, ty: jax.Array, start: jax.Array, size: int):
+    """For the ``size`` consecutive polyline points from index ``start`` (an int in [0, N - size]):
+    whether each is a convex corner of the solid (its edges turn downwards by more than
+    CONVEX_TURN: a stump's top corners, a stair's nose, a pit's rim; not flat ground), the unit
+    bisector (size, 2) of its two edges' outward normals, and the points' x and y (size,). One
+    gather of the points and RUN neighbours on each side (clipped at the polyline's ends) serves
+    every neighbour look-up."""
+    n = tx.shape[0]
+    ext = jnp.clip(start - RUN + jnp.arange(size + 2 * RUN), 0, n - 1)
+    wx, wy = tx[ext], ty[ext]
+    ax, ay = _distinct(wx, wy, size, -1)
+    bx, by = _distinct(wx, wy, size, 1)
+    vx, vy = wx[RUN:RUN + size], wy[RUN:RUN + size]
     e1x, e1y, e2x, e2y = vx - ax, vy - ay, bx - vx, by - vy
     l1 = jnp.sqrt(e1x * e1x + e1y * e1y)
     l2 = jnp.sqrt(e2x * e2x + e2y * e2y)
@@ -103,7 +112,7 @@ def convex_vertices(tx: jax.Array, ty: jax.Array, idx: jax.Array):
     cross = (e1x * e2y - e1y * e2x) / (l1 * l2)  # sin of the turn; < 0: clockwise (convex)
     nx, ny = -e1y / l1 - e2y / l2, e1x / l1 + e2x / l2  # outward normals (solid below) summed
     ln = jnp.maximum(jnp.sqrt(nx * nx + ny * ny), 1e-6)
-    return ok & (cross < -jnp.sin(CONVEX_TURN)), jnp.stack([nx / ln, ny / ln], -1)
+    return ok & (cross < -jnp.sin(CONVEX_TURN)), jnp.stack([nx / ln, ny / ln], -1), vx, vy
 
 
 def box_vertex_contact(tx: jax.Array, ty: jax.Array, origin: jax.Array, ex: jax.Array,
@@ -126,8 +135,8 @@ def box_vertex_contact(tx: jax.Array, ty: jax.Array, origin: jax.Array, ex: jax.
     sz = jnp.array([0.0, 0.0, 1.0, 1.0]) * h
     x_lo = jnp.min(origin[0] + sx * ex[0] - sz * ez[0])
     idx = _window(tx, x_lo, window, back=1)
-    convex, bis = convex_vertices(tx, ty, idx)
-    v = jnp.stack([tx[idx], ty[idx]], -1)  # (window, 2)
+    convex, bis, vx, vy = convex_vertices(tx, ty, idx[0], window)
+    v = jnp.stack([vx, vy], -1)  # (window, 2)
     rel = v - origin
     u, t = rel @ ex, rel @ ez
     cu, ct = jnp.clip(u, -half_w, half_w), jnp.clip(t, -h, 0.0)

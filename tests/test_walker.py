@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from poetjax import constraints, contacts, morphology, solver, walker
+from poetjax import constraints, contacts, morphology, solver, terrain, walker
 from poetjax.morphology import DEFAULT_LEGS, SCALE
 
 
@@ -271,13 +271,14 @@ def test_only_convex_terrain_corners_are_vertex_contacts():
     """Flat ground and a pit's floor corners (concave) give no vertex contact; a pit's rims and a
     stair's nose (convex) do, with bisector normals."""
     flat_x = jnp.arange(40, dtype=jnp.float32).repeat(4) * 0.25
-    idx = jnp.arange(8, 40)
-    convex, _ = contacts.convex_vertices(flat_x, jnp.zeros_like(flat_x), idx)
+    convex, _, _, _ = contacts.convex_vertices(flat_x, jnp.zeros_like(flat_x), 8, 32)
     assert not bool(jnp.any(convex))
     # a pit from x = 2 to 3, 1 m deep, each point repeated as the terrain pads its slots
     tx = jnp.array([0, 1, 2, 2, 3, 3, 4, 5], jnp.float32).repeat(4)
     ty = jnp.array([0, 0, 0, -1, -1, 0, 0, 0], jnp.float32).repeat(4)
-    convex, bis = contacts.convex_vertices(tx, ty, jnp.arange(32))
+    convex, bis, vx, vy = contacts.convex_vertices(tx, ty, 0, 32)
+    np.testing.assert_array_equal(np.asarray(vx), np.asarray(tx))  # the window's own points
+    np.testing.assert_array_equal(np.asarray(vy), np.asarray(ty))
     kinds = np.asarray(convex).reshape(8, 4)
     np.testing.assert_array_equal(kinds.any(1), [0, 0, 1, 0, 0, 1, 0, 0])  # the two rims only
     np.testing.assert_allclose(np.asarray(bis).reshape(8, 4, 2)[2, 0], [2 ** -0.5, 2 ** -0.5],
@@ -287,6 +288,47 @@ def test_only_convex_terrain_corners_are_vertex_contacts():
                                           jnp.array([0.0, 1.0]), jnp.array([-1.0, 0.0]),
                                           jnp.float32(0.1), jnp.float32(1.0))
     np.testing.assert_array_equal(np.asarray(d), contacts.FAR)
+
+
+def _convex_reference(tx, ty, idx):
+    """convex_vertices by its definition, one gather per neighbour look-up (clipped at the ends)."""
+    n = tx.shape[0]
+
+    def distinct(i, step):
+        ox, oy = tx[i], ty[i]
+        for k in range(contacts.RUN, 0, -1):
+            j = jnp.clip(i + step * k, 0, n - 1)
+            diff = (jnp.abs(tx[j] - tx[i]) + jnp.abs(ty[j] - ty[i])) > contacts._EPS
+            ox, oy = jnp.where(diff, tx[j], ox), jnp.where(diff, ty[j], oy)
+        return ox, oy
+
+    (ax, ay), (bx, by) = distinct(idx, -1), distinct(idx, 1)
+    vx, vy = tx[idx], ty[idx]
+    e1x, e1y, e2x, e2y = vx - ax, vy - ay, bx - vx, by - vy
+    l1, l2 = jnp.sqrt(e1x * e1x + e1y * e1y), jnp.sqrt(e2x * e2x + e2y * e2y)
+    ok = (l1 > 1e-6) & (l2 > 1e-6)
+    l1, l2 = jnp.maximum(l1, 1e-6), jnp.maximum(l2, 1e-6)
+    cross = (e1x * e2y - e1y * e2x) / (l1 * l2)
+    nx, ny = -e1y / l1 - e2y / l2, e1x / l1 + e2x / l2
+    ln = jnp.maximum(jnp.sqrt(nx * nx + ny * ny), 1e-6)
+    return ok & (cross < -jnp.sin(contacts.CONVEX_TURN)), jnp.stack([nx / ln, ny / ln], -1)
+
+
+def test_convex_vertices_window_equals_its_definition_bit_for_bit():
+    """The one-gather window (the points and RUN neighbours each side) gives every neighbour the
+    per-point look-up gives, at the polyline's ends too, on terrains with walls, stairs, stumps."""
+    params = terrain.make(roughness=4.0, pit_gap=[0.5, 2.0], stump_height=[0.3, 1.0],
+                          stair_height=[0.2, 0.6], stair_steps=4)
+    for seed in range(3):
+        tr = terrain.generate(jax.random.PRNGKey(seed), params)
+        n, size = tr.x.shape[0], 24
+        for start in (0, 1, 3, 137, 401, n - size - 1, n - size):
+            got = contacts.convex_vertices(tr.x, tr.y, jnp.int32(start), size)
+            want = _convex_reference(tr.x, tr.y, start + jnp.arange(size))
+            np.testing.assert_array_equal(np.asarray(got[0]), np.asarray(want[0]))
+            np.testing.assert_array_equal(np.asarray(got[1]).view(np.uint32),  # signed zeros too
+                                          np.asarray(want[1]).view(np.uint32))
+        assert bool(jnp.any(contacts.convex_vertices(tr.x, tr.y, jnp.int32(0), n)[0]))
 
 
 @pytest.mark.parametrize("side", [1.0, -1.0])
