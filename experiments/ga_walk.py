@@ -23,10 +23,10 @@ writes under ``--out``:
   run's trend line over its window), and the fresh best against the hours of each run's
   generation steps;
 * with ``--export``: ``walker.npz`` (``weights`` (2720,), ``legs`` (8,)): of the run with the
-  highest fresh best (or ``--walker-from RUN``), the population of its latest checkpoint's ``TOP`` fittest individuals
-  re-scored with 4 fresh 1000-step rollouts, the best of them; then checked on 4 more fresh
-  1000-step rollouts with a key neither the run nor the choice saw (``walker.json``, as
-  ``experiments.walker_check`` writes it) and drawn (``walker.gif``);
+  highest fresh best (or ``--walker-from RUN``), the population of its latest checkpoint's
+  ``TOP`` fittest individuals re-scored with 4 fresh 1000-step rollouts, the best of them;
+  then checked on 4 more fresh 1000-step rollouts with a key neither the run nor the choice
+  saw (``walker.json``, as ``experiments.walker_check`` writes it) and drawn (``walker.gif``);
 * with ``--box2d``: ``box2d.json``: the same run's ``TOP`` fittest, each with its own legs, on 4
   fresh 1000-step rollouts in poetjax and 4 episodes in gymnasium's Box2D walker
   (``box2d_walker.ParityWalker(legs=)``, exactly flat ground), from gymnasium's own spawn

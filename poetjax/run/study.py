@@ -5,9 +5,9 @@ Each run goes to ``OUT/<method>-seed<s>`` through ``poetjax.train`` (the same ru
 skipped, an unfinished one is resumed from its latest checkpoint, a missing one is started. Runs go
 seed by seed (seed 0 of every method first), so a partial study already compares the methods.
 ``OUT/study.json`` records every run's wall time (this process's time for it, compilation
-included; a run stopped by a signal adds its time too), generations and evaluations. A method may carry an optimiser variant,
-``<method>-<optimizer>``: ``poet-es`` is POET with OpenAI-ES on the controller and a fixed body
-(``--optimizer es``), in ``OUT/poet-es-seed<s>``.
+included; a run stopped by a signal adds its time too), generations and evaluations. A method
+may carry an optimiser variant, ``<method>-<optimizer>``: ``poet-es`` is POET with OpenAI-ES on
+the controller and a fixed body (``--optimizer es``), in ``OUT/poet-es-seed<s>``.
 """
 
 from __future__ import annotations
