@@ -393,6 +393,10 @@ def main(argv=None) -> dict:
     recs = [records(d) for d in a.runs]
     summary = {"criterion": CRITERION,
                "runs": [summarise(d, n, r) for d, n, r in zip(a.runs, names, recs)]}
+    old = a.out / "summary.json"  # a walker exported before stays recorded until the next export
+    if old.is_file():
+        kept = json.loads(old.read_text())
+        summary.update({k: kept[k] for k in ("walker", "box2d") if k in kept})
     plot(names, recs, a.out / "curves.png", [r["trend"] for r in summary["runs"]])
     if a.export or a.box2d:
         from poetjax import compile_cache

@@ -35,6 +35,10 @@ def test_summary_and_curves_of_a_static_run(tmp_path):
     assert (tmp_path / "docs" / "curves.png").stat().st_size > 10_000
     saved = json.loads((tmp_path / "docs" / "summary.json").read_text())
     assert saved["runs"] == [s] == out["runs"] and saved["criterion"] == 200.0
+    walker = {"mean_return": 1.5}
+    (tmp_path / "docs" / "summary.json").write_text(json.dumps(dict(saved, walker=walker)))
+    again = ga_walk.main([str(run), "--out", str(tmp_path / "docs")])  # no --export: kept
+    assert again["walker"] == {"mean_return": 1.5} and again["runs"] == [s]
     with pytest.raises(SystemExit) as refused:  # the walker's run must be one of those summarised
         ga_walk.main([str(run), "--out", str(tmp_path / "docs"), "--export",
                       "--walker-from", str(tmp_path / "other")])
