@@ -159,11 +159,9 @@ def test_report_matches_generations_refuses_unequal_runs_and_names_the_tracked_s
 def test_a_study_run_stopped_by_a_signal_keeps_its_time(tmp_path, monkeypatch):
     """SIGTERM ends ``train`` with SystemExit(143) after saving a checkpoint; the study still adds
     the run's time, generations and evaluations to study.json before the exit goes on."""
-    from poetjax.run import study
-
     import signal
 
-    from poetjax.run import loop
+    from poetjax.run import loop, study
 
     real = study.train
 

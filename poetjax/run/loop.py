@@ -166,7 +166,7 @@ def _loop_body(b: Batch, state, step, budget, generations, options, render_every
     # accelerator the host idles while the device computes)
     watched = b.files and not processes.multi() and jax.default_backend() == "cpu"
     dog = watchdog.Watchdog(watchdog.window_from_env() if watched else 0.0,
-                            _resume_hint(b) if b.files else "")
+                            _resume_hint(b) if watched else "")
     try:
         while True:
             if _preempted(gen, sync):

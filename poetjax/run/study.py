@@ -62,7 +62,7 @@ def _options(m: str, seed: int, d: Path, st: str, preset: str, budget, generatio
 def _log_run(log: dict, log_path: Path, d: Path, m: str, seed: int, dt: float) -> None:
     """Add ``dt`` seconds and the run's latest generation and evaluations to ``OUT/study.json``
     (nothing where the run never wrote its config)."""
-    if runfiles.status(d) == "missing":
+    if not (d / runfiles.CONFIG_FILE).exists():
         return
     metrics = runfiles.read_metrics(d)
     entry = log["runs"].get(d.name, {"seconds": 0.0})
