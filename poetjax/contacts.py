@@ -16,12 +16,16 @@ FAR = 1e3  # the distance of a candidate that is switched off
 RUN = 4  # the longest run of repeated points of a terrain polyline (terrain.POINTS_PER_STEP)
 
 
-def _window(tx: jax.Array, x_lo: jax.Array, size: int, back: int = 1) -> jax.Array:
-    """Indices (size,) of a window of consecutive points starting just before ``x_lo``."""
-    n = tx.shape[0]
+def _start(tx: jax.Array, x_lo: jax.Array, size: int, back: int = 1) -> jax.Array:
+    """First index (int, in [0, N - size]) of a window of ``size`` consecutive points starting
+    ``back`` points before the first point at or past ``x_lo``."""
     start = jnp.searchsorted(tx, x_lo, side="left") - back
-    start = jnp.clip(start, 0, n - size)
-    return start + jnp.arange(size)
+    return jnp.clip(start, 0, tx.shape[0] - size)
+
+
+def _window(tx: jax.Array, x_lo: jax.Array, size: int, back: int = 1) -> jax.Array:
+    """Indices (size,) of ``_start``'s window."""
+    return _start(tx, x_lo, size, back) + jnp.arange(size)
 
 
 def surface_height(tx: jax.Array, ty: jax.Array, x: jax.Array) -> jax.Array:
@@ -134,8 +138,7 @@ def box_vertex_contact(tx: jax.Array, ty: jax.Array, origin: jax.Array, ex: jax.
     sx = jnp.array([-1.0, 1.0, -1.0, 1.0]) * half_w
     sz = jnp.array([0.0, 0.0, 1.0, 1.0]) * h
     x_lo = jnp.min(origin[0] + sx * ex[0] - sz * ez[0])
-    idx = _window(tx, x_lo, window, back=1)
-    convex, bis, vx, vy = convex_vertices(tx, ty, idx[0], window)
+    convex, bis, vx, vy = convex_vertices(tx, ty, _start(tx, x_lo, window), window)
     v = jnp.stack([vx, vy], -1)  # (window, 2)
     rel = v - origin
     u, t = rel @ ex, rel @ ez
