@@ -32,7 +32,23 @@ def surface_height(tx: jax.Array, ty: jax.Array, x: jax.Array) -> jax.Array:
     """Height of the ground surface at x (scalar); on a vertical wall, the top of the wall."""
     n = tx.shape[0]
     i = jnp.clip(jnp.searchsorted(tx, x, side="right"), 1, n - 1)  # tx[i-1] <= x < tx[i]
-    x0, x1, y0, y1 = tx[i - 1], tx[i], ty[i - 1], ty[i]
+    return _height(tx[i - 1], tx[i], ty[i - 1], ty[i], x)
+
+
+def _window_height(tx: jax.Array, start: jax.Array, wx: jax.Array, wy: jax.Array,
+                   x: jax.Array) -> jax.Array:
+    """``surface_height`` at x read from a window (wx, wy) of ``tx``'s points from ``start``,
+    bit for bit, without a search: the window holds every point before it at or below x, so its
+    own count of them gives the index, provided it also holds the first point past x (true for a
+    ``sphere_contact`` window of radius 0, which starts RUN + 1 points before the first at x,
+    where at most RUN points share one x; ``tests/test_walker.py`` checks it)."""
+    n, size = tx.shape[0], wx.shape[0]
+    i = jnp.clip(start + jnp.sum(wx <= x), 1, n - 1) - start  # as surface_height's, in the window
+    return _height(wx[i - 1], wx[i], wy[i - 1], wy[i], x)
+
+
+def _height(x0, x1, y0, y1, x):
+    """The surface height at x on the segment (x0, y0)-(x1, y1); at x0 exactly, its top."""
     u = jnp.clip((x - x0) / jnp.maximum(x1 - x0, _EPS), 0.0, 1.0)
     h = y0 + u * (y1 - y0)
     # a wall at exactly x: take the highest point with that x (the wall's top)
@@ -42,7 +58,8 @@ def surface_height(tx: jax.Array, ty: jax.Array, x: jax.Array) -> jax.Array:
 
 def sphere_contact(tx: jax.Array, ty: jax.Array, centre: jax.Array, radius: jax.Array,
                    window: int = 12):
-    """Signed contact of a sphere (centre (2,), radius ()) with the ground.
+    """Signed contact of a sphere (centre (2,), radius ()) with the ground; radius the Python
+    float 0.0 for a point (a box corner), whose inside test reads the surface off its window.
 
     Returns ``(dist, normal, point)``: dist < 0 means penetration depth -dist; normal (2,) points
     from the ground towards the sphere; point (2,) is the deepest point of the sphere (the contact
@@ -50,7 +67,8 @@ def sphere_contact(tx: jax.Array, ty: jax.Array, centre: jax.Array, radius: jax.
     """
     # back past a whole run of repeated points: a pit's wall is one slot's run (top, then its
     # bottom repeated), and a centre just past it once saw only the bottom's copies, not the wall
-    idx = _window(tx, centre[0] - radius, window, back=RUN + 1)
+    start = _start(tx, centre[0] - radius, window, back=RUN + 1)
+    idx = start + jnp.arange(window)
     # x and y kept apart (no trailing axis of 2): the same arithmetic vectorises ~1.5x faster
     # the ground goes on flat before the polyline's first point: without this segment a foot
     # reaching past x = tx[0] below its height measured a deep contact with that end point
@@ -67,7 +85,10 @@ def sphere_contact(tx: jax.Array, ty: jax.Array, centre: jax.Array, radius: jax.
     d2 = (px - cx) ** 2 + (py - cy) ** 2
     k = jnp.argmin(d2)
     d = jnp.sqrt(d2[k] + 1e-12)
-    inside = py < surface_height(tx, ty, px)
+    # radius 0 (box corners): the window holds the surface's segment (``_window_height``)
+    height = (_window_height(tx, start, wx, wy, px) if isinstance(radius, float) and radius == 0.0
+              else surface_height(tx, ty, px))
+    inside = py < height
     sign = jnp.where(inside, -1.0, 1.0)
     sx, sy = abx[k], aby[k]
     length = jnp.sqrt(sx * sx + sy * sy)

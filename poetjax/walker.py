@@ -255,7 +255,7 @@ def candidates(tx, ty, legs, x: brax_base.Transform):
     w, h = segment_sizes(legs)
     corners = box_corners(legs, x).reshape(-1, 2)
     dc, nc, pc = jax.vmap(contacts.sphere_contact, in_axes=(None, None, 0, None))(
-        tx, ty, corners, jnp.float32(0.0))
+        tx, ty, corners, 0.0)
     o, ex, ez = segment_frames(x)
     dv, nv, pv = jax.vmap(contacts.box_vertex_contact, in_axes=(None, None, 0, 0, 0, 0, 0))(
         tx, ty, o, ex, ez, w / 2, h)
@@ -284,7 +284,7 @@ def swept_candidates(tx, ty, legs, x: brax_base.Transform, xd: brax_base.Motion)
     vel = xd.vel[link] + jnp.cross(xd.ang[link], r)  # (16, 3) world velocities of the corners
     moved = now + DT * vel[:, jnp.array([0, 2])]
     dist_p, normal_p, _ = jax.vmap(contacts.sphere_contact, in_axes=(None, None, 0, None))(
-        tx, ty, moved, jnp.float32(0.0))
+        tx, ty, moved, 0.0)
     d0, n0 = dist[c], normal[c]
     lin = d0 + (n0 * (moved - now)).sum(-1)
     gap_p = jnp.maximum(dist_p - (normal_p * (moved - now)).sum(-1), CONTACT_SKIN)

@@ -331,6 +331,44 @@ def test_convex_vertices_window_equals_its_definition_bit_for_bit():
         assert bool(jnp.any(contacts.convex_vertices(tr.x, tr.y, jnp.int32(0), n)[0]))
 
 
+def test_a_point_contact_reads_the_surface_off_its_window_bit_for_bit():
+    """A box corner's contact (radius 0) reads the surface height off its 12-point window
+    (``contacts._window_height``): bit for bit ``surface_height``'s, because no generated terrain
+    has more than RUN points at one x, at every polyline x exactly (walls' tops), between them,
+    and before and past the polyline; a hand-made polyline's 20 equal points at its end too."""
+    params = terrain.make(roughness=4.0, pit_gap=[0.5, 2.0], stump_height=[0.3, 1.0],
+                          stair_height=[0.2, 0.6], stair_steps=4)
+
+    @jax.jit
+    def both(tx, ty, xs):
+        def one(x):
+            start = contacts._start(tx, x, 12, back=contacts.RUN + 1)
+            idx = start + jnp.arange(12)
+            return (contacts._window_height(tx, start, tx[idx], ty[idx], x),
+                    contacts.surface_height(tx, ty, x))
+        return jax.vmap(one)(xs)
+
+    def check(tx, ty, key):
+        x = np.asarray(tx)
+        xs = np.concatenate([x, (x[:-1] + x[1:]) / 2, np.nextafter(x, -np.inf),
+                             np.nextafter(x, np.inf), [x[0] - 3.0, x[-1] + 3.0],
+                             np.asarray(jax.random.uniform(key, (256,), minval=x[0] - 1.0,
+                                                           maxval=x[-1] + 1.0))])
+        got, want = both(tx, ty, jnp.asarray(xs, jnp.float32))
+        np.testing.assert_array_equal(np.asarray(got).view(np.uint32),
+                                      np.asarray(want).view(np.uint32))
+
+    for seed in range(3):
+        tr = terrain.generate(jax.random.PRNGKey(seed), params)
+        x = np.asarray(tr.x)
+        runs = np.diff(np.flatnonzero(np.diff(np.r_[-np.inf, x, np.inf]) != 0))
+        assert runs.max() <= contacts.RUN and bool(np.any(np.diff(x) == 0))  # walls are there
+        check(tr.x, tr.y, jax.random.PRNGKey(10 + seed))
+    pts = [(4.5, 1.0)] * 4 + [(5.0, 1.0)] + [(5.0, 0.0)] * 3 + [(5.5, 0.0)] * 4 + [(6.0, 0.0)] * 20
+    tx, ty = (jnp.asarray(np.array(v, np.float32)) for v in zip(*pts))
+    check(tx, ty, jax.random.PRNGKey(9))
+
+
 @pytest.mark.parametrize("side", [1.0, -1.0])
 def test_pgs_pair_solves_servo_against_limit_exactly(side):
     """A motor (row m, |x| <= 80) driving a joint into its limit (row u = side * row m): the pair
