@@ -198,6 +198,26 @@ def test_run_files_follow_the_umask(tmp_path):
     assert stat.S_IMODE((run / "config.json").stat().st_mode) == 0o600
 
 
+def test_a_metrics_file_replaced_under_a_running_run_takes_its_next_records(tmp_path):
+    """metrics.jsonl is opened per record, as morphologies.bin: replacing it while the run goes on
+    (a checkout, or a stash and its pop, rewrite it as a new file) loses no record to the unlinked
+    copy an open handle would keep writing to."""
+    import poetjax
+
+    run = tmp_path / "run"
+    path = run / "metrics.jsonl"
+
+    def replace_it(generation, record):
+        if generation == 2:
+            copy = run / "metrics.copy"
+            copy.write_bytes(path.read_bytes())
+            os.replace(copy, path)  # a new inode under the same name
+
+    poetjax.train("static", preset="smoke", seed=0, out=str(run), evaluation="stand-in",
+                  overrides={"generations": 4}, progress_fn=replace_it)
+    assert [r["generation"] for r in records(run)] == [1, 2, 3, 4]
+
+
 # --------------------------------------------------------------------------------------------------
 # Signals
 # --------------------------------------------------------------------------------------------------

@@ -79,7 +79,7 @@ class RunDir:
         self.cfg = config_from_saved(mod, config)
         self.write, self.ctx, self.name_seed = write and run_dir is not None, ctx, name_seed
         self.metrics_path = None if run_dir is None else self.run_dir / runfiles.METRICS_FILE
-        self.ck, self.mf, self.done, self.records = None, None, False, []
+        self.ck, self.done, self.records = None, False, []
 
     @property
     def seed(self) -> int:
@@ -160,7 +160,6 @@ class RunDir:
         except OSError as e:
             self._say(f"warning: this start was not recorded in {runfiles.STARTS_FILE}: "
                       f"{runfiles.describe_os_error(e)}")
-        self.mf = open(self.metrics_path, "a")
 
     def record(self, state, metrics, dt: float) -> dict:
         """Append the generation's metrics record and bodies; returns the record."""
@@ -168,8 +167,10 @@ class RunDir:
         rec["step_seconds"] = round(dt, 4)
         self.records.append(rec)
         if self.write:
-            self.mf.write(json.dumps(rec, allow_nan=False) + "\n")
-            self.mf.flush()
+            # opened per record, as morphologies.bin: a file replaced under a running run (a
+            # checkout, a stash and its pop) takes the next record instead of an unlinked copy
+            with open(self.metrics_path, "a") as f:
+                f.write(json.dumps(rec, allow_nan=False) + "\n")
             _history.HistoryWriter(self.run_dir).append(state)  # morphologies.bin (analysis)
         return rec
 
@@ -197,9 +198,6 @@ class RunDir:
                   f"evaluations; results in {self.run_dir}")
 
     def close(self) -> None:
-        if self.mf is not None:
-            self.mf.close()
-            self.mf = None
         if self.ck is not None:
             self.ck.close()
             self.ck = None
