@@ -42,7 +42,8 @@ def _window_height(tx: jax.Array, start: jax.Array, wx: jax.Array, wy: jax.Array
     own count of them gives the index, provided it also holds the first point past x (true for a
     ``sphere_contact`` window of radius 0, which starts RUN + 1 points before the first at x,
     where at most RUN points share one x; ``tests/test_walker.py`` checks it)."""
-    i = jnp.clip(start + jnp.sum(wx <= x), 1, tx.shape[0] - 1) - start  # as surface_height's, in the window
+    # surface_height's index, counted in the window, then taken relative to it
+    i = jnp.clip(start + jnp.sum(wx <= x), 1, tx.shape[0] - 1) - start
     return _height(wx[i - 1], wx[i], wy[i - 1], wy[i], x)
 
 
