@@ -15,7 +15,10 @@ steps with the body given (default: the default body, ``morphology.DEFAULT_LEGS`
 * ``OUT`` with ``.json``: the episodes' returns, lengths, final hull x, falls, their mean return and
   whether it reaches POET's reproduction criterion (mean return >= 200 over 4 rollouts of 1000
   steps on flat ground, ``CRITERION``);
-* ``--gif``: the first of those episodes, drawn every ``--every``-th step (``poetjax.render``);
+* under ``"episode0"``: where the first episode's return comes from (``return_parts``): the
+  hull's distance, the motors' torque, the hull angle and a fall, with the mean action magnitude
+  and speed (a gait at full torque pays ~112 of a 1000-step episode);
+* ``--gif``: that episode, drawn every ``--every``-th step (``poetjax.render``);
 * ``--box2d``: the same controller and number of episodes in gymnasium's Box2D walker too (exactly
   flat ground, ``box2d_walker.ParityWalker`` with the same legs; gymnasium episode seeds
   ``--seed`` + i), recorded under ``"box2d"`` in the JSON: does what was learnt here walk there?
@@ -31,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from poetjax import compile_cache, env, evaluate, morphology, policy, terrain
+from poetjax import compile_cache, env, evaluate, morphology, policy, render, terrain, walker
 from poetjax.runfiles import write_json_atomic
 
 CRITERION = 200.0  # POET's "solved": mean return over 4 rollouts of 1000 steps, flat ground
@@ -68,6 +71,27 @@ def check(weights: np.ndarray, legs: np.ndarray, seed: int = 0, rollouts: int = 
                                     and steps >= env.MAX_STEPS),
             "criterion": f"mean return >= {CRITERION:g} over >= 4 rollouts of "
                          f"{env.MAX_STEPS} steps, flat ground"}
+
+
+def return_parts(ro) -> dict:
+    """Where a recorded episode's return (``render.Rollout``, with its actions) comes from: the
+    sum of its rewards is ``distance - torque + angle + fall``: the hull's forward shaping
+    130 / SCALE * dx, the motors' cost TORQUE_COST * sum |a| (clipped to 1 per motor), the hull
+    angle's shaping change and FALL_REWARD if it fell (a fall step pays only that, so distance and
+    angle are read at the state before it). Also the steps taken, the mean of sum_j |a_j| per step
+    (4 = every motor at full torque on every step) and the mean speed (m/s)."""
+    taken = int(np.sum(~ro.done[:-1]))  # step i was taken if state i - 1 was not done
+    fell = bool(taken and ro.done[taken] and ro.reward[taken] == env.FALL_REWARD)
+    end = taken - 1 if fell else taken
+    mag = np.clip(np.abs(np.asarray(ro.action[1:taken + 1], np.float64)), 0.0, 1.0).sum(-1)
+    dx = float(ro.q[end, 0] - ro.q[0, 0])
+    return {"steps": taken, "return": float(ro.ret[taken]),
+            "distance": 130.0 * dx / walker.SCALE,
+            "torque": float(env.TORQUE_COST * mag[:end].sum()),
+            "angle": -5.0 * float(abs(ro.q[end, 2]) - abs(ro.q[0, 2])),
+            "fall": env.FALL_REWARD if fell else 0.0,
+            "mean_action_magnitude": float(mag.mean()) if taken else 0.0,
+            "speed_m_s": dx * walker.FPS / end if end else 0.0}
 
 
 def box2d_check(weights: np.ndarray, seed: int = 0, rollouts: int = 4,
@@ -132,19 +156,22 @@ def main(argv=None) -> dict:
     res = check(weights, legs, a.seed, a.rollouts, a.steps)
     if a.box2d:
         res["box2d"] = box2d_check(weights, a.seed, a.rollouts, a.steps, legs)
-    res.update(source=str(a.controller), key=a.key, legs=legs.tolist())
+    first = jax.random.split(jax.random.PRNGKey(a.seed), a.rollouts)[0]  # check's episode 0
+    ro = render.rollout_frames(first, weights, legs, terrain.flat(), a.steps, a.steps)
+    res.update(source=str(a.controller), key=a.key, legs=legs.tolist(), episode0=return_parts(ro))
     a.out.parent.mkdir(parents=True, exist_ok=True)
     np.savez(a.out, weights=weights, legs=legs)
     write_json_atomic(a.out.with_suffix(".json"), res)
     if a.gif is not None:
-        from poetjax import render
-        first = jax.random.split(jax.random.PRNGKey(a.seed), a.rollouts)[0]  # check's episode 0
-        render.rollout_gif(first, weights, legs, terrain.flat(), a.gif,
-                           steps=a.steps, every=a.every, max_steps=a.steps)
+        render.write_gif(ro, a.gif, a.every)
     print(f"[walker] {a.controller}[{a.key or 'weights'}]: returns "
           f"{', '.join(f'{r:.1f}' for r in res['returns'])} (mean {res['mean_return']:.1f}), "
           f"hull x {', '.join(f'{x:.1f}' for x in res['final_x'])} m; criterion "
           f"{'met' if res['meets_criterion'] else 'not met'} -> {a.out}")
+    e = res["episode0"]
+    print(f"[walker] episode 0: return {e['return']:.1f} = distance {e['distance']:.1f} - torque "
+          f"{e['torque']:.1f} + angle {e['angle']:.1f} + fall {e['fall']:.0f}; sum |a| "
+          f"{e['mean_action_magnitude']:.2f} of 4 per step, {e['speed_m_s']:.2f} m/s")
     if a.box2d:
         b = res["box2d"]
         print(f"[walker] in gymnasium's Box2D: returns {', '.join(f'{r:.1f}' for r in b['returns'])}"

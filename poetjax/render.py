@@ -267,8 +267,10 @@ def morphology_strip(list_of_legs, labels=None, path=None, spacing: float = 3.0,
 
 class Rollout(NamedTuple):
     """One recorded episode: q (T+1, 7) from the reset state on, reward/ret (T+1,) (step reward and
-    running return), done (T+1,) bool, tx/ty (N,) the terrain, legs (8,) px. After the episode
-    ends the state is frozen (env.step returns a done state unchanged), so T+1 = steps + 1."""
+    running return), done (T+1,) bool, tx/ty (N,) the terrain, legs (8,) px, action (T+1, 4) the
+    raw action each step applied (zeros for the reset step and once done: those ignore it). After
+    the episode ends the state is frozen (env.step returns a done state unchanged), so T+1 =
+    steps + 1."""
 
     q: np.ndarray
     reward: np.ndarray
@@ -277,12 +279,15 @@ class Rollout(NamedTuple):
     tx: np.ndarray
     ty: np.ndarray
     legs: np.ndarray
+    action: np.ndarray | None = None
 
 
 @functools.lru_cache(maxsize=None)
 def _jitted(max_steps: int):
     def act_step(state, weights):
-        return env.step(state, policy.apply(weights, state.obs), max_steps)
+        a = policy.apply(weights, state.obs)
+        used = state.started & ~state.done  # the reset step and a done state ignore the action
+        return env.step(state, a, max_steps), jax.numpy.where(used, a, 0.0)
     # env.init has no physics; the first act_step on its state is the reset step (action ignored),
     # so the physics is compiled once, in act_step
     return jax.jit(env.init), jax.jit(act_step)
@@ -295,14 +300,15 @@ def rollout_frames(key, weights, legs, env_params, steps: int = 200,
     (the same episode as ``env.reset(key, legs, env_params)`` followed by ``env.step``)."""
     init, act_step = _jitted(int(max_steps))
     weights = jax.numpy.asarray(weights, jax.numpy.float32)
-    st = act_step(init(key, jax.numpy.asarray(legs, jax.numpy.float32), env_params), weights)
-    recs = [jax.device_get((st.phys.q, st.reward, st.ret, st.done))]
+    st, a = act_step(init(key, jax.numpy.asarray(legs, jax.numpy.float32), env_params), weights)
+    recs = [jax.device_get((st.phys.q, st.reward, st.ret, st.done, a))]
     for _ in range(int(steps)):
-        st = act_step(st, weights)
-        recs.append(jax.device_get((st.phys.q, st.reward, st.ret, st.done)))
-    q, rew, ret, done = (np.stack(x) for x in zip(*recs))
+        st, a = act_step(st, weights)
+        recs.append(jax.device_get((st.phys.q, st.reward, st.ret, st.done, a)))
+    q, rew, ret, done, action = (np.stack(x) for x in zip(*recs))
     return Rollout(q=q.astype(np.float64), reward=rew, ret=ret, done=done,
-                   tx=np.asarray(st.tx), ty=np.asarray(st.ty), legs=np.asarray(st.legs))
+                   tx=np.asarray(st.tx), ty=np.asarray(st.ty), legs=np.asarray(st.legs),
+                   action=action)
 
 
 def frames_figure(ro: Rollout, indices, cols: int = 3, width: float = 4.0) -> Figure:
