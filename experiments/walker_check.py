@@ -17,7 +17,10 @@ steps with the body given (default: the default body, ``morphology.DEFAULT_LEGS`
   steps on flat ground, ``CRITERION``);
 * under ``"episode0"``: where the first episode's return comes from (``return_parts``): the
   hull's distance, the motors' torque, the hull angle and a fall, with the mean action magnitude
-  and speed (a gait at full torque pays ~112 of a 1000-step episode);
+  and speed (a gait at full torque pays ~112 of a 1000-step episode), from a replay of that
+  episode step by step (``render.rollout_frames``, another program than the batched
+  evaluation's: float32 round-off between the two grows over a long episode, so its return can
+  differ from ``returns[0]`` by a few points);
 * ``--gif``: that episode, drawn every ``--every``-th step (``poetjax.render``);
 * ``--box2d``: the same controller and number of episodes in gymnasium's Box2D walker too (exactly
   flat ground, ``box2d_walker.ParityWalker`` with the same legs; gymnasium episode seeds
