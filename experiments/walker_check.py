@@ -19,8 +19,10 @@ steps with the body given (default: the default body, ``morphology.DEFAULT_LEGS`
   hull's distance, the motors' torque, the hull angle and a fall, with the mean action magnitude
   and speed (a gait at full torque pays ~112 of a 1000-step episode), from a replay of that
   episode step by step (``render.rollout_frames``, another program than the batched
-  evaluation's: float32 round-off between the two grows over a long episode, so its return can
-  differ from ``returns[0]`` by a few points);
+  evaluation's: float32 round-off between the two grows over a long episode, and a full-torque
+  gait's action signs amplify it, so its return can differ from ``returns[0]`` by tens of points);
+  ``distance_rewards``: every episode's hull distance, 130 / SCALE * (final x - start), of which
+  the rest of its return is the torque, the hull angle and a fall;
 * ``--gif``: that episode, drawn every ``--every``-th step (``poetjax.render``);
 * ``--box2d``: the same controller and number of episodes in gymnasium's Box2D walker too (exactly
   flat ground, ``box2d_walker.ParityWalker`` with the same legs; gymnasium episode seeds
@@ -60,8 +62,8 @@ def load_controller(path: Path, key: str | None) -> tuple[np.ndarray, np.ndarray
 
 def check(weights: np.ndarray, legs: np.ndarray, seed: int = 0, rollouts: int = 4,
           steps: int = env.MAX_STEPS) -> dict:
-    """Fresh episodes of one walker on flat ground: per-episode returns, lengths, final hull x
-    and falls, the mean return and whether it meets ``CRITERION``."""
+    """Fresh episodes of one walker on flat ground: per-episode returns, lengths, final hull x,
+    its distance reward and falls, the mean return and whether it meets ``CRITERION``."""
     st = evaluate.episodes(jax.random.PRNGKey(seed), jnp.asarray(weights)[None],
                            jnp.asarray(legs)[None], terrain.flat(), rollouts, steps)
     ret = np.asarray(st.ret[0], np.float64)
@@ -69,6 +71,8 @@ def check(weights: np.ndarray, legs: np.ndarray, seed: int = 0, rollouts: int = 
             "returns": ret.tolist(), "mean_return": float(ret.mean()),
             "lengths": np.asarray(st.length[0]).tolist(),
             "final_x": np.asarray(st.final_x[0], np.float64).tolist(),
+            "distance_rewards": (130.0 * (np.asarray(st.final_x[0], np.float64) - terrain.START_X)
+                                 / walker.SCALE).tolist(),
             "fell": np.asarray(st.fell[0]).tolist(),
             "meets_criterion": bool(ret.mean() >= CRITERION and rollouts >= 4
                                     and steps >= env.MAX_STEPS),

@@ -27,6 +27,8 @@ def test_export_writes_the_walker_and_its_episodes(tmp_path):
                            terrain.flat(), 2, 30)
     np.testing.assert_allclose(res["returns"], np.asarray(st.ret[0]), rtol=1e-6)
     assert res["lengths"] == np.asarray(st.length[0]).tolist()
+    np.testing.assert_allclose(res["distance_rewards"], 130.0 / walker.SCALE * (
+        np.asarray(st.final_x[0], np.float64) - terrain.START_X), rtol=1e-6)
     assert not res["meets_criterion"]  # 30 steps, 2 rollouts: never POET's criterion
     # the same controller in Box2D: gymnasium's episodes with seeds 3 and 4
     from experiments import box2d_walker as b2
