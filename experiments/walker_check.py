@@ -71,13 +71,18 @@ def check(weights: np.ndarray, legs: np.ndarray, seed: int = 0, rollouts: int = 
             "returns": ret.tolist(), "mean_return": float(ret.mean()),
             "lengths": np.asarray(st.length[0]).tolist(),
             "final_x": np.asarray(st.final_x[0], np.float64).tolist(),
-            "distance_rewards": (130.0 * (np.asarray(st.final_x[0], np.float64) - terrain.START_X)
-                                 / walker.SCALE).tolist(),
+            "distance_rewards": _distance_reward(np.asarray(st.final_x[0], np.float64)
+                                                 - terrain.START_X).tolist(),
             "fell": np.asarray(st.fell[0]).tolist(),
             "meets_criterion": bool(ret.mean() >= CRITERION and rollouts >= 4
                                     and steps >= env.MAX_STEPS),
             "criterion": f"mean return >= {CRITERION:g} over >= 4 rollouts of "
                          f"{env.MAX_STEPS} steps, flat ground"}
+
+
+def _distance_reward(dx):
+    """The forward shaping (env's) that a hull x change dx (m) earns."""
+    return env.FORWARD_SHAPING * np.asarray(dx, np.float64) / walker.SCALE
 
 
 def return_parts(ro) -> dict:
@@ -93,9 +98,9 @@ def return_parts(ro) -> dict:
     mag = np.clip(np.abs(np.asarray(ro.action[1:taken + 1], np.float64)), 0.0, 1.0).sum(-1)
     dx = float(ro.q[end, 0] - ro.q[0, 0])
     return {"steps": taken, "return": float(ro.ret[taken]),
-            "distance": 130.0 * dx / walker.SCALE,
+            "distance": float(_distance_reward(dx)),
             "torque": float(env.TORQUE_COST * mag[:end].sum()),
-            "angle": -5.0 * float(abs(ro.q[end, 2]) - abs(ro.q[0, 2])),
+            "angle": -env.ANGLE_SHAPING * float(abs(ro.q[end, 2]) - abs(ro.q[0, 2])),
             "fall": env.FALL_REWARD if fell else 0.0,
             "mean_action_magnitude": float(mag.mean()) if taken else 0.0,
             "speed_m_s": dx * walker.FPS / end if end else 0.0}

@@ -22,6 +22,8 @@ LIDAR_DIRS = np.stack([np.sin(0.15 * np.arange(10)), -np.cos(0.15 * np.arange(10
     np.float32)
 PUSH_FORCE = 5.0  # N: U(-5, 5) horizontal force on the hull during the first step
 FALL_REWARD = -100.0
+FORWARD_SHAPING = 130.0  # the hull x shaping: FORWARD_SHAPING / SCALE per metre (130 / 30)
+ANGLE_SHAPING = 5.0  # shaping lost per radian of hull angle
 TORQUE_COST = 0.00035 * walker.MOTOR_TORQUE
 CONTACT_MARGIN = 0.001  # a lower leg touches within 1 mm of the contact skin (Box2D: inside it; the
 # speculative rows land corners exactly on the skin, so the flag needs a margin against round-off)
@@ -65,7 +67,7 @@ class WalkerState:
 
 
 def _shaping(q):
-    return 130.0 * q[0] / walker.SCALE - 5.0 * jnp.abs(q[2])
+    return FORWARD_SHAPING * q[0] / walker.SCALE - ANGLE_SHAPING * jnp.abs(q[2])
 
 
 def _observe(st: WalkerState, touch: jax.Array) -> jax.Array:
