@@ -188,3 +188,24 @@ def test_a_study_run_stopped_by_a_signal_keeps_its_time(tmp_path, monkeypatch):
     entry = json.loads((out / "study.json").read_text())["runs"]["static-seed0"]
     assert entry["generations"] == 4 and entry["seconds"] > first
     assert runfiles.status(out / "static-seed0") == "finished"
+
+
+def test_studies_running_into_one_folder_keep_each_others_entries(tmp_path, monkeypatch):
+    """Two study processes of other seeds in one OUT: an entry another process writes to
+    study.json while this one runs is still there when this run adds its own."""
+    from poetjax.run import study
+
+    real = study.train
+    out = tmp_path / "study"
+    other = {"method": "rri", "seed": 1, "seconds": 12.5, "generations": 7, "evaluations": 112}
+
+    def beside_another(method, **kw):  # the other process finishes a run meanwhile
+        (out / "study.json").write_text(json.dumps({"runs": {"rri-seed1": other}}))
+        return real(method, **kw)
+
+    monkeypatch.setattr(study, "train", beside_another)
+    study.run(out=out, seeds=[0], methods=["static"], preset="smoke", generations=2,
+              evaluation="stand-in")
+    runs = json.loads((out / "study.json").read_text())["runs"]
+    assert runs["rri-seed1"] == other
+    assert runs["static-seed0"]["generations"] == 2 and runs["static-seed0"]["seconds"] > 0

@@ -12,6 +12,7 @@ the controller and a fixed body (``--optimizer es``), in ``OUT/poet-es-seed<s>``
 
 from __future__ import annotations
 
+import fcntl
 import json
 import time
 from pathlib import Path
@@ -59,20 +60,25 @@ def _options(m: str, seed: int, d: Path, st: str, preset: str, budget, generatio
     return dict(opts, generations=generations, set=list(sets) or None)
 
 
-def _log_run(log: dict, log_path: Path, d: Path, m: str, seed: int, dt: float) -> None:
+def _log_run(log_path: Path, d: Path, m: str, seed: int, dt: float) -> None:
     """Add ``dt`` seconds and the run's latest generation and evaluations to ``OUT/study.json``
-    (nothing where the run never wrote its config)."""
+    (nothing where the run never wrote its config). The log is read again under an exclusive lock
+    (``OUT/.study.json.lock``) and only this run's entry changes, so studies of other seeds or
+    methods running into the same ``OUT`` at once keep every entry."""
     if not (d / runfiles.CONFIG_FILE).exists():
         return
     metrics = runfiles.read_metrics(d)
-    entry = log["runs"].get(d.name, {"seconds": 0.0})
-    entry.update(method=m, seed=seed, preset=runfiles.read_config(d)["run"]["preset"],
-                 seconds=round(entry.get("seconds", 0.0) + dt, 2),
-                 backend=jax.default_backend(), device=str(jax.devices()[0].device_kind),
-                 generations=metrics[-1]["generation"] if metrics else 0,
-                 evaluations=metrics[-1]["evaluations"] if metrics else 0)
-    log["runs"][d.name] = entry
-    runfiles.write_json_atomic(log_path, log)
+    with open(log_path.parent / f".{log_path.name}.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        log = json.loads(log_path.read_text()) if log_path.exists() else {"runs": {}}
+        entry = log["runs"].get(d.name, {"seconds": 0.0})
+        entry.update(method=m, seed=seed, preset=runfiles.read_config(d)["run"]["preset"],
+                     seconds=round(entry.get("seconds", 0.0) + dt, 2),
+                     backend=jax.default_backend(), device=str(jax.devices()[0].device_kind),
+                     generations=metrics[-1]["generation"] if metrics else 0,
+                     evaluations=metrics[-1]["evaluations"] if metrics else 0)
+        log["runs"][d.name] = entry
+        runfiles.write_json_atomic(log_path, log)
 
 
 def run(out, seeds, methods=STUDY_METHODS, preset: str = "paper", budget: int | None = None,
@@ -83,7 +89,6 @@ def run(out, seeds, methods=STUDY_METHODS, preset: str = "paper", budget: int | 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / LOG_FILE
-    log = json.loads(log_path.read_text()) if log_path.exists() else {"runs": {}}
     dirs = []
     t_study = time.perf_counter()
     for seed in seeds:
@@ -102,7 +107,7 @@ def run(out, seeds, methods=STUDY_METHODS, preset: str = "paper", budget: int | 
                                                 devices, sets, evaluation))
             finally:  # a signal's SystemExit too: the time spent on a run is counted, not lost
                 dt = time.perf_counter() - t0
-                _log_run(log, log_path, d, m, seed, dt)
+                _log_run(log_path, d, m, seed, dt)
             print(f"[study] {d}: {dt:.0f} s", flush=True)
     print(f"[study] {len(dirs)} runs in {out} ({time.perf_counter() - t_study:.0f} s this call)",
           flush=True)
