@@ -14,7 +14,10 @@ per method (``walker_<method>.gif``: the best walker of its first run's populati
 its own evaluation (``poetjax.analysis.report.run_eval_fn``: the physics of its config, or the
 stand-in for ``--evaluation stand-in`` runs, which the report then says). Every measure is taken
 over one matched generation window (report.md names it); runs of unequal length are refused
-(``--allow-unequal``: reported, flagged, without the suites).
+(``--allow-unequal``: reported, flagged, without the suites). Each run's suite scores are kept in
+``REPORT_DIR/scores/`` (``poetjax.analysis.score_store``): scoring a study at the cpu preset takes
+hours, so a report killed midway, or run again, scores only the runs it does not hold for the same
+program, input and machine (delete ``scores/`` to score everything again).
 """
 
 from __future__ import annotations

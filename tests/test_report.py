@@ -1,6 +1,7 @@
 """The study (``poetjax.run.study``) and the report (``poetjax.analysis.report``) end to end on
 tiny stand-in-evaluation runs."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -56,6 +57,12 @@ def test_study_then_report_end_to_end(tmp_path):
     assert len(results["generalisation"]["two"]["poet"]) == 3
     assert set(results["local_generalisation"]) == {"0", "1", "2", "4", "8"}
     assert len(results["local_generalisation"]["8"]["static"]) == 2
+    # each run's two suites scored by this report and kept in REPORT/scores (score_store)
+    assert [(r["run"], r["suite"], r["source"]) for r in results["scoring"]] == [
+        (str(d), s, "scored (not stored)") for d in dirs for s in ("global", "local")]
+    assert sorted(p.name for p in (rep / report.SCORES_DIR).iterdir()) == sorted(
+        f"{d.name}.{s}.npz" for d in dirs for s in ("global", "local"))
+    assert "Suite scores: 4 (run, suite) sets, 4 scored by this report in" in md
     # final diversity is the tracked (flat-pair) population's, as logged in metrics.jsonl
     for d in dirs:
         run = rundirs.load(d)
@@ -209,3 +216,64 @@ def test_studies_running_into_one_folder_keep_each_others_entries(tmp_path, monk
     runs = json.loads((out / "study.json").read_text())["runs"]
     assert runs["rri-seed1"] == other
     assert runs["static-seed0"]["generations"] == 2 and runs["static-seed0"]["seconds"] > 0
+
+
+def test_a_killed_report_scores_only_what_it_does_not_hold(tmp_path):
+    """The suites' scores are kept per run (REPORT/scores, ``score_store``): a report killed
+    after its first run's scoring keeps that run's two files; the next report loads them and
+    scores only the second run, and its scores equal an unstored report's bit for bit. A damaged
+    file, or another suite key, is scored again, never trusted."""
+    from poetjax.analysis import score_store, suites
+    from poetjax.analysis.report import run_eval_fn
+    from poetjax.run import train
+
+    dirs = [tmp_path / f"static-seed{s}" for s in (0, 1)]
+    for s, d in enumerate(dirs):
+        train.main("static", ["--preset", "smoke", "--evaluation", "stand-in", "--generations", "2",
+                              "--seed", str(s), "--out", str(d)])
+    groups = rundirs.by_method([rundirs.load(d) for d in dirs])
+    cfg = report.ReportConfig(suite=suites.SuiteConfig(per_category=2), local_per_class=2)
+    store = tmp_path / "rep" / report.SCORES_DIR
+
+    class Killed(Exception):
+        pass
+
+    calls = []
+
+    def dies_at_the_second_run(run):
+        calls.append(run.path.name)
+        if len(calls) == 2:
+            raise Killed
+        return run_eval_fn(run)
+
+    with pytest.raises(Killed):
+        report.score_suites(groups, dies_at_the_second_run, cfg, lambda *_: None, store)
+    assert sorted(p.name for p in store.iterdir()) == ["static-seed0.global.npz",
+                                                       "static-seed0.local.npz"]
+    gen, loc, recs = report.score_suites(groups, run_eval_fn, cfg, lambda *_: None, store)
+    assert [(r["suite"], r["source"]) for r in recs] == [
+        ("global", "stored"), ("local", "stored"),
+        ("global", "scored (not stored)"), ("local", "scored (not stored)")]
+    plain, plain_loc, plain_recs = report.score_suites(groups, run_eval_fn, cfg, lambda *_: None)
+    assert {r["source"] for r in plain_recs} == {"scored"}
+    for c in suites.CATEGORIES:
+        assert len(gen[c]["static"]) == 2 * 2
+        np.testing.assert_array_equal(gen[c]["static"], plain[c]["static"])
+    for k in cfg.local_counts:
+        np.testing.assert_array_equal(loc[k]["static"], plain_loc[k]["static"])
+    # a third report loads all four; a truncated file and another eval seed score again
+    _, _, again = report.score_suites(groups, run_eval_fn, cfg, lambda *_: None, store)
+    assert {r["source"] for r in again} == {"stored"}
+    damaged = store / "static-seed1.local.npz"
+    damaged.write_bytes(damaged.read_bytes()[:40])
+    _, loc2, recs2 = report.score_suites(groups, run_eval_fn, cfg, lambda *_: None, store)
+    assert [r["source"].split(" (")[0] for r in recs2] == ["stored", "stored", "stored", "scored"]
+    assert "unreadable" in recs2[3]["source"]
+    np.testing.assert_array_equal(loc2[8]["static"], plain_loc[8]["static"])
+    other = dataclasses.replace(cfg, eval_seed=1)
+    _, _, recs3 = report.score_suites(groups, run_eval_fn, other, lambda *_: None, store)
+    assert all("stored for another program, input or machine" in r["source"] for r in recs3)
+    # the digest covers the machine: another CPU's stored scores are not used
+    h = score_store.machine()
+    assert score_store.digest("p", [np.zeros(2)], h) != score_store.digest(
+        "p", [np.zeros(2)], {**h, "vector_isa": "avx2" if h["vector_isa"] != "avx2" else "avx"})

@@ -7,7 +7,8 @@ evaluates populations with an ``EvalFn``) and ``figures`` (matplotlib, Agg):
 * ``history``       the morphology history of a run (``morphologies.bin``, written by the runner).
 * ``feature_maps``  (total leg length, total leg width) features and the quality-diversity grid.
 * ``suites``        the generalisation suites (5 categories x 10 environments) and local suites.
-* ``scoring``       a population's score in many environments in one batched call.
+* ``scoring``       a population's score in many environments in one batched call;
+  ``score_store`` keeps those scores on disk, keyed by what determines them.
 * ``stats``         Mann-Whitney U, Bonferroni correction, star notation.
 * ``rundirs``       reading a run directory (config, metrics, final population, history).
 * ``matching``      the matched generation window of a set of runs; the tracked pair's switch.

@@ -163,6 +163,13 @@ def markdown(results, runs, groups, cfg, figure_names) -> str:
                   + "): the populations compared have the same age, and POET paid for its extra "
                   "pairs (transfers, minimal-criterion checks, their training); the diversity "
                   "figure's right panel shows the curves against the evaluations.", ""]
+    done = results.get("scoring") or []
+    if done:
+        stored = sum(rec["source"] == "stored" for rec in done)
+        lines += [f"Suite scores: {len(done)} (run, suite) sets, {len(done) - stored} scored by "
+                  f"this report in {sum(rec['seconds'] for rec in done if rec['source'] != 'stored'):.0f} s"
+                  + (f", {stored} loaded from `scores/` (scored before for the same program, "
+                     "input and machine)" if stored else "") + ".", ""]
     switched = [(r, r["tracked_switch"]) for r in results["runs"] if r["tracked_switch"]]
     for r, sw in switched:
         inside = sw["generation"] <= win["end"]

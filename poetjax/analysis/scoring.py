@@ -4,7 +4,8 @@ The score of a population in an environment is POET's (``poetjax.poet.score`` wi
 population): the best fresh ``eval_fn`` fitness (the mean of ``rollouts`` rollouts, 4 in the paper)
 over its individuals, NaN counting as -inf. ``score_in_envs`` vmaps that over E environments, each
 with its own population (so a POET run's pairs are each scored in their own environments), in one
-jitted call per shape; ``env_batch`` bounds memory by mapping over chunks of environments.
+jitted call per shape; ``env_batch`` bounds memory by mapping over chunks of environments;
+``score_in_envs_stored`` keeps them on disk (``score_store``) for a report killed or run again.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from poetjax.analysis import score_store
 from poetjax.terrain import EnvParams
 
 
@@ -28,6 +30,16 @@ def _score(keys, weights, legs, envs, eval_fn, env_batch):
     return jax.lax.map(one, (keys, weights, legs, envs), batch_size=env_batch)
 
 
+def _inputs(key, weights, legs, envs, env_batch):
+    """(keys (E, 2), weights, legs, envs) as ``_score`` takes them, and the chunk size."""
+    weights = jnp.asarray(weights, jnp.float32)
+    legs = jnp.asarray(legs, jnp.float32)
+    e = int(weights.shape[0])
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(e))
+    batch = e if env_batch is None else max(1, min(int(env_batch), e))
+    return (keys, weights, legs, jax.tree.map(jnp.asarray, envs)), batch
+
+
 def score_in_envs(key: jax.Array, weights, legs, envs: EnvParams, eval_fn,
                   env_batch: int | None = None) -> np.ndarray:
     """Scores (E,) float32 of populations weights (E, P, 2720) / legs (E, P, 8) (one per
@@ -35,10 +47,22 @@ def score_in_envs(key: jax.Array, weights, legs, envs: EnvParams, eval_fn,
     calls with the same key and suite use the same rollout keys (common random numbers across
     methods and runs).
     ``env_batch``: environments per vmapped chunk (None: all at once). Costs E * P evaluations."""
-    weights = jnp.asarray(weights, jnp.float32)
-    legs = jnp.asarray(legs, jnp.float32)
-    e = int(weights.shape[0])
-    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(e))
-    envs = jax.tree.map(jnp.asarray, envs)
-    batch = e if env_batch is None else max(1, min(int(env_batch), e))
-    return np.asarray(_score(keys, weights, legs, envs, eval_fn=eval_fn, env_batch=batch))
+    args, batch = _inputs(key, weights, legs, envs, env_batch)
+    return np.asarray(_score(*args, eval_fn=eval_fn, env_batch=batch))
+
+
+def score_in_envs_stored(store, key: jax.Array, weights, legs, envs: EnvParams, eval_fn,
+                         env_batch: int | None = None) -> tuple[np.ndarray, str]:
+    """``score_in_envs`` through the file ``store`` (``score_store``): (scores, source). The
+    scores are loaded when the file holds them for this very program, input and machine
+    (source "stored"), else scored and written there (source "scored (<why not loaded>)");
+    either way they equal ``score_in_envs``'s."""
+    args, batch = _inputs(key, weights, legs, envs, env_batch)
+    lowered = _score.lower(*args, eval_fn=eval_fn, env_batch=batch)
+    want = score_store.digest(lowered.as_text(), args)
+    found, why = score_store.load(store, want)
+    if found is not None:
+        return found, why
+    s = np.asarray(lowered.compile()(*args))
+    score_store.save(store, want, s)
+    return s, f"scored ({why})"
