@@ -6,6 +6,8 @@ while-loop steps the whole batch in lockstep and stops as soon as every episode 
 episodes are frozen); on a CPU, where a frozen walker costs as much as a live one, the episodes go
 through a queue of ``CPU_SLOTS`` slots per device that start the next episode as one ends
 (``_run_queue``), so an evaluation costs about the summed length of its episodes.
+``episodes_in_envs`` runs E populations, each in its own environment, through one such queue
+(the report's suites).
 
 Inputs are validated where they enter: called with concrete arrays (not under ``jit`` / ``vmap``),
 ``episodes`` / ``evaluate`` / ``rollout`` check shapes, leg sizes (``morphology.validate``), the
@@ -172,10 +174,11 @@ def queue_slots(episodes_: int, slots: int | None = None) -> int:
     return max(1, min(int(slots), episodes_))
 
 
-def _initial(keys, legs, env_params, max_steps: int):
-    """Initial states (P, R) from per-episode keys (P, R, 2), legs (P, 8): the reset step is the
-    loop's first iteration; with ``max_steps`` <= 0 every episode is done before it starts."""
-    init = jax.vmap(jax.vmap(env.init, (0, None, None)), (0, 0, None))
+def _initial(keys, legs, env_params, max_steps: int, env_axis=None):
+    """Initial states (P, R) from per-episode keys (P, R, 2), legs (P, 8) and one env_params
+    (``env_axis`` 0: one per row, [P]): the reset step is the loop's first iteration; with
+    ``max_steps`` <= 0 every episode is done before it starts."""
+    init = jax.vmap(jax.vmap(env.init, (0, None, None)), (0, 0, env_axis))
     states = init(keys, legs, env_params)
     return states.replace(done=states.done | (max_steps <= 0))
 
@@ -191,11 +194,12 @@ def _queued(states, weights, slots: int, max_steps: int) -> EpisodeStats:
 
 
 def _episodes(keys, weights, legs, env_params, max_steps: int,
-              slots: int | None = None) -> EpisodeStats:
-    """Episodes from per-episode keys (P, R, 2): the unvalidated core of ``episodes``. With fewer
-    slots (``queue_slots``) than the P * R episodes they go through a queue (``_queued``)."""
+              slots: int | None = None, env_axis=None) -> EpisodeStats:
+    """Episodes from per-episode keys (P, R, 2): the unvalidated core of ``episodes`` (and, with
+    ``env_axis`` 0, of ``episodes_in_envs``: env_params [P], one per row). With fewer slots
+    (``queue_slots``) than the P * R episodes they go through a queue (``_queued``)."""
     p, r = keys.shape[:2]
-    states = _initial(keys, legs, env_params, max_steps)
+    states = _initial(keys, legs, env_params, max_steps, env_axis)
     n = queue_slots(p * r, slots)
     if n == p * r:
         return _stats(_run(states, weights, max_steps))
@@ -217,6 +221,31 @@ def episodes(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params,
     run = devices_.split_rows(functools.partial(_episodes, max_steps=max_steps, slots=slots),
                               devices, 3)
     return run(keys, weights, legs, env_params)
+
+
+def episodes_in_envs(keys: jax.Array, weights: jax.Array, legs: jax.Array, envs,
+                     rollouts: int = ROLLOUTS, max_steps: int = env.MAX_STEPS, devices: int = 1,
+                     slots: int | None = None) -> EpisodeStats:
+    """E populations, each in its own environment, in one queue per device: keys (E, 2), weights
+    (E, P, 2720), legs (E, P, 8), envs [E] -> EpisodeStats (E, P, rollouts). Environment e's
+    episodes are ``episodes(keys[e], weights[e], legs[e], envs[e])``'s (the same keys), but all
+    E * P * rollouts share the slots: a vmap of E queues runs until the slowest environment's last
+    episode ends, stepping every other environment's idle slots meanwhile. The rows are laid out
+    individual-major, so each device's share holds every environment. Concrete inputs are
+    validated as ``episodes`` validates them, per environment."""
+    e, p = weights.shape[:2]
+    if not is_traced((weights, legs, envs)):
+        for i in range(e):
+            check_inputs(weights[i], legs[i], jax.tree.map(lambda x: x[i], envs), rollouts,
+                         max_steps)
+    check_slots(slots)
+    ep_keys = jax.vmap(lambda k: jax.random.split(k, p * rollouts).reshape(p, rollouts, -1))(keys)
+    rows = lambda x: jnp.swapaxes(x, 0, 1).reshape((p * e,) + x.shape[2:])  # (P, E) order
+    env_rows = jax.tree.map(lambda x: jnp.tile(x, (p,) + (1,) * (x.ndim - 1)), envs)
+    run = devices_.split_rows(functools.partial(_episodes, max_steps=max_steps, slots=slots,
+                                                env_axis=0), devices, 4)
+    st = run(rows(ep_keys), rows(jnp.asarray(weights)), rows(jnp.asarray(legs)), env_rows)
+    return jax.tree.map(lambda x: jnp.swapaxes(x.reshape((p, e) + x.shape[1:]), 0, 1), st)
 
 
 def rollout(key: jax.Array, weights: jax.Array, legs: jax.Array, env_params,
@@ -261,7 +290,14 @@ def _eval_fn(rollouts_: int, max_steps: int, devices: int = 1, slots: int | None
         """(fitness (P,), nonfinite (P,) int32: episodes whose physics went non-finite)."""
         return with_counts(key, weights, legs, env_params)[:2]
 
+    def in_envs(keys, weights, legs, envs):
+        """Fitness (E, P) of E populations (E, P, ...) in their environments [E], environment e
+        with ``keys[e]`` as ``eval_fn`` would score it, all in one queue (``episodes_in_envs``)."""
+        return ordered_mean(episodes_in_envs(keys, weights, legs, envs, rollouts_, max_steps,
+                                             devices, slots).ret)
+
     eval_fn.__name__ = f"eval_fn_r{rollouts_}_t{max_steps}" + (f"_d{devices}" if devices > 1 else "")
     eval_fn.with_nonfinite = with_nonfinite
     eval_fn.with_counts = with_counts
+    eval_fn.in_envs = in_envs
     return eval_fn

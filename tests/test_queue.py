@@ -68,3 +68,34 @@ def test_queue_slots_rule_and_validation():
     for bad in (0, -3, 2.5, True):
         with pytest.raises(ValueError, match="slots"):
             evaluate.make_eval_fn(2, 10, 1, bad)
+
+
+@pytest.mark.slow
+@pytest.mark.optimized  # bit-identity of two programs: holds for optimised code
+def test_one_queue_over_many_environments_gives_each_environment_its_own_result():
+    """``evaluate.episodes_in_envs`` (the physics EvalFn's ``in_envs``, which the report's suites
+    use): E populations, each in its own environment, through one queue give every individual the
+    fitness ``episodes`` gives it in that environment alone with the same slots and key, bit for
+    bit (a wrong key, owner or environment row would change most of them); ``score_in_envs``
+    chunked over environments (the last chunk padded) gives the best of each."""
+    from poetjax.analysis import scoring
+    from poetjax.ordered import ordered_mean
+
+    key, w, legs, _ = _inputs()
+    envs = [terrain.flat(), terrain.make(roughness=3.0), terrain.make(stump_height=[0.4, 0.8])]
+    e = len(envs)
+    ws = jnp.stack([w, w[::-1], 0.5 * w])
+    ls = jnp.broadcast_to(legs, (e,) + legs.shape)
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(e))
+    fn = evaluate.make_eval_fn(rollouts=R, max_steps=HORIZON, slots=3)
+    one = np.asarray(jax.jit(fn.in_envs)(keys, ws, ls, terrain.stack(envs)))
+    alone = jax.jit(functools.partial(evaluate.episodes, rollouts=R, max_steps=HORIZON, slots=3))
+    lengths = []
+    for i in range(e):
+        st = alone(keys[i], ws[i], ls[i], envs[i])
+        np.testing.assert_array_equal(one[i], np.asarray(ordered_mean(st.ret)), err_msg=str(i))
+        lengths.append(np.asarray(st.length))
+    # the environments' episodes end at different steps, so the shared slots mix them
+    assert len({int(x.min()) for x in lengths}) > 1 and max(int(x.max()) for x in lengths) == HORIZON
+    got = scoring.score_in_envs(key, ws, ls, terrain.stack(envs), fn, env_batch=2)
+    np.testing.assert_array_equal(got, one.max(axis=1))

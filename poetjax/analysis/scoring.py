@@ -2,10 +2,12 @@
 
 The score of a population in an environment is POET's (``poetjax.poet.score`` with the whole
 population): the best fresh ``eval_fn`` fitness (the mean of ``rollouts`` rollouts, 4 in the paper)
-over its individuals, NaN counting as -inf. ``score_in_envs`` vmaps that over E environments, each
-with its own population (so a POET run's pairs are each scored in their own environments), in one
-jitted call per shape; ``env_batch`` bounds memory by mapping over chunks of environments;
-``score_in_envs_stored`` keeps them on disk (``score_store``) for a report killed or run again.
+over its individuals, NaN counting as -inf. ``score_in_envs`` scores E environments, each with its
+own population (so a POET run's pairs are each scored in their own environments), in one jitted
+call per shape: the physics' EvalFn steps all their episodes through one queue (its ``in_envs``,
+``evaluate.episodes_in_envs``), any other EvalFn (the stand-in) is vmapped over them.
+``env_batch`` bounds memory by mapping over chunks of environments; ``score_in_envs_stored`` keeps
+the scores on disk (``score_store``) for a report killed or run again.
 """
 
 from __future__ import annotations
@@ -22,12 +24,34 @@ from poetjax.terrain import EnvParams
 
 @functools.partial(jax.jit, static_argnames=("eval_fn", "env_batch"))
 def _score(keys, weights, legs, envs, eval_fn, env_batch):
+    in_envs = getattr(eval_fn, "in_envs", None)
+    if in_envs is not None:  # the physics: every environment's episodes in one queue
+        return _chunked(in_envs, (keys, weights, legs, envs), env_batch)
+
     def one(args):
         k, w, l, e = args
-        f = jnp.asarray(eval_fn(k, w, l, e), jnp.float32)
-        return jnp.where(jnp.isnan(f), -jnp.inf, f).max()
+        return _best(eval_fn(k, w, l, e))
 
     return jax.lax.map(one, (keys, weights, legs, envs), batch_size=env_batch)
+
+
+def _best(fitness):
+    """The best of fitness (..., P), NaN counting as -inf."""
+    f = jnp.asarray(fitness, jnp.float32)
+    return jnp.where(jnp.isnan(f), -jnp.inf, f).max(-1)
+
+
+def _chunked(in_envs, args, env_batch):
+    """Scores (E,) by ``in_envs`` (keys, weights, legs, envs of E environments) -> fitness (E, P),
+    ``env_batch`` environments per call (the last chunk padded with environment 0's inputs, cut
+    back after), so the episodes' states of one chunk are in memory at a time."""
+    e = int(args[0].shape[0])
+    if env_batch >= e:
+        return _best(in_envs(*args))
+    n = -(-e // env_batch)
+    pad = lambda x: jnp.concatenate([x, jnp.broadcast_to(x[:1], (n * env_batch - e,) + x.shape[1:])])
+    chunks = jax.tree.map(lambda x: pad(x).reshape((n, env_batch) + x.shape[1:]), args)
+    return jax.lax.map(lambda c: _best(in_envs(*c)), chunks).reshape(-1)[:e]
 
 
 def _inputs(key, weights, legs, envs, env_batch):
