@@ -87,6 +87,6 @@ def score_in_envs_stored(store, key: jax.Array, weights, legs, envs: EnvParams, 
     found, why = score_store.load(store, want)
     if found is not None:
         return found, why
-    s = np.asarray(lowered.compile()(*args))
+    s = np.asarray(_score(*args, eval_fn=eval_fn, env_batch=batch))  # jit reuses its program
     score_store.save(store, want, s)
     return s, f"scored ({why})"
