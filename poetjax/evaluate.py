@@ -229,8 +229,8 @@ def episodes_in_envs(keys: jax.Array, weights: jax.Array, legs: jax.Array, envs,
     """E populations, each in its own environment, in one queue per device: keys (E, 2), weights
     (E, P, 2720), legs (E, P, 8), envs [E] -> EpisodeStats (E, P, rollouts). Environment e's
     episodes are ``episodes(keys[e], weights[e], legs[e], envs[e])``'s (the same keys), but all
-    E * P * rollouts share the slots: a vmap of E queues runs until the slowest environment's last
-    episode ends, stepping every other environment's idle slots meanwhile. The rows are laid out
+    E * P * rollouts share the slots (a vmap of E queues would run until the slowest environment's
+    last episode ended, stepping the other environments' idle slots meanwhile). The rows are laid out
     individual-major, so each device's share holds every environment. Concrete inputs are
     validated as ``episodes`` validates them, per environment."""
     e, p = weights.shape[:2]
