@@ -47,6 +47,7 @@ from poetjax import runfiles, stand_in
 from poetjax.analysis import (diversity, feature_maps, figures, findings, matching, rundirs,
                               scoring, stats, suites)
 from poetjax.jsonable import jsonable
+from poetjax.run.loop import fmt_duration
 
 SCORES_DIR = "scores"  # REPORT/scores/<run>.<suite>.npz: each run's suite scores (score_store)
 FIGURES = ("diversity_over_generations.png", "final_diversity.png", "feature_maps.png",
@@ -349,35 +350,29 @@ def score_suites(groups, eval_fn_for, cfg, log=print, store_dir=None):
                               "programs: a minute or more on a CPU, less when the compilation "
                               "cache holds them)" if i == 0 else ""))
         t0 = time.perf_counter()
-        for suite, measure in (("global", lambda st: _generalisation(r, suite_envs, fn, cfg, st)),
-                               ("local", lambda st: _local(r, fn, cfg, st))):
+        for suite, into, measure in (
+                ("global", gen_scores, lambda st: _generalisation(r, suite_envs, fn, cfg, st)),
+                ("local", loc_scores, lambda st: _local(r, fn, cfg, st))):
             t1 = time.perf_counter()
             store = None if store_dir is None else Path(store_dir) / f"{r.path.name}.{suite}.npz"
             got, source = measure(store)
-            (gen_scores if suite == "global" else loc_scores)[m].append(got)
+            into[m].append(got)
             records.append({"run": str(r.path), "suite": suite, "source": source,
                             "seconds": round(time.perf_counter() - t1, 3)})
         took = time.perf_counter() - t0
         fresh = any(rec["source"] != "stored" for rec in records[-2:])
         spent, scored = spent + (took if fresh else 0.0), scored + fresh
         left = len(todo) - i - 1
-        eta = f"; ETA {_duration(spent / scored * left)}" if scored and left else ""
+        eta = f"; ETA {fmt_duration(spent / scored * left)}" if scored and left else ""
         log(f"[report] {r.label}: " + ", ".join(f"{rec['suite']} {rec['source']}"
                                                for rec in records[-2:])
-            + f" in {_duration(took)}{eta}")
+            + f" in {fmt_duration(took)}{eta}")
     gen_data = {c: {m: np.concatenate([s[c] for s in gen_scores[m]]) for m in groups}
                 for c in suites.CATEGORIES}
     loc_data = {k: {m: np.concatenate([s[k] for s in loc_scores[m]]) for m in groups}
                 for k in cfg.local_counts}
     return gen_data, loc_data, records
 
-
-def _duration(seconds: float) -> str:
-    """``12 s``, ``3m05s``, ``1h02m``."""
-    s = int(round(seconds))
-    if s < 60:
-        return f"{s} s"
-    return f"{s // 60}m{s % 60:02d}s" if s < 3600 else f"{s // 3600}h{s % 3600 // 60:02d}m"
 
 
 def _lineage_pictures(groups, out: Path, log) -> list[dict]:
