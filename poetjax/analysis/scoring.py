@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from poetjax.analysis import score_store
+from poetjax.devices import pad_rows
 from poetjax.terrain import EnvParams
 
 
@@ -48,9 +49,8 @@ def _chunked(in_envs, args, env_batch):
     e = int(args[0].shape[0])
     if env_batch >= e:
         return _best(in_envs(*args))
-    n = -(-e // env_batch)
-    pad = lambda x: jnp.concatenate([x, jnp.broadcast_to(x[:1], (n * env_batch - e,) + x.shape[1:])])
-    chunks = jax.tree.map(lambda x: pad(x).reshape((n, env_batch) + x.shape[1:]), args)
+    chunks = jax.tree.map(lambda x: pad_rows(x, env_batch).reshape((-1, env_batch) + x.shape[1:]),
+                          args)
     return jax.lax.map(lambda c: _best(in_envs(*c)), chunks).reshape(-1)[:e]
 
 
