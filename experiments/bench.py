@@ -39,14 +39,22 @@ Sections (each in one process, one after the other):
    done), so this is the real cost of a generation of random controllers, not batch x steps.
    ``queue_slots`` in the JSON records the slot count.
 
-5. **Devices**: lockstep env-steps/s at ``--devices-batch`` (default 768) with the batch split over
+5. **A run's generations**: ``python -m experiments.static --preset paper --generations 11`` itself
+   (``poetjax.train`` with a run directory in a temporary folder: the runner, its stored programs,
+   records and checkpoints), each generation's ``step_seconds`` as its metrics.jsonl records it,
+   the wall seconds between generations and their env-steps. The figure is the median over
+   generations 2..G (generation 1 traces, compiles or loads the program): what a run pays, where
+   section 4's generation of random controllers is a lower bound (a run's population stands
+   longer, so its episodes are longer). ``--quick``: the smoke preset, 2 generations.
+
+6. **Devices**: lockstep env-steps/s at ``--devices-batch`` (default 768) with the batch split over
    the devices (``NamedSharding`` on the walker axis, ``poetjax.sharding``): on a CPU, in a
    subprocess with ``--host-devices`` (default 4) forced host devices against the one-device
    figure of section 1 (expected flat on 2 cores; it must not regress); on an accelerator, over
    every local device, with the per-device throughput.
 
-``--quick`` shrinks everything (steps 50, penetration horizon 100, gym 500 steps, reduced GA); the
-``--pen-*``/``--gym-steps``/``--ga-*`` flags override single settings. A persistent compilation
+``--quick`` shrinks everything (steps 50, penetration horizon 100, gym 500 steps, reduced GA, the
+smoke preset's run); the ``--pen-*``/``--gym-steps``/``--ga-*``/``--run-*`` flags override single settings. A persistent compilation
 cache (``JAX_COMPILATION_CACHE_DIR``) makes compile times cache-load times; the JSON records it.
 """
 
@@ -59,7 +67,9 @@ import os
 import platform
 import resource
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -68,6 +78,7 @@ import numpy as np
 from poetjax.jsonable import jsonable
 from poetjax import compile_cache, devices, env, evaluate, ga, morphology, policy, sharding, terrain
 from poetjax import constraints, runfiles, walker
+from poetjax.run.presets import PRESETS
 
 WEIGHT_SCALE = 0.3  # random controllers: policy.init x 0.3, so not every episode dies at once
 DEFAULT_BATCHES = (1, 64, 768, 3072)
@@ -407,6 +418,42 @@ def bench_ga(key: jax.Array, pop_size: int, rollouts: int, max_steps: int, label
     }
 
 
+# --------------------------------------------------------------------------------------------------
+# 5. A run's generations
+# --------------------------------------------------------------------------------------------------
+
+
+def bench_run(preset: str, generations: int, seed: int = 0) -> dict:
+    """The first ``generations`` of a Static run at ``preset`` by the runner itself (``poetjax.train``
+    into a temporary run directory, as ``python -m experiments.static`` runs it): per generation its
+    recorded ``step_seconds``, the wall seconds since the previous one (records and checkpoints
+    included; the first since the call) and env-steps; the median and maximum over 2..G."""
+    import poetjax  # the run library; imported here so the other sections never load it
+
+    marks = [time.perf_counter()]
+    with tempfile.TemporaryDirectory(prefix="poetjax-bench-run-") as tmp:
+        trained = poetjax.train("static", preset=preset, seed=seed, out=Path(tmp) / "run",
+                                overrides={"generations": generations},
+                                progress_fn=lambda gen, rec: marks.append(time.perf_counter()))
+        _, recs = trained
+        saved = trained.config  # its config.json
+    step = [float(r["step_seconds"]) for r in recs]
+    steps = [int(r["env_steps"]) for r in recs]
+    later = step[1:] or step
+    return {
+        "method": "static", "preset": preset, "seed": seed, "generations": len(recs),
+        "pop_size": int(saved["config"]["ga"]["pop_size"]),
+        "rollouts": int(saved["config"]["ga"]["rollouts"]),
+        "max_steps": int(saved["run"]["max_steps"]), "devices": int(saved["options"]["devices"]),
+        "step_seconds": step, "wall_seconds": [b - a for a, b in zip(marks, marks[1:])],
+        "env_steps": steps, "best_fitness": [float(r["best_fitness"]) for r in recs],
+        "first_generation_s": step[0],
+        # generations 2..G: generation 1 also traces, compiles or loads its program
+        "median_step_seconds": float(np.median(later)), "max_step_seconds": max(later),
+        "env_steps_per_s": sum(steps[1:] or steps) / sum(later),
+    }
+
+
 def bench_stages(states: env.WalkerState, weights: jax.Array, reps: int = 10) -> dict:
     """Microseconds per batch of each stage of an env step (one device): every stage is jitted
     alone over the batch (nested stages include what they build on; ``substep`` is one 10 ms
@@ -592,6 +639,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ga-pop", type=_positive, default=None, help="GA pop size (even; 192 / quick 16)")
     p.add_argument("--ga-rollouts", type=_positive, default=None, help="GA rollouts (default 4)")
     p.add_argument("--ga-steps", type=_positive, default=None, help="GA horizon (1000 / quick 100)")
+    p.add_argument("--skip-run", action="store_true", help="skip the run's generations (section 5)")
+    p.add_argument("--run-preset", default=None, choices=PRESETS,
+                   help="preset of the Static run whose generations are timed (paper / quick: smoke)")
+    p.add_argument("--run-generations", type=_positive, default=None,
+                   help="generations of that run (default 11; --quick 2)")
     p.add_argument("--devices-batch", type=_positive, default=None,
                    help="batch of the device section (default 768; --quick: the largest batch)")
     p.add_argument("--devices", type=_positive, default=None,
@@ -709,6 +761,13 @@ def run(args: argparse.Namespace) -> dict:
         res["ga_settings"] = {k: gr[k] for k in ("label", "pop_size", "rollouts", "max_steps",
                                                  "terrain")}
         print(f"[bench] GA ({label}): {gr['seconds_per_generation']:.2f} s/generation", flush=True)
+    res["run"] = None
+    if not args.skip_run:
+        preset = args.run_preset or ("smoke" if args.quick else "paper")
+        rr = bench_run(preset, args.run_generations or (2 if args.quick else 11), args.seed)
+        res["run"] = rr
+        print(f"[bench] Static run ({preset}): median {rr['median_step_seconds']:.2f} s per "
+              f"generation over 2-{rr['generations']}", flush=True)
     res["devices"] = bench_devices(args, k_tp, batches, steps, res)
     res["final_peak_mem_mb"] = peak_mem_mb()
     res["loadavg_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
@@ -793,6 +852,13 @@ def table(res: dict) -> str:
         lines.append(f"GA generation [{ga_r['label']}] P={ga_r['pop_size']} x {ga_r['rollouts']} x "
                      f"{ga_r['max_steps']} steps, flat: {ga_r['seconds_per_generation']:.2f} s "
                      f"(compile {ga_r['compile_s']:.1f} s, 1st call {ga_r['first_call_s']:.2f} s)")
+    rr = res.get("run")
+    if rr is not None:
+        lines.append(f"Static run [{rr['preset']}] P={rr['pop_size']} x {rr['rollouts']} x "
+                     f"{rr['max_steps']} steps, flat, the runner's own generations: median "
+                     f"{rr['median_step_seconds']:.2f} s, at most {rr['max_step_seconds']:.2f} s over "
+                     f"generations 2-{rr['generations']} ({rr['env_steps_per_s']:.0f} env-steps/s; "
+                     f"generation 1 {rr['first_generation_s']:.1f} s)")
     dv = res.get("devices")
     if dv:
         kind = "forced host devices" if dv["host_devices_forced"] else f"{dv['backend']} devices"

@@ -1,4 +1,4 @@
-"""experiments.bench: one tiny end-to-end run (all four sections) whose JSON must be complete and sane.
+"""experiments.bench: one tiny end-to-end run (every section) whose JSON must be complete and sane.
 
 The run (in-process, via ``main()``) traces and compiles six functions; with a warm persistent
 compilation cache (conftest.py: the repository's ``.jax_cache`` unless ``JAX_COMPILATION_CACHE_DIR``
@@ -121,6 +121,27 @@ def test_ga(result):
     assert res["ga_seconds_per_generation"] == g["seconds_per_generation"]
     assert res["ga_settings"] == {"label": "quick (reduced)", "pop_size": 8, "rollouts": 4,
                                   "max_steps": 20, "terrain": "flat"}
+
+
+@pytest.mark.slow
+def test_run_section_times_the_runners_own_generations(result):
+    """Section 5: the smoke preset's Static run by the runner (``--quick``: 2 generations); the
+    figure is generation 2's recorded step, the wall between generations holds each step."""
+    from poetjax.run import presets
+
+    res, stdout = result
+    rr = res["run"]
+    assert (rr["method"], rr["preset"], rr["seed"], rr["generations"]) == ("static", "smoke", 0, 2)
+    assert (rr["pop_size"], rr["rollouts"], rr["max_steps"]) == (8, 4, presets.HORIZON["smoke"])
+    assert len(rr["step_seconds"]) == len(rr["wall_seconds"]) == len(rr["env_steps"]) == 2
+    assert all(w >= s > 0 for w, s in zip(rr["wall_seconds"], rr["step_seconds"]))
+    # a generation: 2P evaluations of 4 episodes, each 1..100 steps
+    assert all(2 * 8 * 4 <= n <= 2 * 8 * 4 * 100 for n in rr["env_steps"])
+    assert rr["median_step_seconds"] == rr["max_step_seconds"] == rr["step_seconds"][1]
+    assert rr["first_generation_s"] == rr["step_seconds"][0]
+    assert rr["env_steps_per_s"] == rr["env_steps"][1] / rr["step_seconds"][1]
+    assert all(math.isfinite(f) for f in rr["best_fitness"])
+    assert "Static run [smoke]" in stdout and "generations 2-2" in stdout
 
 
 def test_level_mix_has_extreme_bodies_and_all_terrains():
