@@ -9,8 +9,8 @@ that wrote it. ``options`` (e.g. the generation limit, checkpoint interval) may 
 The other files: ``metrics.jsonl`` (one JSON object per generation; a record cut by a kill ends
 it), ``checkpoints/`` (orbax, ``poetjax.checkpoint``), ``quarantine/`` (refused checkpoints),
 ``lineage.json``, ``final_population.npz``, ``morphologies.bin`` (``poetjax.analysis.history``),
-``clips/``, ``starts.jsonl`` (one line per start or resume: the generation it started from and
-the machine, ``host``; XLA:CPU's round-off depends on the CPU model, so these say which
+``clips/``, ``starts.jsonl`` (one line per start or resume: the generation it started from, the
+machine, ``host``, and the code, ``poetjax.run.rundir.source``; XLA:CPU's round-off depends on the CPU model, so these say which
 generations reproduce where) and, above a batch of seeds' run directories, ``seeds.json``. The
 run library writes them (``poetjax.run.rundir.RunDir``); the analysis reads them with the
 readers here. Nothing here imports jax, so a program can read a run directory before jax starts.

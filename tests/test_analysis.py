@@ -117,7 +117,8 @@ def test_history_roundtrip_truncate_and_tracked(tmp_path):
 def test_runner_writes_history_and_resume_truncates(tmp_path):
     import jax
 
-    from poetjax.run import train
+    from poetjax import programs
+    from poetjax.run import rundir, train
     from poetjax.analysis import rundirs
 
     d = tmp_path / "st"
@@ -143,10 +144,15 @@ def test_runner_writes_history_and_resume_truncates(tmp_path):
     # every start and resume recorded where it ran: the cut line skipped, the resume's own kept
     starts = runfiles.read_starts(d)
     assert [(s["generation"], s["resumed"]) for s in starts] == [(0, False), (4, True)]
+    src = rundir.source()
+    assert src["commit"] is None or (len(src["commit"]) == 40 and isinstance(src["dirty"], bool))
     for s in starts:
         assert s["cpu"] == runfiles.cpu_model() and s["vector_isa"] == runfiles.vector_isa()
         assert s["backend"] == "cpu" and s["devices"] >= 1 and s["processes"] == 1
         assert s["jax"] == jax.__version__ and s["utc"].endswith("+00:00")
+        # the code they ran at: poetjax's source digest, and its commit in a git checkout
+        assert s["code"] == programs.code_digest()[:16]
+        assert (s["commit"], s["dirty"]) == (src["commit"], src["dirty"])
 
 
 def test_score_in_envs_matches_loop():

@@ -1,5 +1,6 @@
 """The episode queue (``evaluate._run_queue``): slots refilled as episodes end give each episode
-the same result as stepping every episode in lockstep, whatever the slot count."""
+the result it gets in a slot of its own (the same flat batch), and agree with the nested lockstep
+up to round-off. (Other batch widths can round differently: docs/design.md, "Episode queue".)"""
 
 from __future__ import annotations
 

@@ -51,9 +51,33 @@ def record_of(mod, state, metrics: dict) -> dict:
     return rec
 
 
+def source() -> dict:
+    """The code a run's generations run at: ``code``, the digest of poetjax's source and of the jax /
+    jaxlib / brax versions (``programs.code_digest``, 16 hex digits); in a git checkout also its
+    ``commit`` and whether poetjax's files differ from it (``dirty``), else both None."""
+    import subprocess
+
+    import poetjax
+    from poetjax import programs
+
+    root = Path(poetjax.__file__).resolve().parent
+    commit = dirty = None
+    try:
+        git = lambda *a: subprocess.run(["git", "-C", str(root), *a], capture_output=True,
+                                        text=True, timeout=10)
+        head = git("rev-parse", "HEAD")
+        if head.returncode == 0:
+            commit = head.stdout.strip()
+            dirty = bool(git("status", "--porcelain", "--", ".").stdout.strip())
+    except (OSError, subprocess.SubprocessError):  # no git, or it hung: the digest still says it
+        pass
+    return {"code": programs.code_digest()[:16], "commit": commit, "dirty": dirty}
+
+
 def start_entry(generation: int, resumed: bool) -> dict:
     """A starts.jsonl line: the generation this start continues from, the time (UTC), the
-    machine (``runfiles.host``), jax's versions, backend and device and process counts."""
+    machine (``runfiles.host``), the code (``source``), jax's versions, backend and
+    device and process counts."""
     import datetime
 
     import jax
@@ -61,7 +85,7 @@ def start_entry(generation: int, resumed: bool) -> dict:
 
     return {"generation": int(generation), "resumed": bool(resumed),
             "utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            **runfiles.host(), "jax": jax.__version__, "jaxlib": jaxlib.__version__,
+            **runfiles.host(), **source(), "jax": jax.__version__, "jaxlib": jaxlib.__version__,
             "backend": jax.default_backend(), "devices": jax.device_count(),
             "processes": jax.process_count()}
 
