@@ -75,6 +75,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import poetjax
 from poetjax.jsonable import jsonable
 from poetjax import compile_cache, devices, env, evaluate, ga, morphology, policy, sharding, terrain
 from poetjax import constraints, runfiles, walker
@@ -418,42 +419,6 @@ def bench_ga(key: jax.Array, pop_size: int, rollouts: int, max_steps: int, label
     }
 
 
-# --------------------------------------------------------------------------------------------------
-# 5. A run's generations
-# --------------------------------------------------------------------------------------------------
-
-
-def bench_run(preset: str, generations: int, seed: int = 0) -> dict:
-    """The first ``generations`` of a Static run at ``preset`` by the runner itself (``poetjax.train``
-    into a temporary run directory, as ``python -m experiments.static`` runs it): per generation its
-    recorded ``step_seconds``, the wall seconds since the previous one (records and checkpoints
-    included; the first since the call) and env-steps; the median and maximum over 2..G."""
-    import poetjax  # the run library; imported here so the other sections never load it
-
-    marks = [time.perf_counter()]
-    with tempfile.TemporaryDirectory(prefix="poetjax-bench-run-") as tmp:
-        trained = poetjax.train("static", preset=preset, seed=seed, out=Path(tmp) / "run",
-                                overrides={"generations": generations},
-                                progress_fn=lambda gen, rec: marks.append(time.perf_counter()))
-        _, recs = trained
-        saved = trained.config  # its config.json
-    step = [float(r["step_seconds"]) for r in recs]
-    steps = [int(r["env_steps"]) for r in recs]
-    later = step[1:] or step
-    return {
-        "method": "static", "preset": preset, "seed": seed, "generations": len(recs),
-        "pop_size": int(saved["config"]["ga"]["pop_size"]),
-        "rollouts": int(saved["config"]["ga"]["rollouts"]),
-        "max_steps": int(saved["run"]["max_steps"]), "devices": int(saved["options"]["devices"]),
-        "step_seconds": step, "wall_seconds": [b - a for a, b in zip(marks, marks[1:])],
-        "env_steps": steps, "best_fitness": [float(r["best_fitness"]) for r in recs],
-        "first_generation_s": step[0],
-        # generations 2..G: generation 1 also traces, compiles or loads its program
-        "median_step_seconds": float(np.median(later)), "max_step_seconds": max(later),
-        "env_steps_per_s": sum(steps[1:] or steps) / sum(later),
-    }
-
-
 def bench_stages(states: env.WalkerState, weights: jax.Array, reps: int = 10) -> dict:
     """Microseconds per batch of each stage of an env step (one device): every stage is jitted
     alone over the batch (nested stages include what they build on; ``substep`` is one 10 ms
@@ -548,7 +513,41 @@ def bench_stages(states: env.WalkerState, weights: jax.Array, reps: int = 10) ->
 
 
 # --------------------------------------------------------------------------------------------------
-# 5. Devices
+# 5. A run's generations
+# --------------------------------------------------------------------------------------------------
+
+
+def bench_run(preset: str, generations: int, seed: int = 0) -> dict:
+    """The first ``generations`` of a Static run at ``preset`` by the runner itself (``poetjax.train``
+    into a temporary run directory, as ``python -m experiments.static`` runs it): per generation its
+    recorded ``step_seconds``, the wall seconds since the previous one (records and checkpoints
+    included; the first since the call) and env-steps; the median and maximum over 2..G."""
+    marks = [time.perf_counter()]
+    with tempfile.TemporaryDirectory(prefix="poetjax-bench-run-") as tmp:
+        trained = poetjax.train("static", preset=preset, seed=seed, out=Path(tmp) / "run",
+                                overrides={"generations": generations},
+                                progress_fn=lambda gen, rec: marks.append(time.perf_counter()))
+        _, recs = trained
+        saved = trained.config  # its config.json
+    step = [float(r["step_seconds"]) for r in recs]
+    steps = [int(r["env_steps"]) for r in recs]
+    later = step[1:] or step
+    return {
+        "method": "static", "preset": preset, "seed": seed, "generations": len(recs),
+        "pop_size": int(saved["config"]["ga"]["pop_size"]),
+        "rollouts": int(saved["config"]["ga"]["rollouts"]),
+        "max_steps": int(saved["run"]["max_steps"]), "devices": int(saved["options"]["devices"]),
+        "step_seconds": step, "wall_seconds": [b - a for a, b in zip(marks, marks[1:])],
+        "env_steps": steps, "best_fitness": [float(r["best_fitness"]) for r in recs],
+        "first_generation_s": step[0],
+        # generations 2..G: generation 1 also traces, compiles or loads its program
+        "median_step_seconds": float(np.median(later)), "max_step_seconds": max(later),
+        "env_steps_per_s": sum(steps[1:] or steps) / sum(later),
+    }
+
+
+# --------------------------------------------------------------------------------------------------
+# 6. Devices
 # --------------------------------------------------------------------------------------------------
 
 
@@ -775,7 +774,7 @@ def run(args: argparse.Namespace) -> dict:
 
 
 def bench_devices(args, key, batches, steps, res) -> dict | None:
-    """Section 5: {"batch", "backend", "by_devices": {n: env-steps/s}, "per_device": {n: ...}}."""
+    """Section 6: {"batch", "backend", "by_devices": {n: env-steps/s}, "per_device": {n: ...}}."""
     batch = args.devices_batch or (max(batches) if args.quick else RATIO_BATCH)
     backend = jax.default_backend()
     by, per = {}, {}

@@ -167,7 +167,7 @@ def test_cli_rejects_bad_batches():
 
 @pytest.mark.slow
 def test_device_section_compares_one_and_forced_host_devices(result):
-    """Section 5 on the CPU: the batch split over 2 forced host devices (a subprocess) against
+    """Section 6 on the CPU: the batch split over 2 forced host devices (a subprocess) against
     the one-device figure of section 1 at the same batch."""
     res, stdout = result
     dv = res["devices"]
