@@ -163,7 +163,7 @@ def test_report_matches_generations_refuses_unequal_runs_and_names_the_tracked_s
     assert run_rows["static"]["tracked_switch"] is None
 
 
-def test_a_study_run_stopped_by_a_signal_keeps_its_time(tmp_path, monkeypatch):
+def test_a_study_run_stopped_by_a_signal_keeps_its_time(tmp_path, monkeypatch, capsys):
     """SIGTERM ends ``train`` with SystemExit(143) after saving a checkpoint; the study still adds
     the run's time, generations and evaluations to study.json before the exit goes on."""
     import signal
@@ -190,8 +190,24 @@ def test_a_study_run_stopped_by_a_signal_keeps_its_time(tmp_path, monkeypatch):
     assert runfiles.status(out / "static-seed0") == "unfinished"
     first = entry["seconds"]
     monkeypatch.setattr(study, "train", real)  # rerun: resumed to the 4 generations, time added
-    study.run(out=out, seeds=[0], methods=["static"], preset="smoke", generations=4,
+    capsys.readouterr()
+    study.run(out=out, seeds=[0], methods=["static", "rri"], preset="smoke", generations=4,
               evaluation="stand-in")
+    said = capsys.readouterr().out
+    # before each run: where it stands and the time left at study.json's seconds per generation
+    # (RRI has none yet: it takes the other runs' rate)
+    per_gen = first / 3
+    assert (f"[study] run 1 of 2: {out / 'static-seed0'}: generation 3 of 4, resuming; about "
+            f"{loop.fmt_duration(per_gen * (1 + 4))} left for this call's 2 run(s) to go") in said
+    assert f"[study] run 2 of 2: {out / 'rri-seed0'}: starting; about " in said
+    assert study.left_seconds({"runs": {}}, [("static", 0, 4)]) is None
+    log = {"runs": {"a": {"method": "static", "seconds": 30.0, "generations": 3},
+                    "b": {"method": "poet", "seconds": 20.0, "generations": 1},
+                    "c": {"method": "rri", "seconds": 5.0, "generations": 0}}}
+    assert study.seconds_per_generation(log) == {"static": 10.0, "poet": 20.0, "*": 12.5}
+    # each method at its own rate, RRI (no generation yet) at all runs' rate, a run past its
+    # length costs nothing
+    assert study.left_seconds(log, [("static", 1, 4), ("rri", 0, 2), ("poet", 5, 4)]) == 55.0
     entry = json.loads((out / "study.json").read_text())["runs"]["static-seed0"]
     assert entry["generations"] == 4 and entry["seconds"] > first
     assert runfiles.status(out / "static-seed0") == "finished"
