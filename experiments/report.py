@@ -17,7 +17,9 @@ over one matched generation window (report.md names it); runs of unequal length 
 (``--allow-unequal``: reported, flagged, without the suites). Each run's suite scores are kept in
 ``REPORT_DIR/scores/`` (``poetjax.analysis.score_store``): scoring a study at the cpu preset takes
 hours, so a report killed midway, or run again, scores only the runs it does not hold for the same
-program, input and machine (delete ``scores/`` to score everything again).
+program, input and machine (delete ``scores/`` to score everything again). ``--scores-only``
+scores the given runs into ``REPORT_DIR/scores/`` and writes nothing else: a study's finished
+runs can be scored while the others still run, and the full report then loads their scores.
 """
 
 from __future__ import annotations
@@ -65,6 +67,9 @@ def main(argv=None) -> dict:
     for name, (default, _, what) in INT_FLAGS.items():
         ap.add_argument("--" + name.replace("_", "-"), type=int, default=default,
                         help=f"{what} (default: {NONE_DEFAULTS.get(name, default)})")
+    ap.add_argument("--scores-only", action="store_true",
+                    help="only score the runs' suites into OUT/scores (nothing else written), for "
+                         "a report of more runs to load later")
     ap.add_argument("--allow-unequal", action="store_true",
                     help="report runs of unequal length anyway (flagged; every measure over the "
                          "common generation window; the suites are not measured)")
@@ -80,6 +85,15 @@ def main(argv=None) -> dict:
                               eval_seed=args.eval_seed, allow_unequal=args.allow_unequal,
                               clip_steps=args.clip_steps, clip_populations=args.clip_populations)
     t0 = time.perf_counter()
+    if args.scores_only:
+        try:
+            recs = report.score_ahead(runs, args.out, report.run_eval_fn, cfg)
+        except ValueError as e:
+            raise SystemExit(str(e)) from None
+        print(f"[report] scores of {len(runs)} run(s) in {Path(args.out) / report.SCORES_DIR} in "
+              f"{time.perf_counter() - t0:.0f} s (" + ", ".join(
+                  f"{Path(r['run']).name} {r['suite']} {r['source']}" for r in recs) + ")")
+        return {"scoring": recs}
     try:
         res = report.build(runs, args.out, report.run_eval_fn, cfg)
     except ValueError as e:

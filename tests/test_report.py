@@ -3,6 +3,7 @@ tiny stand-in-evaluation runs."""
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -289,6 +290,20 @@ def test_a_killed_report_scores_only_what_it_does_not_hold(tmp_path):
     other = dataclasses.replace(cfg, eval_seed=1)
     _, _, recs3 = report.score_suites(groups, run_eval_fn, other, lambda *_: None, store)
     assert all("stored for another program, input or machine" in r["source"] for r in recs3)
+    # scored ahead (``--scores-only``): the suites into REPORT/scores and nothing else; a full
+    # report of the same runs and suites then loads every one
+    from experiments import report as report_cli
+
+    ahead = tmp_path / "ahead"
+    got = report_cli.main([str(d) for d in dirs] + ["--out", str(ahead), "--scores-only",
+                                                    "--per-category", "2", "--local-per-class", "2"])
+    assert [p.name for p in ahead.iterdir()] == [report.SCORES_DIR]
+    assert [(Path(r["run"]).name, r["suite"], r["source"]) for r in got["scoring"]] == [
+        (d.name, suite, "scored (not stored)") for d in dirs for suite in ("global", "local")]
+    res = report.build(dirs, ahead, run_eval_fn, dataclasses.replace(cfg, clip_steps=0),
+                       log=lambda *_: None)
+    assert [r["source"] for r in res["scoring"]] == ["stored"] * 4
+    np.testing.assert_array_equal(res["generalisation"]["flat"]["static"], plain["flat"]["static"])
     # the digest covers the machine: another CPU's stored scores are not used
     h = score_store.machine()
     assert score_store.digest("p", [np.zeros(2)], h) != score_store.digest(

@@ -191,6 +191,21 @@ def run_eval_fn(run: rundirs.Run):
     return stand_in.eval_fn_for(run.evaluation, run.rollouts, run.max_steps, jax.device_count())
 
 
+def score_ahead(run_dirs, out_dir, eval_fn_for=run_eval_fn, cfg: ReportConfig = ReportConfig(),
+                log=print) -> list[dict]:
+    """Only the suites: score ``run_dirs``' final populations into ``out_dir / SCORES_DIR`` (what
+    ``build`` keeps there, for the same ``cfg``), writing nothing else, so a study's finished runs
+    are scored while others still run and the full report loads their scores. Returns
+    ``score_suites``' records (run, suite, source, seconds)."""
+    runs = [rundirs.load(d) for d in run_dirs]
+    if not runs:
+        raise ValueError("report: no run directories given")
+    groups = rundirs.by_method(runs)
+    store = Path(out_dir) / SCORES_DIR
+    store.mkdir(parents=True, exist_ok=True)
+    return score_suites(groups, eval_fn_for, cfg, log, store)[2]
+
+
 def build(run_dirs, out_dir, eval_fn_for=run_eval_fn, cfg: ReportConfig = ReportConfig(),
           log=print, strips: bool = True) -> dict:
     """Write FIGURES, report.md and results.json for ``run_dirs`` to ``out_dir``; returns the
