@@ -54,8 +54,9 @@ Sections (each in one process, one after the other):
    every local device, with the per-device throughput.
 
 ``--quick`` shrinks everything (steps 50, penetration horizon 100, gym 500 steps, reduced GA, the
-smoke preset's run); the ``--pen-*``/``--gym-steps``/``--ga-*``/``--run-*`` flags override single settings. A persistent compilation
-cache (``JAX_COMPILATION_CACHE_DIR``) makes compile times cache-load times; the JSON records it.
+smoke preset's run); the ``--pen-*``/``--gym-steps``/``--ga-*``/``--run-*`` flags override single
+settings. A persistent compilation cache (``JAX_COMPILATION_CACHE_DIR``) makes compile times
+cache-load times; the JSON records it.
 """
 
 from __future__ import annotations

@@ -61,10 +61,13 @@ def source() -> dict:
     from poetjax import programs
 
     root = Path(poetjax.__file__).resolve().parent
+
+    def git(*args):
+        return subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True,
+                              timeout=10)
+
     commit = dirty = None
     try:
-        git = lambda *a: subprocess.run(["git", "-C", str(root), *a], capture_output=True,
-                                        text=True, timeout=10)
         head = git("rev-parse", "HEAD")
         if head.returncode == 0:
             commit = head.stdout.strip()
