@@ -191,19 +191,22 @@ def run_eval_fn(run: rundirs.Run):
     return stand_in.eval_fn_for(run.evaluation, run.rollouts, run.max_steps, jax.device_count())
 
 
+def _load_runs(run_dirs) -> list:
+    """The runs of ``run_dirs`` (``rundirs.load``); ValueError when there are none."""
+    runs = [rundirs.load(d) for d in run_dirs]
+    if not runs:
+        raise ValueError("report: no run directories given")
+    return runs
+
+
 def score_ahead(run_dirs, out_dir, eval_fn_for=run_eval_fn, cfg: ReportConfig = ReportConfig(),
                 log=print) -> list[dict]:
     """Only the suites: score ``run_dirs``' final populations into ``out_dir / SCORES_DIR`` (what
     ``build`` keeps there, for the same ``cfg``), writing nothing else, so a study's finished runs
     are scored while others still run and the full report loads their scores. Returns
     ``score_suites``' records (run, suite, source, seconds)."""
-    runs = [rundirs.load(d) for d in run_dirs]
-    if not runs:
-        raise ValueError("report: no run directories given")
-    groups = rundirs.by_method(runs)
-    store = Path(out_dir) / SCORES_DIR
-    store.mkdir(parents=True, exist_ok=True)
-    return score_suites(groups, eval_fn_for, cfg, log, store)[2]
+    groups = rundirs.by_method(_load_runs(run_dirs))
+    return score_suites(groups, eval_fn_for, cfg, log, Path(out_dir) / SCORES_DIR)[2]
 
 
 def build(run_dirs, out_dir, eval_fn_for=run_eval_fn, cfg: ReportConfig = ReportConfig(),
@@ -213,9 +216,7 @@ def build(run_dirs, out_dir, eval_fn_for=run_eval_fn, cfg: ReportConfig = Report
     ``eval_fn_for(run) -> EvalFn`` (default ``run_eval_fn``)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    runs = [rundirs.load(d) for d in run_dirs]
-    if not runs:
-        raise ValueError("report: no run directories given")
+    runs = _load_runs(run_dirs)
     fakes = {r.fake_eval for r in runs}
     if len(fakes) > 1:
         raise ValueError("report: mixing stand-in (--evaluation stand-in) runs with physics ones: "
@@ -387,7 +388,6 @@ def score_suites(groups, eval_fn_for, cfg, log=print, store_dir=None):
     loc_data = {k: {m: np.concatenate([s[k] for s in loc_scores[m]]) for m in groups}
                 for k in cfg.local_counts}
     return gen_data, loc_data, records
-
 
 
 def _lineage_pictures(groups, out: Path, log) -> list[dict]:
