@@ -11,7 +11,7 @@ feature maps and QD grids, global and local generalisation, the morphology strip
 per method (``walker_<method>.gif``: the best walker of its first run's populations, real physics;
 ``--clip-steps 0`` for none) and the environment lineage of each POET run
 (``lineage_<method>-seed<s>.png``). Every flag is checked before any work. Each run is scored with
-its own evaluation (``poetjax.analysis.report.run_eval_fn``: the physics of its config, or the
+its own evaluation (``poetjax.analysis.suite_scores.run_eval_fn``: the physics of its config, or the
 stand-in for ``--evaluation stand-in`` runs, which the report then says). Every measure is taken
 over one matched generation window (report.md names it); runs of unequal length are refused
 (``--allow-unequal``: reported, flagged, without the suites). Each run's suite scores are kept in
@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 
 from poetjax import compile_cache, devices, quiet
-from poetjax.analysis import report, rundirs, suites
+from poetjax.analysis import report, rundirs, suite_scores, suites
 
 # flag -> (default, smallest value, what it is); each is refused below it before any work
 INT_FLAGS = {"per_category": (10, 1, "environments per suite category"),
@@ -87,15 +87,16 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     if args.scores_only:
         try:
-            recs = report.score_ahead(runs, args.out, report.run_eval_fn, cfg)
+            recs = report.score_ahead(runs, args.out, suite_scores.run_eval_fn, cfg)
         except ValueError as e:
             raise SystemExit(str(e)) from None
-        print(f"[report] scores of {len(runs)} run(s) in {Path(args.out) / report.SCORES_DIR} in "
+        store = Path(args.out) / suite_scores.SCORES_DIR
+        print(f"[report] scores of {len(runs)} run(s) in {store} in "
               f"{time.perf_counter() - t0:.0f} s (" + ", ".join(
                   f"{Path(r['run']).name} {r['suite']} {r['source']}" for r in recs) + ")")
         return {"scoring": recs}
     try:
-        res = report.build(runs, args.out, report.run_eval_fn, cfg)
+        res = report.build(runs, args.out, suite_scores.run_eval_fn, cfg)
     except ValueError as e:
         raise SystemExit(str(e)) from None
     print(f"[report] done in {time.perf_counter() - t0:.0f} s: {Path(args.out) / 'report.md'}")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from poetjax import runfiles
-from poetjax.analysis import report, rundirs
+from poetjax.analysis import report, rundirs, suite_scores
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -61,7 +61,7 @@ def test_study_then_report_end_to_end(tmp_path):
     # each run's two suites scored by this report and kept in REPORT/scores (score_store)
     assert [(r["run"], r["suite"], r["source"]) for r in results["scoring"]] == [
         (str(d), s, "scored (not stored)") for d in dirs for s in ("global", "local")]
-    assert sorted(p.name for p in (rep / report.SCORES_DIR).iterdir()) == sorted(
+    assert sorted(p.name for p in (rep / suite_scores.SCORES_DIR).iterdir()) == sorted(
         f"{d.name}.{s}.npz" for d in dirs for s in ("global", "local"))
     assert "Suite scores: 4 (run, suite) sets, 4 scored by this report in" in md
     # final diversity is the tracked (flat-pair) population's, as logged in metrics.jsonl
@@ -101,7 +101,7 @@ def test_report_matches_generations_refuses_unequal_runs_and_names_the_tracked_s
     POET run evicts its root pair (4 pairs at most), and the report says from which generation the
     tracked pair is another one."""
     from poetjax.run import train
-    from poetjax.analysis.report import run_eval_fn as eval_fn_for
+    from poetjax.analysis.suite_scores import run_eval_fn as eval_fn_for
     from poetjax.analysis import diversity, matching
 
     poet_dir, static_dir = tmp_path / "poet-seed0", tmp_path / "static-seed0"
@@ -117,7 +117,7 @@ def test_report_matches_generations_refuses_unequal_runs_and_names_the_tracked_s
     runs = [rundirs.load(d) for d in dirs]
     with pytest.raises(ValueError, match=r"the generalisation suites \(scored on final "
                                          r"populations\) needs runs of equal length"):
-        report.score_suites(rundirs.by_method(runs), eval_fn_for, report.ReportConfig())
+        suite_scores.score_suites(rundirs.by_method(runs), eval_fn_for, report.ReportConfig())
     assert not (tmp_path / "r0" / "report.md").exists()
 
     cfg = report.ReportConfig(allow_unequal=True, grid_bins=8)
@@ -241,7 +241,7 @@ def test_a_killed_report_scores_only_what_it_does_not_hold(tmp_path):
     scores only the second run, and its scores equal an unstored report's bit for bit. A damaged
     file, or another suite key, is scored again, never trusted."""
     from poetjax.analysis import score_store, suites
-    from poetjax.analysis.report import run_eval_fn
+    from poetjax.analysis.suite_scores import run_eval_fn
     from poetjax.run import train
 
     dirs = [tmp_path / f"static-seed{s}" for s in (0, 1)]
@@ -250,7 +250,7 @@ def test_a_killed_report_scores_only_what_it_does_not_hold(tmp_path):
                               "--seed", str(s), "--out", str(d)])
     groups = rundirs.by_method([rundirs.load(d) for d in dirs])
     cfg = report.ReportConfig(suite=suites.SuiteConfig(per_category=2), local_per_class=2)
-    store = tmp_path / "rep" / report.SCORES_DIR
+    store = tmp_path / "rep" / suite_scores.SCORES_DIR
 
     class Killed(Exception):
         pass
@@ -264,14 +264,15 @@ def test_a_killed_report_scores_only_what_it_does_not_hold(tmp_path):
         return run_eval_fn(run)
 
     with pytest.raises(Killed):
-        report.score_suites(groups, dies_at_the_second_run, cfg, lambda *_: None, store)
+        suite_scores.score_suites(groups, dies_at_the_second_run, cfg, lambda *_: None, store)
     assert sorted(p.name for p in store.iterdir()) == ["static-seed0.global.npz",
                                                        "static-seed0.local.npz"]
-    gen, loc, recs = report.score_suites(groups, run_eval_fn, cfg, lambda *_: None, store)
+    gen, loc, recs = suite_scores.score_suites(groups, run_eval_fn, cfg, lambda *_: None, store)
     assert [(r["suite"], r["source"]) for r in recs] == [
         ("global", "stored"), ("local", "stored"),
         ("global", "scored (not stored)"), ("local", "scored (not stored)")]
-    plain, plain_loc, plain_recs = report.score_suites(groups, run_eval_fn, cfg, lambda *_: None)
+    plain, plain_loc, plain_recs = suite_scores.score_suites(groups, run_eval_fn, cfg,
+                                                             lambda *_: None)
     assert {r["source"] for r in plain_recs} == {"scored"}
     for c in suites.CATEGORIES:
         assert len(gen[c]["static"]) == 2 * 2
@@ -279,16 +280,16 @@ def test_a_killed_report_scores_only_what_it_does_not_hold(tmp_path):
     for k in cfg.local_counts:
         np.testing.assert_array_equal(loc[k]["static"], plain_loc[k]["static"])
     # a third report loads all four; a truncated file and another eval seed score again
-    _, _, again = report.score_suites(groups, run_eval_fn, cfg, lambda *_: None, store)
+    _, _, again = suite_scores.score_suites(groups, run_eval_fn, cfg, lambda *_: None, store)
     assert {r["source"] for r in again} == {"stored"}
     damaged = store / "static-seed1.local.npz"
     damaged.write_bytes(damaged.read_bytes()[:40])
-    _, loc2, recs2 = report.score_suites(groups, run_eval_fn, cfg, lambda *_: None, store)
+    _, loc2, recs2 = suite_scores.score_suites(groups, run_eval_fn, cfg, lambda *_: None, store)
     assert [r["source"].split(" (")[0] for r in recs2] == ["stored", "stored", "stored", "scored"]
     assert "unreadable" in recs2[3]["source"]
     np.testing.assert_array_equal(loc2[8]["static"], plain_loc[8]["static"])
     other = dataclasses.replace(cfg, eval_seed=1)
-    _, _, recs3 = report.score_suites(groups, run_eval_fn, other, lambda *_: None, store)
+    _, _, recs3 = suite_scores.score_suites(groups, run_eval_fn, other, lambda *_: None, store)
     assert all("stored for another program, input or machine" in r["source"] for r in recs3)
     # scored ahead (``--scores-only``): the suites into REPORT/scores and nothing else; a full
     # report of the same runs and suites then loads every one
@@ -297,7 +298,7 @@ def test_a_killed_report_scores_only_what_it_does_not_hold(tmp_path):
     ahead = tmp_path / "ahead"
     got = report_cli.main([str(d) for d in dirs] + ["--out", str(ahead), "--scores-only",
                                                     "--per-category", "2", "--local-per-class", "2"])
-    assert [p.name for p in ahead.iterdir()] == [report.SCORES_DIR]
+    assert [p.name for p in ahead.iterdir()] == [suite_scores.SCORES_DIR]
     assert [(Path(r["run"]).name, r["suite"], r["source"]) for r in got["scoring"]] == [
         (d.name, suite, "scored (not stored)") for d in dirs for suite in ("global", "local")]
     res = report.build(dirs, ahead, run_eval_fn, dataclasses.replace(cfg, clip_steps=0),

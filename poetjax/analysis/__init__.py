@@ -12,6 +12,7 @@ evaluates populations with an ``EvalFn``) and ``figures`` (matplotlib, Agg):
 * ``stats``         Mann-Whitney U, Bonferroni correction, star notation.
 * ``rundirs``       reading a run directory (config, metrics, final population, history).
 * ``matching``      the matched generation window of a set of runs; the tracked pair's switch.
+* ``suite_scores``  every run's scores in the global and local suites, kept in ``REPORT/scores``.
 * ``figures``       the study's figures; ``report`` builds figures + report.md from run dirs.
 
 Submodules are imported on demand (``from poetjax.analysis import diversity``) so that the runner's
