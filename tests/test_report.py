@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from poetjax import runfiles
+from poetjax import durations, runfiles
 from poetjax.analysis import report, rundirs, suite_scores
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -199,7 +199,7 @@ def test_a_study_run_stopped_by_a_signal_keeps_its_time(tmp_path, monkeypatch, c
     # (RRI has none yet: it takes the other runs' rate)
     per_gen = first / 3
     assert (f"[study] run 1 of 2: {out / 'static-seed0'}: generation 3 of 4, resuming; about "
-            f"{loop.fmt_duration(per_gen * (1 + 4))} left for this call's 2 run(s) to go") in said
+            f"{durations.fmt_duration(per_gen * (1 + 4))} left for this call's 2 run(s) to go") in said
     assert f"[study] run 2 of 2: {out / 'rri-seed0'}: starting; about " in said
     assert study.left_seconds({"runs": {}}, [("static", 0, 4)]) is None
     log = {"runs": {"a": {"method": "static", "seconds": 30.0, "generations": 3},

@@ -19,7 +19,7 @@ import numpy as np
 
 from poetjax import stand_in
 from poetjax.analysis import matching, rundirs, scoring, suites
-from poetjax.run.loop import fmt_duration
+from poetjax.durations import fmt_duration
 
 SCORES_DIR = "scores"  # REPORT/scores/<run>.<suite>.npz: each run's suite scores (score_store)
 

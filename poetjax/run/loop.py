@@ -22,6 +22,7 @@ from typing import Callable
 import jax
 
 from poetjax import runfiles
+from poetjax.durations import fmt_duration
 from poetjax.run import processes, watchdog
 
 LONG_RUN_S = 15 * 60
@@ -42,15 +43,6 @@ def reached(mod, state, budget, generations) -> str | None:
     if budget is not None and int(mod.evaluations(state)) >= budget:
         return "budget"
     return None
-
-
-def fmt_duration(s: float) -> str:
-    if not math.isfinite(s):
-        return "?"
-    s = int(round(s))
-    h, rem = divmod(s, 3600)
-    m, sec = divmod(rem, 60)
-    return f"{h}h{m:02d}m" if h else (f"{m}m{sec:02d}s" if m else f"{sec}s")
 
 
 def _fmt(x, spec=".2f") -> str:

@@ -24,7 +24,7 @@ import jax
 from poetjax import optimizers, runfiles
 from poetjax.methods import METHODS
 from poetjax.run import presets
-from poetjax.run.loop import fmt_duration
+from poetjax.durations import fmt_duration
 from poetjax.run.train import train
 
 STUDY_METHODS = ("static", "rri", "poet")
