@@ -56,7 +56,10 @@ Sections (each in one process, one after the other):
 ``--quick`` shrinks everything (steps 50, penetration horizon 100, gym 500 steps, reduced GA, the
 smoke preset's run); the ``--pen-*``/``--gym-steps``/``--ga-*``/``--run-*`` flags override single
 settings. A persistent compilation cache (``JAX_COMPILATION_CACHE_DIR``) makes compile times
-cache-load times; the JSON records it.
+cache-load times; the JSON records it. ``compiles`` in the JSON: every XLA program this process
+built (``poetjax.compile_log.recording``), per section (``throughput``, ``all_cores``, ``stages``,
+``penetration``, ``gym``, ``ga``, ``run``, ``devices``) and in all: how many were compiled and how
+many loaded from the cache, the seconds compiling and tracing + lowering, the dearest programs.
 """
 
 from __future__ import annotations
@@ -78,8 +81,8 @@ import numpy as np
 
 import poetjax
 from poetjax.jsonable import jsonable
-from poetjax import compile_cache, devices, env, evaluate, ga, morphology, policy, sharding, terrain
-from poetjax import constraints, runfiles, walker
+from poetjax import compile_cache, compile_log, devices, env, evaluate, ga, morphology, policy
+from poetjax import constraints, runfiles, sharding, terrain, walker
 from poetjax.run.presets import PRESETS
 
 WEIGHT_SCALE = 0.3  # random controllers: policy.init x 0.3, so not every episode dies at once
@@ -657,7 +660,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def run(args: argparse.Namespace) -> dict:
+def run(args: argparse.Namespace, mark=lambda section: None) -> dict:
+    """Every section the arguments ask for; ``mark(name)`` is called as each section starts
+    (``main`` splits its compile records by them)."""
     backend = jax.default_backend()
     batches = args.batches
     if batches is None:
@@ -683,6 +688,7 @@ def run(args: argparse.Namespace) -> dict:
     res["throughput"] = {}
     ratio_batch = RATIO_BATCH if RATIO_BATCH in batches else max(batches)
     ratio_prog: dict = {}  # the ratio batch's compiled program, for the rounds paired with gym
+    mark("throughput")
     all_states, all_weights = lockstep_levels(k_tp, max(batches))
     for b in batches:
         states, weights = jax.tree.map(lambda x: x[:b], (all_states, all_weights))
@@ -695,6 +701,7 @@ def run(args: argparse.Namespace) -> dict:
     n_dev = jax.local_device_count()
     res["all_cores"] = {"devices": n_dev, "throughput": {}}
     if n_dev > 1 and not args.quick:
+        mark("all_cores")
         for b in ALL_CORE_BATCHES:
             r = bench_sharded(k_tp, _per_devices(b, n_dev), steps,
                               ratio_prog if b == ratio_batch else None)
@@ -704,6 +711,7 @@ def run(args: argparse.Namespace) -> dict:
     res["env_steps_per_s_all_cores"] = {k: v["env_steps_per_s"]
                                         for k, v in res["all_cores"]["throughput"].items()}
     if str(RATIO_BATCH) in tp and not args.quick:
+        mark("stages")
         st = jax.tree.map(lambda x: x[:RATIO_BATCH], all_states)
         res["stages"] = bench_stages(st, all_weights[:RATIO_BATCH])
         print("[bench] stages (us per batch of 768): " + ", ".join(
@@ -711,6 +719,7 @@ def run(args: argparse.Namespace) -> dict:
     res["compile_s"] = {k: v["compile_s"] for k, v in tp.items()}
     res["peak_mem_mb"] = {k: v["peak_mem_mb"] for k, v in tp.items()}
 
+    mark("penetration")
     for name, mix in MIXES.items():  # "penetration": the flat mix, as before
         pen = bench_penetration(jax.random.fold_in(k_pen, len(res.get("mixes", {}))),
                                 args.pen_batch, pen_steps, mix)
@@ -735,6 +744,7 @@ def run(args: argparse.Namespace) -> dict:
         res["ratio_vs_gymnasium_machine"] = None
     else:
         # poetjax's ratio-batch program (all cores where run) and gymnasium in alternating rounds
+        mark("gym")
         g = bench_gym(k_gym, gym_steps, args.seed, between=ratio_prog.get("rate"))
         res["gym"] = g
         res["gym_env_steps_per_s"] = g["env_steps_per_s"]
@@ -754,6 +764,7 @@ def run(args: argparse.Namespace) -> dict:
         res["ga_seconds_per_generation"] = None
         res["ga_settings"] = None
     else:
+        mark("ga")
         label = ga_label(ga_pop, ga_rollouts, ga_steps, args.quick)
         gr = bench_ga(k_ga, ga_pop, ga_rollouts, ga_steps, label, jax.device_count())
         res["ga"] = gr
@@ -763,11 +774,13 @@ def run(args: argparse.Namespace) -> dict:
         print(f"[bench] GA ({label}): {gr['seconds_per_generation']:.2f} s/generation", flush=True)
     res["run"] = None
     if not args.skip_run:
+        mark("run")
         preset = args.run_preset or ("smoke" if args.quick else "paper")
         rr = bench_run(preset, args.run_generations or (2 if args.quick else 11), args.seed)
         res["run"] = rr
         print(f"[bench] Static run ({preset}): median {rr['median_step_seconds']:.2f} s per "
               f"generation over 2-{rr['generations']}", flush=True)
+    mark("devices")
     res["devices"] = bench_devices(args, k_tp, batches, steps, res)
     res["final_peak_mem_mb"] = peak_mem_mb()
     res["loadavg_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
@@ -800,6 +813,35 @@ def bench_devices(args, key, batches, steps, res) -> dict | None:
     print("[bench] devices: " + ", ".join(f"{n} -> {v:.0f} env-steps/s" for n, v in by.items())
           + f" at batch {batch}", flush=True)
     return out
+
+
+SECTION_TOP = 5  # programs listed per section in ``compiles``, dearest first
+
+
+def compile_sections(records: list[dict], marks: list[tuple[str, int]]) -> dict:
+    """``compiles`` of the JSON: this process's XLA builds (``compile_log.recording``) split at
+    ``marks`` ((section, records before it); any before the first mark are ``setup``), per
+    section and in all: builds, compiles, cache loads, seconds compiling and tracing + lowering,
+    and per section its ``SECTION_TOP`` dearest programs (``compile_log.summarise``)."""
+    def totals(recs):
+        per = compile_log.summarise(recs)
+        return {"builds": len(recs), "compiles": sum(r["compiles"] for r in per),
+                "cache_loads": sum(r["cache_hits"] for r in per),
+                "compile_s": round(sum(r["compile_s"] for r in per), 3),
+                "trace_lower_s": round(sum(r["trace_lower_s"] for r in per), 3)}, per
+
+    if not marks or marks[0][1] > 0:  # builds before the first section: their own row
+        marks = [("setup", 0)] + list(marks)
+    sections = {}
+    ends = [i for _, i in marks[1:]] + [len(records)]
+    for (name, start), end in zip(marks, ends):
+        t, per = totals(records[start:end])
+        t["programs"] = [{k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()}
+                         for r in per[:SECTION_TOP]]
+        sections[name] = t
+    return {**totals(records)[0], "sections": sections,
+            "note": "this process's builds (the devices section's subprocess not included); "
+                    "cache_loads are persistent-cache hits"}
 
 
 def _ms(v):
@@ -865,6 +907,13 @@ def table(res: dict) -> str:
         lines.append(f"devices ({kind}, batch {dv['batch']}): " + ", ".join(
             f"{n}: {v:.0f} env-steps/s ({dv['per_device'][n]:.0f} per device)"
             for n, v in dv["by_devices"].items()))
+    cp = res.get("compiles")
+    if cp:
+        lines.append(f"compiling: {cp['compiles']} programs compiled, {cp['cache_loads']} loaded from "
+                     f"the cache, {cp['compile_s']:.1f} s compiling + {cp['trace_lower_s']:.1f} s "
+                     "tracing and lowering; by section " + ", ".join(
+                         f"{n} {c['compile_s'] + c['trace_lower_s']:.1f} s"
+                         for n, c in cp["sections"].items()))
     la, lb = res["loadavg_at_start"], res["loadavg_at_end"]
     if la and lb:
         lines.append(f"(1-min load average {la[0]:.1f} at start, {lb[0]:.1f} at end)")
@@ -882,7 +931,10 @@ def main(argv: list[str] | None = None) -> dict:
                           args.devices_batch or RATIO_BATCH, args.steps or 200)
         print(json.dumps(jsonable(r)), flush=True)
         return r
-    res = run(args)
+    marks: list[tuple[str, int]] = []
+    with compile_log.recording() as records:
+        res = run(args, lambda section: marks.append((section, len(records))))
+    res["compiles"] = compile_sections(records, marks)
     print(table(res), flush=True)
     if args.json:
         with open(args.json, "w") as f:

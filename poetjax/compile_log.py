@@ -6,11 +6,13 @@ each XLA program it compiles or loads, ``{"pid", "program", "seconds", "cache_hi
 "lower_s"}`` to that file, with ``"test"`` under pytest (``trace_s``, ``lower_s``: the tracing and
 lowering this thread did since its previous build, nested functions included).
 ``python -m experiments.compiles <file>`` tabulates it: how many distinct programs a run builds,
-and which of them cost the time.
+and which of them cost the time. ``recording()`` collects the same records in memory for a block
+of code (the bench's per-section compile seconds), its listeners removed when the block ends.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import threading
@@ -23,7 +25,35 @@ _HIT = "/jax/compilation_cache/cache_hits"
 
 _lock = threading.Lock()
 _started: str | None = None
-_pending: dict = {}  # per thread: the trace / lowering seconds and cache hit of the program being built
+
+
+def _listeners(sink):
+    """(on_event, on_duration): jax.monitoring listeners that pass ``sink`` one record per XLA
+    program built, with the trace / lowering seconds and cache hit of the thread that built it
+    (their own per-thread state, so several sets of listeners do not steal each other's)."""
+    pending: dict = {}  # per thread: trace / lowering seconds and cache hit of the program it builds
+
+    def fresh() -> dict:
+        return {"trace_s": 0.0, "lower_s": 0.0, "cache_hit": False}
+
+    def on_event(event: str, **_):
+        if event == _HIT:
+            pending.setdefault(threading.get_ident(), fresh())["cache_hit"] = True
+
+    def on_duration(event: str, secs: float, fun_name: str = "?", **_):
+        if event in (_TRACE, _LOWER):
+            p = pending.setdefault(threading.get_ident(), fresh())
+            p["trace_s" if event == _TRACE else "lower_s"] += secs
+        elif event == _COMPILE:
+            p = pending.pop(threading.get_ident(), None) or fresh()
+            rec = {"pid": os.getpid(), "program": fun_name, "seconds": round(secs, 4),
+                   "cache_hit": p["cache_hit"], "trace_s": round(p["trace_s"], 4),
+                   "lower_s": round(p["lower_s"], 4)}
+            if os.environ.get("PYTEST_CURRENT_TEST"):  # which test built it (subprocesses inherit it)
+                rec["test"] = os.environ["PYTEST_CURRENT_TEST"].rsplit(" (", 1)[0]
+            sink(rec)
+
+    return on_event, on_duration
 
 
 def start(path: str | os.PathLike) -> None:
@@ -39,33 +69,30 @@ def start(path: str | os.PathLike) -> None:
         _started = path
     from jax import monitoring
 
-    def fresh() -> dict:
-        return {"trace_s": 0.0, "lower_s": 0.0, "cache_hit": False}
+    def write(rec: dict) -> None:
+        with _lock, open(path, "a") as f:  # one short write per line: safe across processes
+            f.write(json.dumps(rec) + "\n")
 
-    def pending() -> dict:
-        return _pending.setdefault(threading.get_ident(), fresh())
-
-    def on_event(event: str, **_):
-        if event == _HIT:
-            pending()["cache_hit"] = True
-
-    def on_duration(event: str, secs: float, fun_name: str = "?", **_):
-        if event == _TRACE:
-            pending()["trace_s"] += secs
-        elif event == _LOWER:
-            pending()["lower_s"] += secs
-        elif event == _COMPILE:
-            p = _pending.pop(threading.get_ident(), None) or fresh()
-            rec = {"pid": os.getpid(), "program": fun_name, "seconds": round(secs, 4),
-                   "cache_hit": p["cache_hit"], "trace_s": round(p["trace_s"], 4),
-                   "lower_s": round(p["lower_s"], 4)}
-            if os.environ.get("PYTEST_CURRENT_TEST"):  # which test built it (subprocesses inherit it)
-                rec["test"] = os.environ["PYTEST_CURRENT_TEST"].rsplit(" (", 1)[0]
-            with _lock, open(path, "a") as f:  # one short write per line: safe across processes
-                f.write(json.dumps(rec) + "\n")
-
+    on_event, on_duration = _listeners(write)
     monitoring.register_event_listener(on_event)
     monitoring.register_event_duration_secs_listener(on_duration)
+
+
+@contextlib.contextmanager
+def recording():
+    """``with recording() as records:``: every XLA program this process builds inside the block
+    appended to ``records`` (a list; ``start``'s records), beside any ledger file."""
+    from jax import monitoring
+
+    records: list[dict] = []
+    on_event, on_duration = _listeners(records.append)
+    monitoring.register_event_listener(on_event)
+    monitoring.register_event_duration_secs_listener(on_duration)
+    try:
+        yield records
+    finally:
+        monitoring.unregister_event_listener(on_event)
+        monitoring.unregister_event_duration_listener(on_duration)
 
 
 def start_from_env() -> str | None:

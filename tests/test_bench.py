@@ -144,6 +144,34 @@ def test_run_section_times_the_runners_own_generations(result):
     assert "Static run [smoke]" in stdout and "generations 2-2" in stdout
 
 
+@pytest.mark.slow
+def test_compiles_are_recorded_per_section(result):
+    """``compiles``: every XLA build of the process, split by the section that made it; the
+    sections' counts and seconds add up to the totals, and the programs each section needs (the
+    lockstep, the penetration episodes, the GA generation) are built in it, compiled or loaded."""
+    res, stdout = result
+    cp = res["compiles"]
+    # --quick runs neither the all-cores rounds nor the stages; "setup": the keys split before them
+    names = list(cp["sections"])
+    assert names[names[0] == "setup":] == ["throughput", "penetration", "gym", "ga", "run", "devices"]
+    secs = cp["sections"].values()
+    for k in ("builds", "compiles", "cache_loads"):
+        assert sum(c[k] for c in secs) == cp[k]
+    for k in ("compile_s", "trace_lower_s"):
+        assert sum(c[k] for c in secs) == pytest.approx(cp[k], abs=1e-2)
+    for name, c in cp["sections"].items():
+        assert c["builds"] == c["compiles"] + c["cache_loads"], name
+        assert c["compile_s"] >= 0.0 and c["trace_lower_s"] >= 0.0, name
+        cost = [p["compile_s"] + p["trace_lower_s"] for p in c["programs"]]
+        assert len(cost) <= bench.SECTION_TOP and cost == sorted(cost, reverse=True), name
+        assert all(p["builds"] == p["compiles"] + p["cache_hits"] for p in c["programs"]), name
+    for name in ("throughput", "penetration", "ga"):  # each traces and builds its physics program
+        assert cp["sections"][name]["builds"] >= 1 and cp["sections"][name]["trace_lower_s"] > 0
+    assert any("generation" in p["program"] for p in cp["sections"]["ga"]["programs"])
+    line = next(x for x in stdout.splitlines() if x.startswith("compiling: "))
+    assert f"{cp['compiles']} programs compiled" in line and "throughput" in line
+
+
 def test_level_mix_has_extreme_bodies_and_all_terrains():
     import jax
 

@@ -56,3 +56,28 @@ def test_one_ledger_per_process(tmp_path):
             f"compile_log.start({str(tmp_path / 'b')!r})\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and "POETJAX_COMPILE_LOG" in r.stderr and "/a'" in r.stderr
+
+
+def test_recording_collects_the_builds_inside_its_block_only():
+    import jax
+    import jax.numpy as jnp
+
+    @jax.jit
+    def probe(x):
+        return jnp.cos(x) + 1.0
+
+    with compile_log.recording() as recs:
+        probe(jnp.ones(7)).block_until_ready()
+        probe(jnp.ones(7)).block_until_ready()  # the same shape builds nothing more
+    inside = [r for r in recs if r["program"] == "jit(probe)"]
+    # one build (a compile or a persistent-cache load), traced and lowered first, by this process
+    assert len(inside) == 1 and inside[0]["pid"] == os.getpid()
+    assert inside[0]["seconds"] > 0 and inside[0]["lower_s"] > 0 and inside[0]["trace_s"] >= 0
+    n = len(recs)
+    probe(jnp.ones(9)).block_until_ready()  # a new shape after the block: not recorded
+    assert len(recs) == n
+    with compile_log.recording() as outer:  # two blocks at once each see every build
+        with compile_log.recording() as inner:
+            probe(jnp.ones(11)).block_until_ready()
+        nested = [r["program"] for r in inner]
+    assert [r["program"] for r in outer] == nested and "jit(probe)" in nested
