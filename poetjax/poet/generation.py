@@ -27,7 +27,9 @@ def train_step(state: POETState, cfg: POETConfig, eval_fn: EvalFn,
                capacity: int | None = None) -> tuple[POETState, ga.GenStats]:
     """One GA (or ES) generation for every active pair: one vmapped ``generation`` over
     ``capacity`` slots (static, >= the active count; default all M), the active ones first
-    (``slots.compact``), each with its slot's key, so any capacity gives the same values.
+    (``slots.compact``), each with its slot's key, so any capacity draws the same random numbers
+    (and, with the stand-in fitness, gives the same values; the physics' batched round-off
+    differs between capacities: docs/design.md, "Active slots only").
 
     Computed inactive slots (fixed shapes) keep their population and their evaluations are not
     counted. Increments ``generation``. Returns the GenStats batched [M] (meaningless on inactive

@@ -69,7 +69,8 @@ def _cross_score(key, pops, pop_mask, envs, env_mask, incumbent, cfg: POETConfig
     proposal, lower slot first), so only one population per environment is returned.
     ``capacity`` (static, >= the active population count; default Mp): only that many population
     slots, the active ones first (``slots.compact``), are computed; each keeps its slot's key, so
-    the scores are those of the full computation.
+    the scores draw the full computation's random numbers (the stand-in fitness's values are the
+    same; the physics' round-off is not: docs/design.md, "Active slots only").
     """
     ne, mp = env_mask.shape[0], pop_mask.shape[0]
     neg = jnp.full((mp,), -jnp.inf, jnp.float32)
