@@ -821,27 +821,22 @@ SECTION_TOP = 5  # programs listed per section in ``compiles``, dearest first
 def compile_sections(records: list[dict], marks: list[tuple[str, int]]) -> dict:
     """``compiles`` of the JSON: this process's XLA builds (``compile_log.recording``) split at
     ``marks`` ((section, records before it); any before the first mark are ``setup``), per
-    section and in all: builds, compiles, cache loads, seconds compiling and tracing + lowering,
-    and per section its ``SECTION_TOP`` dearest programs (``compile_log.summarise``)."""
-    def totals(recs):
-        per = compile_log.summarise(recs)
-        return {"builds": len(recs), "compiles": sum(r["compiles"] for r in per),
-                "cache_loads": sum(r["cache_hits"] for r in per),
-                "compile_s": round(sum(r["compile_s"] for r in per), 3),
-                "trace_lower_s": round(sum(r["trace_lower_s"] for r in per), 3)}, per
-
+    section and in all (``compile_log.totals``): builds, compiles, cache hits (loads), seconds
+    compiling and tracing + lowering, and per section its ``SECTION_TOP`` dearest programs
+    (``compile_log.summarise``)."""
     if not marks or marks[0][1] > 0:  # builds before the first section: their own row
         marks = [("setup", 0)] + list(marks)
     sections = {}
     ends = [i for _, i in marks[1:]] + [len(records)]
     for (name, start), end in zip(marks, ends):
-        t, per = totals(records[start:end])
+        per = compile_log.summarise(records[start:end])
+        t = compile_log.totals(per, 3)
         t["programs"] = [{k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()}
                          for r in per[:SECTION_TOP]]
         sections[name] = t
-    return {**totals(records)[0], "sections": sections,
+    return {**compile_log.totals(compile_log.summarise(records), 3), "sections": sections,
             "note": "this process's builds (the devices section's subprocess not included); "
-                    "cache_loads are persistent-cache hits"}
+                    "cache_hits are persistent-cache loads"}
 
 
 def _ms(v):
@@ -909,7 +904,7 @@ def table(res: dict) -> str:
             for n, v in dv["by_devices"].items()))
     cp = res.get("compiles")
     if cp:
-        lines.append(f"compiling: {cp['compiles']} programs compiled, {cp['cache_loads']} loaded from "
+        lines.append(f"compiling: {cp['compiles']} programs compiled, {cp['cache_hits']} loaded from "
                      f"the cache, {cp['compile_s']:.1f} s compiling + {cp['trace_lower_s']:.1f} s "
                      "tracing and lowering; by section " + ", ".join(
                          f"{n} {c['compile_s'] + c['trace_lower_s']:.1f} s"

@@ -19,11 +19,10 @@ def table(records: list[dict], top: int = 20) -> tuple[dict, list[dict], str]:
     """(totals, ``compile_log.summarise`` rows, markdown table of the ``top`` dearest programs) of
     a ledger's records."""
     per = compile_log.summarise(records)
-    totals = {"processes": len({r["pid"] for r in records}), "builds": len(records),
-              "programs": len(per), "compiles": sum(s["compiles"] for s in per),
-              "cache_hits": sum(s["cache_hits"] for s in per),
-              "compile_s": round(sum(s["compile_s"] for s in per), 1),
-              "trace_lower_s": round(sum(s["trace_lower_s"] for s in per), 1)}
+    t = compile_log.totals(per)
+    totals = {"processes": len({r["pid"] for r in records}), "builds": t["builds"],
+              "programs": len(per), **{k: t[k] for k in ("compiles", "cache_hits", "compile_s",
+                                                         "trace_lower_s")}}
     lines = ["| program | builds | compiles | cache loads | compile s | trace + lower s |",
              "|---|---|---|---|---|---|"]
     lines += [f"| {s['program']} | {s['builds']} | {s['compiles']} | {s['cache_hits']} | "

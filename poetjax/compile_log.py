@@ -121,3 +121,12 @@ def summarise(records: list[dict]) -> list[dict]:
         s["compile_s"] += 0.0 if r["cache_hit"] else r["seconds"]
         s["trace_lower_s"] += r["trace_s"] + r["lower_s"]
     return sorted(by.values(), key=lambda s: -(s["compile_s"] + s["trace_lower_s"]))
+
+
+def totals(rows: list[dict], digits: int = 1) -> dict:
+    """``summarise`` rows added up: builds, compiles, cache hits, and the seconds compiling and
+    tracing + lowering (rounded to ``digits``)."""
+    return {"builds": sum(s["builds"] for s in rows), "compiles": sum(s["compiles"] for s in rows),
+            "cache_hits": sum(s["cache_hits"] for s in rows),
+            "compile_s": round(sum(s["compile_s"] for s in rows), digits),
+            "trace_lower_s": round(sum(s["trace_lower_s"] for s in rows), digits)}

@@ -155,12 +155,12 @@ def test_compiles_are_recorded_per_section(result):
     names = list(cp["sections"])
     assert names[names[0] == "setup":] == ["throughput", "penetration", "gym", "ga", "run", "devices"]
     secs = cp["sections"].values()
-    for k in ("builds", "compiles", "cache_loads"):
+    for k in ("builds", "compiles", "cache_hits"):
         assert sum(c[k] for c in secs) == cp[k]
     for k in ("compile_s", "trace_lower_s"):
         assert sum(c[k] for c in secs) == pytest.approx(cp[k], abs=1e-2)
     for name, c in cp["sections"].items():
-        assert c["builds"] == c["compiles"] + c["cache_loads"], name
+        assert c["builds"] == c["compiles"] + c["cache_hits"], name
         assert c["compile_s"] >= 0.0 and c["trace_lower_s"] >= 0.0, name
         cost = [p["compile_s"] + p["trace_lower_s"] for p in c["programs"]]
         assert len(cost) <= bench.SECTION_TOP and cost == sorted(cost, reverse=True), name
