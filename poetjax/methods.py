@@ -69,6 +69,12 @@ class MethodEntry:
         many pair slots are computed; a leading seed axis allowed); else None."""
         return self.impl.schedule(state, cfg) if self.scheduled else None
 
+    def split(self, dispatch) -> bool:
+        """Whether a runner runs the step of ``dispatch`` as two programs: POET's creation,
+        ``impl.periodic`` then ``impl.finish`` at ``impl.training_dispatch`` (the pair slots active
+        after it); a curriculum's step never."""
+        return self.scheduled and self.impl.split(dispatch)
+
     def step(self, state, cfg, eval_fn, dispatch=None):
         """One generation (jittable with ``cfg``, ``eval_fn`` and ``dispatch`` static)."""
         if dispatch is None:

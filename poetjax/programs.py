@@ -163,25 +163,32 @@ def program(key: str, make_fn) -> Program:
 
 def generation_step(method, cfg, eval_fn, key: str):
     """``state -> (state, metrics)``: one generation of ``method`` (Static, RRI or POET) as stored
-    programs, one per POET schedule (which periodic pieces run; ``method.schedule``). ``key`` names
-    the config (not the seed: one program serves every seed of a config)."""
+    programs, one per POET schedule (which periodic pieces run; ``method.schedule``); a split step
+    (POET's creation: ``method.split``) as two, the second for the pair slots active after the
+    first. ``key`` names the config (not the seed: one program serves every seed of a config)."""
     from poetjax import methods
 
     method = methods.entry(method)
+    name = f"{key}|{getattr(eval_fn, '__name__', eval_fn)}"
 
     def step(state):
         dispatch = method.schedule(state, cfg)
-
-        def make():
-            return lambda s: method.step(s, cfg, eval_fn, dispatch)
-
-        return program(f"{key}|{getattr(eval_fn, '__name__', eval_fn)}|{dispatch}", make)(state)
+        if not method.split(dispatch):
+            return program(f"{name}|{dispatch}",
+                           lambda: lambda s: method.step(s, cfg, eval_fn, dispatch))(state)
+        impl = method.impl
+        state, t_info, c_info = program(f"{name}|{dispatch}|periodic", lambda: lambda s: (
+            impl.periodic(s, cfg, eval_fn, dispatch)))(state)
+        second = impl.training_dispatch(state, dispatch, cfg)
+        return program(f"{name}|{second}|finish", lambda: lambda s, t, c: (
+            impl.finish(s, t, c, cfg, eval_fn, second)))(state, t_info, c_info)
 
     def pending(state) -> str | None:
         """What the next generation's program costs before it runs: None (this process has run it
-        already), "stored" (loaded from the cache) or "new" (traced and compiled now)."""
+        already), "stored" (loaded from the cache) or "new" (traced and compiled now); a split
+        step's first program."""
         dispatch = method.schedule(state, cfg)
-        k = f"{key}|{getattr(eval_fn, '__name__', eval_fn)}|{dispatch}"
+        k = f"{name}|{dispatch}" + ("|periodic" if method.split(dispatch) else "")
         if k in _MEMO and _MEMO[k].status is not None:
             return None
         leaves, tree = jax.tree.flatten((state,))

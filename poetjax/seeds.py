@@ -54,9 +54,14 @@ def step(method, states, cfg, eval_fn, mode: str = "map"):
         axes = jax.tree.map(lambda _: 0, states).replace(generation=None)
         return jax.vmap(lambda s: method.step(s, cfg, eval_fn), in_axes=(axes,),
                         out_axes=(axes, 0))(states)
-    fn = _mapped_step(method, cfg, eval_fn, method.schedule(states, cfg))
+    dispatch = method.schedule(states, cfg)
     n = jax.tree.leaves(states)[0].shape[0]
-    return fn(states.replace(generation=jnp.broadcast_to(gen, (n,))))
+    states = states.replace(generation=jnp.broadcast_to(gen, (n,)))
+    if not method.split(dispatch):
+        return _mapped_step(method, cfg, eval_fn, dispatch)(states)
+    states, t_info, c_info = _mapped_periodic(method, cfg, eval_fn, dispatch)(states)
+    second = method.impl.training_dispatch(states, dispatch, cfg)  # the most active over seeds
+    return _mapped_finish(method, cfg, eval_fn, second)(states, t_info, c_info)
 
 
 @functools.lru_cache(maxsize=64)
@@ -65,6 +70,20 @@ def _mapped_step(method, cfg, eval_fn, dispatch):
     pieces run), compiled once per run and schedule, with the generation traced."""
     return jax.jit(lambda states: jax.lax.map(
         lambda s: method.step(s, cfg, eval_fn, dispatch), states))
+
+
+@functools.lru_cache(maxsize=64)
+def _mapped_periodic(method, cfg, eval_fn, dispatch):
+    """The jitted ``lax.map`` over seeds of a split step's first program (``method.impl.periodic``)."""
+    return jax.jit(lambda states: jax.lax.map(
+        lambda s: method.impl.periodic(s, cfg, eval_fn, dispatch), states))
+
+
+@functools.lru_cache(maxsize=64)
+def _mapped_finish(method, cfg, eval_fn, dispatch):
+    """The jitted ``lax.map`` over seeds of a split step's second program (``method.impl.finish``)."""
+    return jax.jit(lambda states, t_info, c_info: jax.lax.map(
+        lambda a: method.impl.finish(*a, cfg, eval_fn, dispatch), (states, t_info, c_info)))
 
 
 def unstack(states, i: int):

@@ -18,6 +18,7 @@ import pytest
 from poetjax.run import presets
 from poetjax.stand_in import fake_eval_fn
 from poetjax import ga, poet, terrain
+from poetjax.poet import generation as poet_generation
 
 CFG = presets.build_config("poet", "smoke")
 GCFG = CFG.ga
@@ -318,8 +319,8 @@ def test_checkpoint_of_the_21_field_state_is_refused_by_name(tmp_path):
 def test_capacity_computes_only_active_slots_with_the_full_values():
     """Slots 0 and 2 of 4 active: training, transfer and creation on capacity 2 (the active slots
     compacted, each with its own slot's key) give the full computation's state and info; the
-    schedule asks for the active count (plus max_admitted on a creation) rounded up to a power of 2,
-    and a dispatch below the active count is refused by name."""
+    schedule asks for the active count rounded up to a power of 2 (a creation too: its training
+    takes the count after it, below), and a dispatch below the active count is refused by name."""
     pops = [ga.init(jax.random.PRNGKey(i), GCFG) for i in range(3)]
     st = _crafted(CFG, ENVS[:3], pops, scores=[50.0, 0.0, 60.0])
     st = st.replace(active=st.active.at[1].set(False))
@@ -336,6 +337,36 @@ def test_capacity_computes_only_active_slots_with_the_full_values():
         chex.assert_trees_all_equal(poet.create_environments(st, CFG, fake_eval_fn, capacity=cap),
                                     poet.create_environments(st, CFG, fake_eval_fn))
     assert poet.schedule(st, CFG) == (False, False, 2)
-    assert poet.schedule(st.replace(generation=jnp.int32(4)), CFG) == (True, True, 4)
+    assert poet.schedule(st.replace(generation=jnp.int32(4)), CFG) == (True, True, 2)
     with pytest.raises(ValueError, match="dispatch capacity = 1 is below the 2 active pairs"):
         poet.step(st, CFG, fake_eval_fn, dispatch=(False, False, 1))
+
+
+@pytest.mark.slow
+@pytest.mark.optimized  # bit-identity of separately compiled programs: holds for optimised code
+@pytest.mark.parametrize("score", [-1000.0, 1000.0])
+def test_a_creation_trains_on_the_pairs_active_after_it(score):
+    """A creation generation split as the runners run it (``periodic``, then ``finish`` at
+    ``training_dispatch``): the root pair alone computes 1 slot for the creation, then trains on
+    1 slot when it is not eligible (score below repro_threshold: nothing admitted) and on 4 when
+    2 children are admitted. Split, eager, or one traced program (room for max_admitted more),
+    state and metrics equal the full computation's (all M slots), bit for bit (stand-in fitness)."""
+    cfg = dataclasses.replace(CFG, transfer_every=3)
+    st = poet.init(jax.random.PRNGKey(2), cfg)
+    st = st.replace(generation=jnp.int32(cfg.create_every), score=st.score.at[0].set(score))
+    dispatch = poet.schedule(st, cfg)
+    assert dispatch == (False, True, 1) and poet.split(dispatch)
+    assert not poet.split((True, False, 1))
+    mid, t_info, c_info = jax.jit(lambda s: poet.periodic(s, cfg, fake_eval_fn, dispatch))(st)
+    second = poet.training_dispatch(mid, dispatch, cfg)
+    admitted = int(c_info["admitted"])
+    assert (admitted > 0) == (score > cfg.repro_threshold)
+    assert second == (False, True, 1 if admitted == 0 else 4) and int(mid.active.sum()) == 1 + admitted
+    part, m_part = jax.jit(lambda s, t, c: poet.finish(s, t, c, cfg, fake_eval_fn, second))(
+        mid, t_info, c_info)
+    full, m_full = jax.jit(lambda s: poet.step(s, cfg, fake_eval_fn))(st)
+    one, m_one = jax.jit(lambda s: poet.step(s, cfg, fake_eval_fn, dispatch))(st)
+    eager, m_eager = poet.step(st, cfg, fake_eval_fn)
+    for s_, m_ in ((part, m_part), (one, m_one), (eager, m_eager)):
+        chex.assert_trees_all_equal(s_, full)
+        chex.assert_trees_all_equal(m_, m_full)

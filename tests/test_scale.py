@@ -157,6 +157,7 @@ def _runner_cmd(*flags):
 
 
 @pytest.mark.slow
+@pytest.mark.optimized  # bit-identity of the sharded step's pieces and the stored programs
 def test_runner_two_processes_write_once_and_equal_one_process(tmp_path, tmp_path_factory):
     """Two jax.distributed CPU processes over loopback run one POET run (individuals split across
     them): process 0 alone writes the run directory, which equals the single-process run; the

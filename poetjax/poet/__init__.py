@@ -15,7 +15,8 @@ The package, one concern a module (every name is re-exported here: ``poet.step``
     scoring.py     ``score``; ``CrossResult``: every population scored in every environment
     transfers.py   ``transfer``
     creation.py    ``create_environments`` (children, criteria, admission)
-    generation.py  ``train_step``, ``schedule``, ``step`` (one POET generation) and its metrics
+    generation.py  ``train_step``, ``schedule``, ``step`` (one POET generation; a creation's split
+                   in ``periodic`` and ``finish``) and its metrics
     records.py     host side: ``to_json`` (metrics.jsonl), ``lineage``, ``final_arrays``, ``progress``
 
 Everything lives in one ``POETState`` pytree of **fixed capacity**: ``max_pairs`` (M) pair slots with
@@ -87,7 +88,8 @@ from poetjax.poet.config import BUDGET_MAX, POETConfig
 from poetjax.poet.creation import (INT32_MAX, _admit, _admit_jit, _Children, _empty_create_info,
                                    _make_children, _make_children_jit, create_environments)
 from poetjax.poet.generation import (_due, _summary, _summary_jit, _train_step_jit, capacity_for,
-                                     schedule, step, train_step)
+                                     finish, periodic, schedule, split, step, train_step,
+                                     training_dispatch)
 from poetjax.poet.records import _env_at, final_arrays, lineage, progress, to_json
 from poetjax.poet.scoring import (CrossResult, _cross_score, _cross_score_jit, _train_generations,
                                   score)
@@ -104,6 +106,7 @@ name = "poet"
 __all__ = [
     "Archive", "BUDGET_MAX", "Config", "CrossResult", "INT32_MAX", "POETConfig", "POETState",
     "archive", "create_environments", "evaluations", "final_arrays", "init", "lineage", "name",
-    "capacity_for", "pad_env", "pad_population", "progress", "schedule", "score", "step", "to_json", "train_step",
+    "capacity_for", "pad_env", "pad_population", "progress", "schedule", "score", "step", "to_json",
+    "finish", "periodic", "split", "train_step", "training_dispatch",
     "transfer",
 ]

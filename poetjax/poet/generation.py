@@ -3,7 +3,9 @@ generation for every active pair (``train_step``), and the generation's metrics 
 
 ``schedule(state, cfg)`` says which periodic pieces run in the step from ``state`` and how many pair
 slots it computes (the active ones, rounded up to a power of two: ``capacity_for``); the caller that
-knows the state outside any trace passes it to ``step`` as ``dispatch``.
+knows the state outside any trace passes it to ``step`` as ``dispatch``. A creation's step is split
+(``split``): ``periodic`` (transfer, creation), then ``finish`` (training, metrics) on the slots
+active after it (``training_dispatch``), two programs for a runner.
 """
 
 from __future__ import annotations
@@ -106,31 +108,32 @@ def capacity_for(n: int, cfg: POETConfig) -> int:
 
 def schedule(state: POETState, cfg: POETConfig) -> tuple[bool, bool, int]:
     """The ``dispatch`` of the step from concrete ``state`` (a leading seed axis allowed):
-    (transfer, create, capacity): which periodic pieces run, and how many pair slots the step
-    computes (``capacity_for`` the active count, plus ``max_admitted`` when a creation may admit)."""
+    (transfer, create, capacity): which periodic pieces run, and how many pair slots they and the
+    training compute, ``capacity_for`` the active count. A creation's training takes the count
+    after it (``split``)."""
     g = int(np.asarray(state.generation).reshape(-1)[0])
     do_t, do_c = (bool(v) for v in _due(g, cfg))
     n = int(np.asarray(state.active).sum(axis=-1).max())
-    return do_t, do_c, capacity_for(min(cfg.max_pairs, n + (cfg.max_admitted if do_c else 0)), cfg)
+    return do_t, do_c, capacity_for(n, cfg)
 
 
-def step(state: POETState, cfg: POETConfig, eval_fn: EvalFn,
-         dispatch: tuple[bool, bool, int] | None = None) -> tuple[POETState, dict]:
-    """One POET generation (the order: ``poetjax.poet``'s docstring); returns (state, metrics).
+def split(dispatch) -> bool:
+    """Whether a runner runs the step of ``dispatch`` as two programs, ``periodic`` then
+    ``finish``: a creation, whose admissions decide how many pair slots its training computes."""
+    return dispatch is not None and bool(dispatch[1])
 
-    Called with a concrete state it dispatches in Python (``schedule(state, cfg)``) to separately
-    jitted pieces (a creation compiles only when it first happens); under ``jax.jit`` it uses
-    ``lax.cond`` and computes all M slots, unless ``dispatch`` (``schedule`` of the state, known
-    outside the trace) says which pieces run and how many slots. metrics: a dict of arrays
-    (scalars and per-slot (M,) / (M, 8) arrays, plus the transfer and creation info, zeros when
-    they did not happen).
-    """
-    g = state.generation
-    if dispatch is None and not is_traced(state):
-        dispatch = schedule(state, cfg)
-    traced = dispatch is None
+
+def training_dispatch(state: POETState, dispatch, cfg: POETConfig) -> tuple[bool, bool, int]:
+    """``finish``'s dispatch after ``periodic``, from its concrete state (a seed axis allowed):
+    ``dispatch`` with the capacity of the active count after the creation."""
+    n = int(np.asarray(state.active).sum(axis=-1).max())
+    return bool(dispatch[0]), bool(dispatch[1]), capacity_for(n, cfg)
+
+
+def _pieces(state, cfg, eval_fn, dispatch, traced: bool):
+    """(state, transfer info, creation info): the transfer and the creation, where due."""
     if traced:
-        (do_t, do_c), cap = _due(g, cfg), None
+        (do_t, do_c), cap = _due(state.generation, cfg), None
     else:
         do_t, do_c, cap = bool(dispatch[0]), bool(dispatch[1]), int(dispatch[2])
         if not is_traced(state.active) and int(state.active.sum()) > cap:
@@ -146,5 +149,49 @@ def step(state: POETState, cfg: POETConfig, eval_fn: EvalFn,
                            _empty_transfer_info(cfg), state)
     state, c_info = branch(do_c, lambda s: create_environments(s, cfg, eval_fn, cap),
                            _empty_create_info(cfg), state)
+    return state, t_info, c_info
+
+
+def periodic(state: POETState, cfg: POETConfig, eval_fn: EvalFn, dispatch):
+    """A split step's first program: its transfer and creation at ``dispatch``'s capacity;
+    returns (state, transfer info, creation info) for ``finish``."""
+    return _pieces(state, cfg, eval_fn, dispatch, traced=False)
+
+
+def finish(state: POETState, t_info: dict, c_info: dict, cfg: POETConfig, eval_fn: EvalFn,
+           dispatch) -> tuple[POETState, dict]:
+    """A split step's second program: the training at ``dispatch``'s capacity
+    (``training_dispatch``) and the generation's metrics; returns (state, metrics) as ``step``."""
+    do_t, do_c, cap = bool(dispatch[0]), bool(dispatch[1]), int(dispatch[2])
     state, stats = _train_step_jit(state, cfg=cfg, eval_fn=eval_fn, capacity=cap)
     return state, _summary_jit(state, stats, t_info, c_info, do_t, do_c, cfg=cfg)
+
+
+def step(state: POETState, cfg: POETConfig, eval_fn: EvalFn,
+         dispatch: tuple[bool, bool, int] | None = None) -> tuple[POETState, dict]:
+    """One POET generation (the order: ``poetjax.poet``'s docstring); returns (state, metrics).
+
+    Called with a concrete state it dispatches in Python (``schedule(state, cfg)``) to separately
+    jitted pieces (a creation compiles only when it first happens) and trains on the pairs active
+    after the creation; under ``jax.jit`` it uses ``lax.cond`` and computes all M slots, unless
+    ``dispatch`` (``schedule`` of the state, known outside the trace) says which pieces run and how
+    many slots. One traced program cannot know a creation's admissions, so it trains on room for
+    ``max_admitted`` more; the runners split that step in two instead (``split``). metrics: a dict
+    of arrays (scalars and per-slot (M,) / (M, 8) arrays, plus the transfer and creation info,
+    zeros when they did not happen).
+    """
+    if dispatch is None and not is_traced(state):
+        dispatch = schedule(state, cfg)
+    traced = dispatch is None
+    state, t_info, c_info = _pieces(state, cfg, eval_fn, dispatch, traced)
+    if traced:
+        do_t, do_c = _due(state.generation, cfg)
+        state, stats = _train_step_jit(state, cfg=cfg, eval_fn=eval_fn)
+        return state, _summary_jit(state, stats, t_info, c_info, do_t, do_c, cfg=cfg)
+    if split(dispatch):
+        if is_traced(state.active):
+            n = int(dispatch[2]) + cfg.max_admitted
+            dispatch = (dispatch[0], dispatch[1], capacity_for(min(cfg.max_pairs, n), cfg))
+        else:
+            dispatch = training_dispatch(state, dispatch, cfg)
+    return finish(state, t_info, c_info, cfg, eval_fn, dispatch)
