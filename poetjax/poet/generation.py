@@ -113,8 +113,12 @@ def schedule(state: POETState, cfg: POETConfig) -> tuple[bool, bool, int]:
     after it (``split``)."""
     g = int(np.asarray(state.generation).reshape(-1)[0])
     do_t, do_c = (bool(v) for v in _due(g, cfg))
-    n = int(np.asarray(state.active).sum(axis=-1).max())
-    return do_t, do_c, capacity_for(n, cfg)
+    return do_t, do_c, _active_capacity(state, cfg)
+
+
+def _active_capacity(state: POETState, cfg: POETConfig) -> int:
+    """``capacity_for`` the concrete state's active count (the most over a leading seed axis)."""
+    return capacity_for(int(np.asarray(state.active).sum(axis=-1).max()), cfg)
 
 
 def split(dispatch) -> bool:
@@ -126,8 +130,7 @@ def split(dispatch) -> bool:
 def training_dispatch(state: POETState, dispatch, cfg: POETConfig) -> tuple[bool, bool, int]:
     """``finish``'s dispatch after ``periodic``, from its concrete state (a seed axis allowed):
     ``dispatch`` with the capacity of the active count after the creation."""
-    n = int(np.asarray(state.active).sum(axis=-1).max())
-    return bool(dispatch[0]), bool(dispatch[1]), capacity_for(n, cfg)
+    return bool(dispatch[0]), bool(dispatch[1]), _active_capacity(state, cfg)
 
 
 def _pieces(state, cfg, eval_fn, dispatch, traced: bool):
@@ -162,8 +165,13 @@ def finish(state: POETState, t_info: dict, c_info: dict, cfg: POETConfig, eval_f
            dispatch) -> tuple[POETState, dict]:
     """A split step's second program: the training at ``dispatch``'s capacity
     (``training_dispatch``) and the generation's metrics; returns (state, metrics) as ``step``."""
-    do_t, do_c, cap = bool(dispatch[0]), bool(dispatch[1]), int(dispatch[2])
-    state, stats = _train_step_jit(state, cfg=cfg, eval_fn=eval_fn, capacity=cap)
+    return _train_and_summarise(state, t_info, c_info, cfg, eval_fn, bool(dispatch[0]),
+                                bool(dispatch[1]), int(dispatch[2]))
+
+
+def _train_and_summarise(state, t_info, c_info, cfg, eval_fn, do_t, do_c, capacity):
+    """The training at ``capacity`` (None: all M) and the generation's metrics."""
+    state, stats = _train_step_jit(state, cfg=cfg, eval_fn=eval_fn, capacity=capacity)
     return state, _summary_jit(state, stats, t_info, c_info, do_t, do_c, cfg=cfg)
 
 
@@ -185,9 +193,8 @@ def step(state: POETState, cfg: POETConfig, eval_fn: EvalFn,
     traced = dispatch is None
     state, t_info, c_info = _pieces(state, cfg, eval_fn, dispatch, traced)
     if traced:
-        do_t, do_c = _due(state.generation, cfg)
-        state, stats = _train_step_jit(state, cfg=cfg, eval_fn=eval_fn)
-        return state, _summary_jit(state, stats, t_info, c_info, do_t, do_c, cfg=cfg)
+        return _train_and_summarise(state, t_info, c_info, cfg, eval_fn,
+                                    *_due(state.generation, cfg), None)
     if split(dispatch):
         if is_traced(state.active):
             n = int(dispatch[2]) + cfg.max_admitted
