@@ -58,32 +58,19 @@ def step(method, states, cfg, eval_fn, mode: str = "map"):
     n = jax.tree.leaves(states)[0].shape[0]
     states = states.replace(generation=jnp.broadcast_to(gen, (n,)))
     if not method.split(dispatch):
-        return _mapped_step(method, cfg, eval_fn, dispatch)(states)
-    states, t_info, c_info = _mapped_periodic(method, cfg, eval_fn, dispatch)(states)
+        return _mapped("step", method, cfg, eval_fn, dispatch)(states)
+    states, t_info, c_info = _mapped("periodic", method, cfg, eval_fn, dispatch)(states)
     second = method.impl.training_dispatch(states, dispatch, cfg)  # the most active over seeds
-    return _mapped_finish(method, cfg, eval_fn, second)(states, t_info, c_info)
+    return _mapped("finish", method, cfg, eval_fn, second)(states, t_info, c_info)
 
 
 @functools.lru_cache(maxsize=64)
-def _mapped_step(method, cfg, eval_fn, dispatch):
-    """The jitted ``lax.map`` of ``method.step`` over seeds for one schedule (POET: which periodic
-    pieces run), compiled once per run and schedule, with the generation traced."""
-    return jax.jit(lambda states: jax.lax.map(
-        lambda s: method.step(s, cfg, eval_fn, dispatch), states))
-
-
-@functools.lru_cache(maxsize=64)
-def _mapped_periodic(method, cfg, eval_fn, dispatch):
-    """The jitted ``lax.map`` over seeds of a split step's first program (``method.impl.periodic``)."""
-    return jax.jit(lambda states: jax.lax.map(
-        lambda s: method.impl.periodic(s, cfg, eval_fn, dispatch), states))
-
-
-@functools.lru_cache(maxsize=64)
-def _mapped_finish(method, cfg, eval_fn, dispatch):
-    """The jitted ``lax.map`` over seeds of a split step's second program (``method.impl.finish``)."""
-    return jax.jit(lambda states, t_info, c_info: jax.lax.map(
-        lambda a: method.impl.finish(*a, cfg, eval_fn, dispatch), (states, t_info, c_info)))
+def _mapped(piece: str, method, cfg, eval_fn, dispatch):
+    """The jitted ``lax.map`` over seeds of one of ``method``'s programs for one schedule (POET:
+    which periodic pieces run): ``piece`` "step", a whole generation, or a split step's "periodic"
+    and "finish" (``method.impl``); compiled once per run and schedule, the generation traced."""
+    fn = method.step if piece == "step" else getattr(method.impl, piece)
+    return jax.jit(lambda *xs: jax.lax.map(lambda a: fn(*a, cfg, eval_fn, dispatch), xs))
 
 
 def unstack(states, i: int):
