@@ -171,13 +171,17 @@ def generation_step(method, cfg, eval_fn, key: str):
     method = methods.entry(method)
     name = f"{key}|{getattr(eval_fn, '__name__', eval_fn)}"
 
+    def first_key(dispatch) -> str:
+        """The stored name of the first (or only) program of ``dispatch``'s step."""
+        return f"{name}|{dispatch}" + ("|periodic" if method.split(dispatch) else "")
+
     def step(state):
         dispatch = method.schedule(state, cfg)
         if not method.split(dispatch):
-            return program(f"{name}|{dispatch}",
+            return program(first_key(dispatch),
                            lambda: lambda s: method.step(s, cfg, eval_fn, dispatch))(state)
         impl = method.impl
-        state, t_info, c_info = program(f"{name}|{dispatch}|periodic", lambda: lambda s: (
+        state, t_info, c_info = program(first_key(dispatch), lambda: lambda s: (
             impl.periodic(s, cfg, eval_fn, dispatch)))(state)
         second = impl.training_dispatch(state, dispatch, cfg)
         return program(f"{name}|{second}|finish", lambda: lambda s, t, c: (
@@ -187,8 +191,7 @@ def generation_step(method, cfg, eval_fn, key: str):
         """What the next generation's program costs before it runs: None (this process has run it
         already), "stored" (loaded from the cache) or "new" (traced and compiled now); a split
         step's first program."""
-        dispatch = method.schedule(state, cfg)
-        k = f"{name}|{dispatch}" + ("|periodic" if method.split(dispatch) else "")
+        k = first_key(method.schedule(state, cfg))
         if k in _MEMO and _MEMO[k].status is not None:
             return None
         leaves, tree = jax.tree.flatten((state,))
