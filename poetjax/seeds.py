@@ -1,8 +1,8 @@
 """Several independent runs of one method in one program: states stacked on a leading seed axis.
 
 All seeds advance in lockstep, so their generation counters agree; the counter is kept unbatched
-so POET's Python dispatch on the schedule (transfer every 5, create every 40) still runs each
-piece only when due, for every seed at once.
+so POET's Python dispatch on the schedule (``transfer_every``, ``create_every``: 5 and 40 by
+default) still runs each piece only when due, for every seed at once.
 
 Two ways to batch (``MODES``):
 
