@@ -24,6 +24,19 @@ def test_mann_whitney_matches_scipy():
     assert u == pytest.approx(sps.mannwhitneyu([1, 2], [5, 6]).statistic)
 
 
+def test_smallest_p_is_that_of_complete_separation_and_bounds_every_test():
+    # exact for small samples: 2 / C(n_a + n_b, n_a); 3 runs against 3 can give no p below 0.1
+    assert stats.smallest_p(3, 3) == pytest.approx(0.1)
+    assert stats.smallest_p(2, 2) == pytest.approx(1 / 3)
+    assert stats.smallest_p(5, 4) == pytest.approx(2 / 126)
+    rng = np.random.default_rng(1)
+    for n_a, n_b in [(3, 3), (3, 4), (10, 10)]:
+        floor = stats.smallest_p(n_a, n_b)
+        ps = [stats.mann_whitney(rng.normal(0, 1, n_a), rng.normal(3, 1, n_b))[1]
+              for _ in range(50)]
+        assert min(ps) >= floor - 1e-12 and min(ps) == pytest.approx(floor)
+
+
 def test_bonferroni():
     np.testing.assert_allclose(stats.bonferroni([0.01, 0.02, 0.5]), [0.03, 0.06, 1.0])
     np.testing.assert_allclose(stats.bonferroni([0.01], n_tests=4), [0.04])

@@ -119,6 +119,23 @@ def findings(cmp: dict, suites_missing: str | None = None,
     return out
 
 
+def _few_runs(groups) -> str:
+    """What the number of runs per method allows the per-run measures: the smallest p they can give
+    (the two smallest groups, Bonferroni over the 3 pairs of a panel) against 0.05."""
+    n = sorted(len(rs) for rs in groups.values())
+    if len(n) < 2:
+        return "With one method there is no comparison."
+    p = stats.smallest_p(n[0], n[1])
+    p_adj = float(stats.bonferroni([p], 3)[0])
+    text = (f"With {n[0]} runs against {n[1]} the smallest two-sided p of a per-run measure is "
+            f"{p:.3g}, {p_adj:.3g} after Bonferroni over 3 pairs")
+    if p_adj >= stats.ALPHA:
+        return (text + ": the per-run measures cannot be significant, whatever the runs; the "
+                "pooled suite scores can, but then describe these few populations rather than "
+                "the methods.")
+    return text + "."
+
+
 def markdown(results, runs, groups, cfg, figure_names) -> str:
     """report.md: the runs, the matched window, the findings table, ``figure_names`` (in order),
     the walker clips, POET's lineage pictures and the settings (``results``: results.json's dict
@@ -136,10 +153,7 @@ def markdown(results, runs, groups, cfg, figure_names) -> str:
               "over the pairs of a panel; **** p < 0.0001, *** < 0.001, ** < 0.01, * < 0.05, ns. "
               "A directional finding holds when the corrected p < 0.05 and the first method ranks "
               "higher. Samples: one per run for diversity and feature-map measures; one per (run, "
-              "environment) for the suites. With few runs per method the per-run measures cannot "
-              "be significant (two runs vs two: the smallest two-sided p is 0.33); the pooled "
-              "suite "
-              "scores can, but then describe these few populations rather than the methods.", ""]
+              "environment) for the suites. " + _few_runs(groups), ""]
     lines += [f"**Matched generation window: {win['text']}.** Every per-generation measure uses "
               f"it: the diversity curves end at generation {win['end']}; \"throughout the run\" "
               f"is the mean diversity over generations 1-{win['end']}; late coverage covers "

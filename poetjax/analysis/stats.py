@@ -37,6 +37,13 @@ def bonferroni(pvalues, n_tests: int | None = None) -> np.ndarray:
     return np.minimum(p * m, 1.0)
 
 
+def smallest_p(n_a: int, n_b: int) -> float:
+    """The smallest two-sided p this module's test gives samples of sizes n_a and n_b: that of two
+    completely separated samples without ties (exact for small samples: 2 / C(n_a + n_b, n_a))."""
+    return float(_sps.mannwhitneyu(np.arange(n_a), np.arange(n_a, n_a + n_b),
+                                   alternative="two-sided").pvalue)
+
+
 class Comparison(NamedTuple):
     """One pairwise test: groups a and b, sizes, U statistic of a, two-sided p, corrected p, stars
     (of the corrected p), medians and ``a_greater`` (a ranks higher: U > n_a n_b / 2)."""
