@@ -174,3 +174,25 @@ def test_score_in_envs_matches_loop():
     np.testing.assert_allclose(got, want, rtol=1e-5)
     chunked = scoring.score_in_envs(key, w, legs, envs, fake_eval_fn, env_batch=2)
     np.testing.assert_allclose(chunked, got, rtol=1e-5)
+
+
+def test_poet_environment_counts_sum_the_creation_records():
+    from poetjax.analysis import rundirs
+
+    def rec(g, creation=None, annecs=0, archive=1):
+        r = {"generation": g, "create": creation is not None, "annecs": annecs,
+             "archive_size": archive}
+        if creation is not None:
+            r["creation"] = dict(zip(("eligible", "children_valid", "children_passed", "admitted",
+                                      "removed"), creation))
+        return r
+
+    metrics = [rec(1), rec(4, (0, 0, 0, 0, 0)), rec(8, (1, 4, 2, 1, 0), 1, 2), rec(9, None, 1, 2),
+               rec(12, (2, 8, 3, 2, 1), 3, 4)]
+    run = rundirs.Run(*[None] * len(rundirs.Run._fields))._replace(method="poet", metrics=metrics)
+    assert run.environments() == {"creation_steps": 3, "created": 12, "passed_mc": 5,
+                                  "admitted_beyond_root": 3, "removed": 1, "annecs": 3,
+                                  "archive_size": 4}
+    assert run._replace(method="poet-es").environments()["admitted_beyond_root"] == 3
+    assert run._replace(method="static").environments() is None
+    assert run._replace(metrics=metrics[:1]).environments()["creation_steps"] == 0

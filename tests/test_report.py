@@ -83,6 +83,15 @@ def test_study_then_report_end_to_end(tmp_path):
     # the environment lineage of the POET run and one walker clip per method, embedded
     from PIL import Image
 
+    # per POET run its environments (created, admitted beyond the root, ANNECS); none for Static
+    envs = {Path(r["path"]).name: r["environments"] for r in results["runs"]}
+    assert envs["static-seed0"] is None
+    poet_metrics = rundirs.load(dirs[1]).metrics
+    assert envs["poet-seed0"]["creation_steps"] == sum(r["create"] for r in poet_metrics)
+    assert envs["poet-seed0"]["annecs"] == poet_metrics[-1]["annecs"]
+    assert envs["poet-seed0"]["admitted_beyond_root"] == len(
+        json.loads((dirs[1] / "lineage.json").read_text())["environments"]) - 1
+    assert "## POET's environments" in md and f"| `{dirs[1]}` | " in md
     assert [p["file"] for p in results["lineage"]] == ["lineage_poet-seed0.png"]
     assert (rep / "lineage_poet-seed0.png").read_bytes().startswith(PNG)
     assert "## POET environment lineage" in md and "![lineage_poet-seed0.png]" in md

@@ -219,6 +219,20 @@ def markdown(results, runs, groups, cfg, figure_names) -> str:
         for p in results["lineage"]:
             lines.append(f"`{p['run']}`: {p['environments']} environments, ANNECS {p['annecs']}"
                          f"\n\n![{p['file']}]({p['file']})\n")
+    poet_runs = [r for r in results["runs"] if r.get("environments")]
+    if poet_runs:
+        lines += ["", "## POET's environments", "",
+                  "Per POET run over its generations (metrics.jsonl's creation records): "
+                  "creation steps, child environments created (mutations of the pairs eligible "
+                  "to reproduce), those passing the minimal criterion, those admitted beyond the "
+                  "root, those removed, and the run's ANNECS at its end.", "",
+                  "| run | creation steps | created | passed MC | admitted beyond root | "
+                  "removed | ANNECS |", "|---|---|---|---|---|---|---|"]
+        for r in poet_runs:
+            e = r["environments"]
+            lines.append(f"| `{r['path']}` | {e['creation_steps']} | {e['created']} | "
+                         f"{e['passed_mc']} | {e['admitted_beyond_root']} | {e['removed']} | "
+                         f"{e['annecs']} |")
     lines += ["", "## Runs", "", "| run | method | seed | preset | generations | evaluations | "
               f"evaluations at generation {win['end']} | tracked pair |",
               "|---|---|---|---|---|---|---|---|"]

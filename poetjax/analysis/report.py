@@ -264,7 +264,7 @@ def build(run_dirs, out_dir, eval_fn_for=run_eval_fn, cfg: ReportConfig = Report
                   "fake_eval": r.fake_eval, "generations": r.generations,
                   "evaluations": r.metrics[-1]["evaluations"] if r.metrics else 0,
                   "evaluations_at_window_end": _evaluations_at(r, end),
-                  "tracked_switch": switches[str(r.path)]}
+                  "tracked_switch": switches[str(r.path)], "environments": r.environments()}
                  for r in runs],
         "window": {"start": 0, "end": end, "equal_length": window.equal,
                    "text": window.describe(), "suites_missing": suites_missing},

@@ -60,6 +60,23 @@ class Run(NamedTuple):
                       for r in self.metrics], np.float64)
         return g, e, d
 
+    def environments(self) -> dict | None:
+        """POET's environments over the run, from metrics.jsonl's creation records (None for
+        Static and RRI): creation steps, child environments created (mutations of eligible
+        parents), those that passed the minimal criterion, those admitted beyond the root(s), those
+        removed, and the last ANNECS and archive size."""
+        if not self.method.startswith("poet"):
+            return None
+        made = [r["creation"] for r in self.metrics if r.get("create") and "creation" in r]
+        last = self.metrics[-1] if self.metrics else {}
+        return {"creation_steps": len(made),
+                "created": sum(int(c["children_valid"]) for c in made),
+                "passed_mc": sum(int(c["children_passed"]) for c in made),
+                "admitted_beyond_root": sum(int(c["admitted"]) for c in made),
+                "removed": sum(int(c["removed"]) for c in made),
+                "annecs": int(last.get("annecs", 0)),
+                "archive_size": int(last.get("archive_size", 0))}
+
     def tracked_population(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(weights (P, W), legs (P, 8), fitness (P,)) of the final population that the paper
         follows: the only one (Static, RRI) or POET's oldest active pair (the flat root's)."""
