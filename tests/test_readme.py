@@ -62,3 +62,33 @@ def test_headline_figures_are_the_committed_ones():
     assert f"**{bench['ratio_vs_gymnasium_machine']:.2f}×**" in README
     assert f"takes {bench['ga_seconds_per_generation']:.1f} s" in README
     assert f"{bench['ga_seconds_per_generation']:.1f} s per GA generation" in README
+
+
+STUDY = ROOT / "docs/study_cpu/results.json"
+
+
+def study_row(i: int, f: dict) -> str:
+    """README's row of the study's finding ``f`` (results.json): the measurement without its
+    name, which the finding's own text gives."""
+    measured = f["measured"].split(": ", 1)[-1]
+    return f"| {i} | {f['finding']} | {f['paper']} | {measured} | **{f['verdict']}** |"
+
+
+def poet_environments(results: dict) -> str:
+    """README's sentence of POET's environments per seed (results.json's runs)."""
+    envs = [r["environments"] for r in sorted(results["runs"], key=lambda r: r["seed"])
+            if r["method"] == "poet"]
+    return "; ".join(f"{what} {' / '.join(str(e[k]) for e in envs)}" for what, k in
+                     (("environments created", "created"),
+                      ("admitted beyond the root", "admitted_beyond_root"), ("ANNECS", "annecs")))
+
+
+def test_the_study_table_is_the_committed_reports():
+    if not STUDY.exists():  # no findings table without the report it comes from
+        assert "## What the study shows" not in README
+        return
+    results = json.loads(STUDY.read_text())
+    assert len(results["findings"]) == 17
+    for i, f in enumerate(results["findings"], 1):
+        assert study_row(i, f) in README, f["finding"]
+    assert poet_environments(results) in README
