@@ -80,9 +80,6 @@ def test_study_then_report_end_to_end(tmp_path):
     fig = res["figures"]["diversity_over_generations.png"]
     assert [ax.get_xlabel().split(" ")[0] for ax in fig.axes[:2]] == ["generation", "evaluations"]
 
-    # the environment lineage of the POET run and one walker clip per method, embedded
-    from PIL import Image
-
     # per POET run its environments (created, admitted beyond the root, ANNECS); none for Static
     envs = {Path(r["path"]).name: r["environments"] for r in results["runs"]}
     assert envs["static-seed0"] is None
@@ -92,6 +89,10 @@ def test_study_then_report_end_to_end(tmp_path):
     assert envs["poet-seed0"]["admitted_beyond_root"] == len(
         json.loads((dirs[1] / "lineage.json").read_text())["environments"]) - 1
     assert "## POET's environments" in md and f"| `{dirs[1]}` | " in md
+
+    # the environment lineage of the POET run and one walker clip per method, embedded
+    from PIL import Image
+
     assert [p["file"] for p in results["lineage"]] == ["lineage_poet-seed0.png"]
     assert (rep / "lineage_poet-seed0.png").read_bytes().startswith(PNG)
     assert "## POET environment lineage" in md and "![lineage_poet-seed0.png]" in md
