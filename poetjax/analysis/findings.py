@@ -121,14 +121,15 @@ def findings(cmp: dict, suites_missing: str | None = None,
 
 def _few_runs(groups) -> str:
     """What the number of runs per method allows the per-run measures: the smallest p they can give
-    (the two smallest groups, Bonferroni over the 3 pairs of a panel) against 0.05."""
+    (the two smallest groups, Bonferroni over the pairs of methods of a panel) against 0.05."""
     n = sorted(len(rs) for rs in groups.values())
     if len(n) < 2:
         return "With one method there is no comparison."
+    pairs = len(n) * (len(n) - 1) // 2
     p = stats.smallest_p(n[0], n[1])
-    p_adj = float(stats.bonferroni([p], 3)[0])
+    p_adj = float(stats.bonferroni([p], pairs)[0])
     text = (f"With {n[0]} runs against {n[1]} the smallest two-sided p of a per-run measure is "
-            f"{p:.3g}, {p_adj:.3g} after Bonferroni over 3 pairs")
+            f"{p:.3g}, {p_adj:.3g} after Bonferroni over {pairs} pair{'s' * (pairs > 1)}")
     if p_adj >= stats.ALPHA:
         return (text + ": the per-run measures cannot be significant, whatever the runs; the "
                 "pooled suite scores can, but then describe these few populations rather than "
